@@ -110,3 +110,21 @@ def test_object_view_bad_inputs():
         render_object_view(rm, np.eye(3), 64, interpolation="nearest")
     with pytest.raises(CvamInputError):
         render_object_view(rm, np.eye(3), 64, distance=1.0)
+
+
+def test_crop_view_is_the_crop_of_the_full_frame_render():
+    """render_crop_view casts only the crop's rays, but gives what crop_and_resize cuts from a full render."""
+    from cvampose.data.crop import crop_and_resize
+    from cvampose.render import render
+    from cvampose.render.object_view import render_crop_view
+
+    K = np.array([[572.4, 0.0, 325.3], [0.0, 573.6, 242.0], [0.0, 0.0, 1.0]])
+    rm = box(100.0, 60.0, 30.0)
+    for seed, t in ((0, [-150.0, -100.0, 700.0]), (1, [60.0, 40.0, 500.0])):
+        R = Rotation.random(random_state=seed).as_matrix()
+        full = (render([(rm, R, np.array(t))], K, 640, 480).depth > 0).astype(np.uint8) * 255
+        ys, xs = np.nonzero(full)
+        bbox = [xs.min() - 3.0, ys.min() + 5.0, xs.max() - xs.min() + 2.0, ys.max() - ys.min() - 9.0]  # a loose box
+        want = crop_and_resize(np.repeat(full[:, :, None], 3, 2), bbox, 64)[:, :, 0] > 127
+        got = render_crop_view(rm, R, np.array(t), K, bbox, 64, supersample=1).max(axis=2) > 0
+        assert want.sum() > 500 and (want & got).sum() / (want | got).sum() > 0.95

@@ -85,3 +85,48 @@ def render_object_view(
         return img
     flag = cv2.INTER_CUBIC if interpolation == "cubic" else cv2.INTER_AREA
     return cv2.resize(img, (size, size), interpolation=flag)
+
+
+def crop_view_camera(K: np.ndarray, square_xy_side: tuple[int, int, int], pixels: int) -> np.ndarray:
+    """K (3,3) of a ``pixels`` x ``pixels`` image covering the image square ``(x0, y0, side)`` (columns
+    x0 .. x0+side-1) of a camera with intrinsics ``K``: image point u maps to (u - x0) * pixels / side."""
+    x0, y0, side = square_xy_side
+    s = pixels / float(side)
+    A = np.array([[s, 0.0, -s * x0], [0.0, s, -s * y0], [0.0, 0.0, 1.0]])
+    return A @ np.asarray(K, dtype=np.float64)
+
+
+def render_crop_view(
+    model: RenderModel,
+    R_m2c: np.ndarray,
+    t_m2c: np.ndarray,
+    K: np.ndarray,
+    bbox_xywh,
+    size: int,
+    *,
+    shading: Shading | None = None,
+    supersample: int = 2,
+) -> np.ndarray:
+    """The clean target in the *input crop's* frame (size, size, 3) uint8: ``model`` alone at its GT pose
+    seen by the image camera, over exactly the square that :func:`cvampose.data.crop.crop_and_resize` cuts
+    for ``bbox_xywh`` (pad mode), on black, area-resized from ``size * supersample``.
+
+    Unlike :func:`render_object_view` (object centred and scaled to its tight square, as published) the
+    object keeps its position and size in the crop, also the parts outside the visible box or the image:
+    a latent that reconstructs it must encode where the whole object lies in the crop, which the centre and
+    distance heads need when the box is a jittered or occluded one.
+    """
+    import cv2
+
+    from cvampose.data.crop import square_bounds
+
+    if int(size) != size or size <= 0:
+        raise CvamInputError(None, "size", f"expected a positive integer, got {size!r}")
+    if int(supersample) != supersample or supersample < 1:
+        raise CvamInputError(None, "supersample", f"expected an integer >= 1, got {supersample!r}")
+    size, supersample = int(size), int(supersample)
+    n = size * supersample
+    Kc = crop_view_camera(K, square_bounds(bbox_xywh), n)
+    img = render([(model, np.asarray(R_m2c, np.float64), np.asarray(t_m2c, np.float64))], Kc, n, n,
+                 rgb=True, shading=shading).rgb
+    return img if supersample == 1 else cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA)
