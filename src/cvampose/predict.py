@@ -313,7 +313,7 @@ def _run_heads(heads, coding, mu: torch.Tensor, y: torch.Tensor, bbox: np.ndarra
     feat_t = torch.as_tensor(np.asarray(feat), dtype=p.dtype, device=p.device)
     dfeat_t = torch.as_tensor(np.asarray(dfeat), dtype=p.dtype, device=p.device)
     out = heads.predict(mu.to(p.dtype), feat_t, y.to(p.dtype), dfeat_t)
-    R = rot6d_to_rotmat(out["r6"].double()).cpu().numpy()
+    R = coding.decode_rotation(rot6d_to_rotmat(out["r6"].double()).cpu().numpy(), bbox, K)
     centre, t = coding.decode_outputs(bbox, K, out["centre"].double().cpu().numpy(),
                                       out["dist"].double().cpu().numpy())
     return R, np.asarray(centre, np.float64), np.asarray(t, np.float64)

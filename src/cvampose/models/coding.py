@@ -30,6 +30,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 MODES = ("normalized", "paper")
+ROTATION_FRAMES = ("allocentric", "camera")
 
 try:  # torch is a hard dependency of models/, but keep this module usable from numpy alone
     import torch
@@ -96,10 +97,16 @@ class HeadCoding:
     """Mean of the 1 distance target."""
     distance_std: list[float] | None = None
     """Std of the 1 distance target."""
+    rotation: str = "camera"
+    """Frame of the rotation head's output: 'camera' (R_m2c, as published; also what a coding saved without
+    this key means) or 'allocentric' (relative to the viewing ray through the box centre, see
+    :mod:`cvampose.models.view_ray`; what `cvampose train heads` uses by default)."""
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ValueError(f"mode: must be one of {', '.join(MODES)}, got {self.mode!r}")
+        if self.rotation not in ROTATION_FRAMES:
+            raise ValueError(f"rotation: must be one of {', '.join(ROTATION_FRAMES)}, got {self.rotation!r}")
         for f, n in (("feat_mean", 4), ("feat_std", 4), ("centre_mean", 2), ("centre_std", 2),
                      ("distance_mean", 1), ("distance_std", 1)):
             v = getattr(self, f)
@@ -215,6 +222,23 @@ class HeadCoding:
             tz = dt * fbar / s
         t = _stack([(c[:, 0] - cx0) * tz / fx, (c[:, 1] - cy0) * tz / fy, tz])
         return c, t
+
+    # --- rotation --------------------------------------------------------------------------------
+    def encode_rotation(self, R_m2c: Any, bbox_xywh: Any, K: Any) -> np.ndarray:
+        """GT camera-frame rotations (N,3,3) → the rotation head's targets (float64 numpy)."""
+        if self.rotation == "camera":
+            return np.asarray(_np(R_m2c))
+        from cvampose.models.view_ray import to_allocentric
+
+        return to_allocentric(_np(R_m2c), _np(K), _np(bbox_xywh))
+
+    def decode_rotation(self, R_out: Any, bbox_xywh: Any, K: Any) -> np.ndarray:
+        """The rotation head's output rotations (N,3,3) → camera-frame R_m2c (float64 numpy)."""
+        if self.rotation == "camera":
+            return np.asarray(_np(R_out))
+        from cvampose.models.view_ray import to_camera
+
+        return to_camera(_np(R_out), _np(K), _np(bbox_xywh))
 
     # --- JSON ------------------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
