@@ -211,3 +211,28 @@ def test_cli(dataset, tmp_path):
     assert rc == 0 and CropStore(tmp_path / "s/train").manifest["size"] == 16
     assert main(["preprocess", str(dataset), "--out", str(tmp_path / "s"), "--objects", "1,x"]) == 2
     assert main(["preprocess", str(tmp_path / "nope"), "--out", str(tmp_path / "s")]) == 2
+
+
+@pytest.mark.parametrize("view", ["allocentric", "camera", "crop"])
+def test_target_view_renders_the_configured_clean_target(dataset, tmp_path, view):
+    from cvampose.bop.dataset import BopDataset
+    from cvampose.models.view_ray import to_allocentric
+    from cvampose.render import RenderModel
+    from cvampose.render.object_view import render_crop_view, render_object_view
+
+    cfg = PreprocessConfig(size=16, target_view=view)
+    mans = preprocess_gt(dataset, "train_pbr", tmp_path / "store", config=cfg, workers=1, progress=False)
+    assert mans["train"]["target_view"] == view
+    st = CropStore(tmp_path / "store/train")
+    ds = BopDataset(dataset, split="train_pbr")
+    for i in (0, 5, 11):
+        m, R, t, Ki, bb = (RenderModel(ds.load_model(int(st.meta["obj_id"][i]))), st.meta["R"][i].astype(np.float64),
+                           st.meta["t"][i].astype(np.float64), st.meta["K"][i].astype(np.float64), st.meta["bbox"][i])
+        if view == "crop":
+            expect = render_crop_view(m, R, t, Ki, bb, 16)
+        else:
+            R_view = to_allocentric(R[None], Ki, np.asarray(bb, np.float64)[None])[0] if view == "allocentric" else R
+            expect = render_object_view(m, R_view, 16)
+        np.testing.assert_array_equal(st.targets[i], expect)
+    with pytest.raises(CvamInputError, match="target-view"):
+        PreprocessConfig(size=16, target_view="side").validate()

@@ -42,6 +42,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--score-min", type=float, default=0.0, help="skip detections scoring below this (default 0)")
     p.add_argument("--target-supersample", type=int, default=2, metavar="F",
                    help="cast clean targets at F x SIZE px, then resize (default 2; 1 is ~3x faster, aliased)")
+    p.add_argument("--target-view", choices=["allocentric", "camera", "crop"], default="allocentric",
+                   help="clean target: allocentric (default; centred, at the rotation the crop shows), camera "
+                   "(centred, at R_m2c as the published code) or crop (pixel-aligned with the input crop)")
     p.add_argument("--no-targets", action="store_true", help="do not render clean targets (quick looks only)")
     p.add_argument("--workers", type=int, default=None, metavar="N", help="processes (default: all cores)")
     p.add_argument("--overwrite", action="store_true", help="rebuild even if a finished store has these settings")
@@ -73,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
         score_min=args.score_min,
         targets=not args.no_targets,
         target_supersample=args.target_supersample,
+        target_view=args.target_view,
     )
     objects = _parse_objects(args.objects)
     common = dict(objects=objects, config=config, workers=args.workers, progress=not args.quiet,

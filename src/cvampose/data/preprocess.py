@@ -27,6 +27,7 @@ from cvampose.errors import CvamInputError
 from cvampose.fileio import write_json
 
 TRAIN, VAL, TEST = "train", "val", "test"
+TARGET_VIEWS = ("allocentric", "camera", "crop")
 
 
 @dataclass
@@ -51,6 +52,10 @@ class PreprocessConfig:
     """Test: detections with a lower score are skipped."""
     targets: bool = True
     """Render clean reconstruction targets (train/val); False only for quick looks and benchmarks."""
+    target_view: str = "allocentric"
+    """The clean target: ``allocentric`` (default: the object centred in its tight square, on the optical
+    axis, at the crop's allocentric rotation), ``camera`` (the same at the camera-frame rotation, as the
+    published code) or ``crop`` (the object alone, pixel-aligned with the input crop). See _render_target."""
     target_supersample: int = 2
     """Targets are ray cast at ``size * target_supersample`` px, then resized (anti-aliasing; 1 is ~3x faster)."""
 
@@ -66,6 +71,8 @@ class PreprocessConfig:
             raise CvamInputError(None, "--val-fraction", f"expected 0 <= f < 1, got {self.val_fraction}")
         if not 0.0 <= self.visib_min <= 1.0:
             raise CvamInputError(None, "--visib-min", f"expected 0..1, got {self.visib_min}")
+        if self.target_view not in TARGET_VIEWS:
+            raise CvamInputError(None, "--target-view", f"expected one of {TARGET_VIEWS}, got {self.target_view!r}")
         if int(self.target_supersample) != self.target_supersample or not 1 <= self.target_supersample <= 4:
             raise CvamInputError(None, "--target-supersample", f"expected 1..4, got {self.target_supersample}")
         if self.limit_per_object is not None and self.limit_per_object < 1:
@@ -267,7 +274,8 @@ def _plan_gt(dataset, objects: list[int], config: PreprocessConfig) -> _Plan:
             _fill_row(rows, slot, gt.obj_id, label_of[gt.obj_id], scene_id, im_id, gt_idx, -1, info.bbox_visib,
                       1.0, K, gt.R_m2c, gt.t_m2c, info.visib_fract, (cam.width, cam.height))
             tasks[(scene_id, im_id)].append((s, slot, np.asarray(info.bbox_visib, np.float64), gt.obj_id,
-                                             np.asarray(gt.R_m2c, np.float64)))
+                                             (np.asarray(gt.R_m2c, np.float64), np.asarray(gt.t_m2c, np.float64),
+                                              np.asarray(K, np.float64))))
         plan.rows[s] = rows
     plan.tasks = [(s, i, str(dataset.rgb_path(s, i)), items) for (s, i), items in sorted(tasks.items())]
     return plan
@@ -483,7 +491,7 @@ def _work(task) -> tuple[list[tuple[str, int, str | None]], tuple[int, int] | No
     except Exception:  # unreadable or missing image: every crop of it is skipped and counted
         return [(s, slot, "unreadable_image") for s, slot, *_ in items], None
     wh = (int(rgb.shape[1]), int(rgb.shape[0]))
-    for s, slot, bbox, obj_id, R in items:
+    for s, slot, bbox, obj_id, pose in items:
         try:
             crop = crop_and_resize(rgb, bbox, cfg["size"], cfg["border"], cfg["interpolation"])
         except CropError as exc:
@@ -491,13 +499,32 @@ def _work(task) -> tuple[list[tuple[str, int, str | None]], tuple[int, int] | No
             continue
         inputs, targets = _W["slots"][s]
         inputs[slot] = crop
-        if targets is not None and R is not None:
-            from cvampose.render.object_view import render_object_view
-
-            targets[slot] = render_object_view(_render_model(obj_id), R, cfg["size"],
-                                               supersample=int(cfg["target_supersample"]))
+        if targets is not None and pose is not None:
+            targets[slot] = _render_target(obj_id, pose, bbox, cfg)
         status.append((s, slot, None))
     return status, wh
+
+
+def _render_target(obj_id: int, pose: tuple, bbox: np.ndarray, cfg: dict) -> np.ndarray:
+    """The clean target of one crop as :attr:`PreprocessConfig.target_view` says.
+
+    ``allocentric`` renders the centred view at the crop's allocentric rotation (about the viewing ray
+    through the box centre, :mod:`cvampose.models.view_ray`): that is how the object looks in the crop, so
+    the target is a function of the crop's pixels; at the camera-frame rotation (``camera``, the published
+    code) two crops that look the same can ask for views up to ~29° apart with the Linemod camera.
+    """
+    from cvampose.render.object_view import render_crop_view, render_object_view
+
+    R, t, K = pose
+    ss = int(cfg["target_supersample"])
+    view = cfg.get("target_view", "allocentric")
+    if view == "crop":
+        return render_crop_view(_render_model(obj_id), R, t, K, bbox, cfg["size"], supersample=ss)
+    if view == "allocentric":
+        from cvampose.models.view_ray import to_allocentric
+
+        R = to_allocentric(R[None], K, np.asarray(bbox, np.float64)[None])[0]
+    return render_object_view(_render_model(obj_id), R, cfg["size"], supersample=ss)
 
 
 def _execute(plan: _Plan, dataset, out: Path, config: PreprocessConfig, workers: int | None, progress: bool,
@@ -572,6 +599,7 @@ def _manifest_base(dataset, split, objects, config, settings, version) -> dict:
         "border": config.border,
         "interpolation": config.interpolation,
         "target_supersample": int(config.target_supersample) if config.targets else None,
+        "target_view": config.target_view if config.targets else None,
         "source": {"dataset": str(Path(dataset.root).resolve()), "split": split},
         "tool_version": f"cvampose {version}",
         "settings": settings,

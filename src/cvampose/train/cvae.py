@@ -70,13 +70,15 @@ def cvae_config_for(settings: CvaeTrainSettings, num_labels: int):
         raise CvamInputError(None, field.replace("_", "-"), problem or str(exc)) from None
 
 
-def make_augment(enabled: bool):
-    """The data package's default training augmentation (:class:`cvampose.data.augment.Augment`), or None."""
+def make_augment(enabled: bool, target_view: str | None = None):
+    """The data package's default training augmentation (:class:`cvampose.data.augment.Augment`), or None.
+
+    With pixel-aligned (``crop``) targets the box shift is off: it moves the input but not the target."""
     if not enabled:
         return None
     from cvampose.data.augment import Augment
 
-    return Augment()
+    return Augment(p_shift=0.0) if target_view == "crop" else Augment()
 
 
 def _crop_loader(dataset, indices_sampler, batch_size: int, workers: int, pin: bool):
@@ -143,7 +145,7 @@ def train_cvae(settings: CvaeTrainSettings, progress: bool = True) -> dict[str, 
             "train": settings_dict(settings) | {"epochs": settings.resolved_epochs(),
                                                 "world_size": ctx.world_size},
         }
-        augment = make_augment(settings.augment)
+        augment = make_augment(settings.augment, train_store.manifest.get("target_view"))
         if augment is not None:
             run_config["augment"] = asdict(augment.config)
         if ctx.is_main:
