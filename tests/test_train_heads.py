@@ -13,6 +13,7 @@ from cvampose import cli
 from cvampose.data.store import empty_meta, write_split
 from cvampose.fileio import write_json
 from cvampose.models.rotation import rot6d_to_rotmat
+from cvampose.models.view_ray import to_allocentric
 from cvampose.train.checkpoint import load_heads, save_tensors
 from cvampose.train.heads import rotation_angle_deg
 from test_train_store import K_TOY, one_thread  # noqa: F401
@@ -38,10 +39,10 @@ def _toy_run(root, n_train=96, n_val=32):
         imgs = np.zeros((n, 16, 16, 3), np.uint8)
         write_split(store / split, imgs, imgs, meta, {"objects": [1, 2]})
         mu = np.zeros((n, LATENT), np.float32)
-        mu[:, :9] = R.reshape(n, 9)
+        mu[:, :9] = to_allocentric(R, K_TOY, bbox).reshape(n, 9)  # what a crop shows: R about its view ray
         mu[:, 9:11] = -off / side[:, None] * 5  # the centre offset in box units, scaled
         save_tensors(root / "run" / "latents" / f"{split}.safetensors",
-                     {"mu": torch.from_numpy(mu), "logvar": torch.zeros(n, LATENT), "index": torch.arange(n)})
+                     {"mu": torch.from_numpy(mu), "logvar": torch.full((n, LATENT), -6.0), "index": torch.arange(n)})
     write_json(root / "run" / "config.json", {"store": str(store), "objects": [1, 2], "crop_size": 16,
                                               "cvae": {"latent_dim": LATENT}})
     return root / "run"
@@ -75,7 +76,8 @@ def test_heads_learn_rotation_and_save_loadable_heads(tmp_path):
     y = torch.nn.functional.one_hot(torch.from_numpy(meta["label"].astype(np.int64)), 2).float()
     with torch.no_grad():
         R = rot6d_to_rotmat(heads.rotation(lat["mu"], y))
-    deg = float(rotation_angle_deg(R, torch.from_numpy(meta["R"]).float()).mean())
+    R_allo = to_allocentric(meta["R"], meta["K"], meta["bbox"])
+    deg = float(rotation_angle_deg(R, torch.from_numpy(R_allo).float()).mean())
     assert abs(deg - cfg["results"]["rotation"]["val_deg"]) < 1e-3
 
 
@@ -88,3 +90,89 @@ def test_no_labels_variant_in_its_own_folder(tmp_path):
     assert heads.config.use_labels is False and coding.mode == "paper"
     assert not (run / "heads").exists()
     assert cli.main(["train", "heads", "--run", str(run), "--out-name", "../x", "--quiet"]) == 2
+
+
+def test_symmetric_rotation_l1_is_zero_on_any_symmetric_equivalent():
+    from cvampose.models.losses import symmetric_rotation_l1
+
+    R = torch.from_numpy(Rotation.random(5, random_state=3).as_matrix()).float()
+    flip = torch.diag(torch.tensor([-1.0, -1.0, 1.0]))  # 180° about z
+    syms = [torch.eye(3)[None], torch.stack([torch.eye(3), flip])]
+    label = torch.tensor([0, 1, 1, 1, 0])
+    pred = R.clone()
+    pred[1:4] = R[1:4] @ flip  # the flipped equivalent of the symmetric object's GT
+    loss = symmetric_rotation_l1(pred, R, label, syms)
+    assert torch.allclose(loss[1:4], torch.zeros(3), atol=1e-6)  # symmetric object: no penalty
+    assert torch.allclose(loss[[0, 4]], torch.zeros(2), atol=1e-6)
+    from cvampose.models.losses import symmetric_rotation_deg
+
+    deg = symmetric_rotation_deg(pred, R, label, syms)
+    assert torch.allclose(deg, torch.zeros(5), atol=0.1)  # every prediction is a symmetric equivalent
+    assert torch.allclose(symmetric_rotation_deg(pred, R, torch.zeros(5, dtype=torch.long), syms)[1:4],
+                          torch.full((3,), 180.0), atol=0.1)  # as an asymmetric object: the flip is 180°
+    plain = (pred - R).abs().mean(dim=(1, 2))
+    assert (plain[1:4] > 0.2).all()  # the published plain L1 does penalise the flip
+    # an asymmetric object (identity only) gets exactly the plain L1
+    other = torch.from_numpy(Rotation.random(5, random_state=4).as_matrix()).float()
+    lab0 = torch.zeros(5, dtype=torch.long)
+    assert torch.allclose(symmetric_rotation_l1(other, R, lab0, syms), (other - R).abs().mean(dim=(1, 2)))
+
+
+def _flip_run(root):
+    """A toy run of one object with a 180° symmetry about z whose latent holds R only up to the flip."""
+    from cvampose.bop.files import write_models_info
+    from cvampose.bop.records import ObjectInfo
+
+    run = _toy_run(root, n_train=192, n_val=48)
+    for split in ("train", "val"):  # this toy's latent holds the camera-frame R (trained with --rotation-frame camera)
+        lat = root / "run" / "latents" / f"{split}.safetensors"
+        from safetensors.torch import load_file
+        t = load_file(str(lat))
+        meta = np.load(root / "store" / split / "meta.npz")
+        t["mu"][:, :9] = torch.from_numpy(meta["R"].reshape(-1, 9)).float()
+        save_tensors(lat, t)
+    flip = np.diag([-1.0, -1.0, 1.0])
+    info = ObjectInfo(1, 100.0, np.full(3, -50.0), np.full(3, 100.0),
+                      symmetries_discrete=(np.block([[flip, np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]]),))
+    ds = root / "ds"
+    write_models_info(ds / "models" / "models_info.json", {1: info, 2: ObjectInfo(2, 100.0, np.full(3, -50.0), np.full(3, 100.0))})
+    rng = np.random.default_rng(5)
+    for split in ("train", "val"):
+        path = root / "store" / split
+        meta = dict(np.load(path / "meta.npz"))
+        meta["label"] = np.zeros_like(meta["label"])  # every crop is object 1, the symmetric one
+        flipped = rng.random(len(meta["R"])) < 0.5
+        meta["R"] = np.where(flipped[:, None, None], meta["R"] @ flip, meta["R"])  # GT is either equivalent
+        np.savez(path / "meta.npz", **meta)
+        man = json.loads((path / "manifest.json").read_text())
+        man["source"] = {"dataset": str(ds), "split": "train_pbr"}
+        (path / "manifest.json").write_text(json.dumps(man))
+    return run
+
+
+def test_symmetric_rotation_loss_learns_a_symmetric_object_plain_l1_does_not(tmp_path):
+    run = _flip_run(tmp_path)
+    best = {}
+    for loss in ("symmetric", "l1"):
+        rc = cli.main(["train", "heads", "--run", str(run), "--epochs", "300", "--rotation-loss", loss, "--rotation-frame", "camera",
+                       "--out-name", f"h-{loss}", "--quiet"])
+        assert rc == 0
+        cfg = json.loads((run / f"h-{loss}" / "config.json").read_text())
+        best[loss] = cfg["results"]["rotation"]["val_deg"]
+    assert "symmetry-aware" in json.loads((run / "h-symmetric" / "config.json").read_text())["rotation_loss"]
+    # the symmetric loss finds R up to the flip; plain L1 regresses the mean of the two equivalents
+    assert best["symmetric"] < 30 and best["l1"] > 1.5 * best["symmetric"], best  # both angles up to the flip
+
+
+def test_posterior_sample_draws_from_the_posterior_reproducibly():
+    from cvampose.train.heads import posterior_sample
+
+    mu = torch.linspace(-1, 1, 4000).reshape(1000, 4)
+    sigma = torch.tensor([0.0, 0.1, 1.0, 2.0]).expand(1000, 4)
+    b = {"mu": mu, "sigma": sigma, "y": torch.ones(1000, 1)}
+    a, a2, c = posterior_sample(b, 3, 0), posterior_sample(b, 3, 0), posterior_sample(b, 4, 0)
+    assert torch.equal(a["mu"], a2["mu"]) and not torch.equal(a["mu"], c["mu"])  # per epoch, reproducible
+    assert a["y"] is b["y"] and torch.equal(b["mu"], mu)  # the other entries shared, the input untouched
+    d = a["mu"] - mu
+    assert torch.equal(d[:, 0], torch.zeros(1000))  # sigma 0: exactly mu
+    np.testing.assert_allclose(d.std(0)[1:].numpy(), [0.1, 1.0, 2.0], rtol=0.1)

@@ -70,6 +70,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     h.add_argument("--no-labels", action="store_true", default=None, help="heads without the label input (ablation)")
     h.add_argument("--epochs", type=int, help="epoch cap per head (default 2000: the demo's three heads in under 2 min on 2 CPU cores)")
     h.add_argument("--coding", choices=["normalized", "paper"], help="bbox/target coding (default normalized)")
+    h.add_argument("--rotation-loss", choices=["symmetric", "l1"],
+                   help="symmetric (default): L1 to the closest symmetric equivalent of the GT rotation, "
+                   "symmetries from the store's source models_info.json; l1: the published plain L1")
+    h.add_argument("--rotation-frame", choices=["allocentric", "camera"],
+                   help="allocentric (default): the rotation head predicts R relative to the viewing ray through "
+                   "the box centre, which is what the crop shows; camera: R_m2c as published")
+    h.add_argument("--latent-sampling", choices=["posterior", "mean"],
+                   help="posterior (default): train on one draw z = mu + sigma*eps per crop and epoch (predict from "
+                   "mu); mean: train on mu as published")
     h.add_argument("--out-name", help="sub-folder of RUN for these heads (default heads)")
     h.add_argument("--device", choices=["cpu", "cuda"], help="compute device (default: cuda if available)")
     h.add_argument("--lr", type=float, help="learning rate (default 3e-3)")

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import math
+from typing import Sequence
 
+import torch
 from torch import Tensor
 
 
@@ -48,3 +50,40 @@ def elbo_loss(
     kl = kl_divergence(mu, logvar)
     rec_m, kl_m = rec.mean(), kl.mean()
     return {"loss": rec_m + alpha * kl_m, "recon": rec_m, "kl": kl_m}
+
+
+def symmetric_rotation_l1(R_pred: Tensor, R_gt: Tensor, label: Tensor, syms: Sequence[Tensor]) -> Tensor:
+    """Per-sample (B,) L1 (mean over the 9 entries) between R_pred and the closest symmetric equivalent
+    R_gt · S of the ground truth, S over the object's symmetry rotations.
+
+    Why: the plain L1 to one arbitrary GT of a symmetric object asks for the mean of all equivalent
+    rotations, which is not a rotation (the can's or eggbox's head learns garbage). ``syms[l]`` is the
+    (S_l, 3, 3) symmetry rotations of label l, identity first; a label with S_l == 1 gets the published
+    plain L1. Only the rows of symmetric objects pay for the minimum over their S_l candidates.
+    """
+    loss = (R_pred - R_gt).abs().mean(dim=(-1, -2))
+    for lab in torch.unique(label).tolist():
+        S = syms[lab]
+        if len(S) < 2:
+            continue
+        rows = label == lab
+        cand = R_gt[rows].unsqueeze(1) @ S.to(R_gt)  # (b, S, 3, 3)
+        loss = loss.masked_scatter(rows, (R_pred[rows].unsqueeze(1) - cand).abs().mean(dim=(-1, -2)).amin(dim=1))
+    return loss
+
+
+def symmetric_rotation_deg(R_pred: Tensor, R_gt: Tensor, label: Tensor, syms: Sequence[Tensor]) -> Tensor:
+    """Per-sample (B,) geodesic angle in degrees to the closest symmetric equivalent R_gt · S."""
+    def angle(A: Tensor, B: Tensor) -> Tensor:
+        cos = ((A.transpose(-1, -2) @ B).diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) * 0.5
+        return torch.rad2deg(torch.arccos(cos.clamp(-1.0, 1.0)))
+
+    deg = angle(R_pred, R_gt)
+    for lab in torch.unique(label).tolist():
+        S = syms[lab]
+        if len(S) < 2:
+            continue
+        rows = label == lab
+        cand = R_gt[rows].unsqueeze(1) @ S.to(R_gt)
+        deg = deg.masked_scatter(rows, angle(R_pred[rows].unsqueeze(1).expand_as(cand), cand).amin(dim=1))
+    return deg

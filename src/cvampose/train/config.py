@@ -59,6 +59,9 @@ class HeadsTrainSettings:
     no_labels: bool = False
     epochs: int = DEFAULT_HEADS_EPOCHS
     coding: str = "normalized"  # normalized | paper
+    rotation_loss: str = "symmetric"  # symmetric | l1 (published)
+    rotation_frame: str = "allocentric"  # allocentric | camera (published)
+    latent_sampling: str = "posterior"  # posterior (train on z ~ q(z|x)) | mean (published: mu)
     out_name: str = "heads"
     device: str | None = None
     lr: float = 3e-3

@@ -1,12 +1,18 @@
 """``cvampose train heads``: the rotation, centre and distance MLPs on a run's latents (DESIGN.md 5, 6).
 
-Inputs are the CVAE means ``mu`` (``RUN/latents/{train,val}.safetensors``), the one-hot label and the
-crop boxes coded by :class:`cvampose.models.coding.HeadCoding` (fitted on the training rows). Each head is
+Inputs are the CVAE codes (``RUN/latents/{train,val}.safetensors``; validated and predicted from ``mu``,
+trained by default on one posterior draw z = mu + sigma·eps per row and epoch, :func:`posterior_sample`;
+``--latent-sampling mean`` trains on ``mu`` as published), the one-hot label and the crop boxes coded by :class:`cvampose.models.coding.HeadCoding` (fitted on the training rows). Each head is
 trained on its own, full batch (the whole training set in one step, as in the paper), with lr 3e-3,
 ReduceLROnPlateau patience 500, early stop 1000 and an epoch cap, validated on the val latents:
 
-- rotation: L1 between ``rot6d_to_rotmat(head(mu, y))`` and the GT rotation matrix (mean over entries);
+- rotation: L1 between ``rot6d_to_rotmat(head(mu, y))`` and the GT rotation matrix (mean over entries),
+  by default to the closest symmetric equivalent of the GT (``--rotation-loss l1``: the published plain L1);
 - centre, distance: L1 on the HeadCoding targets.
+
+The rotation target is by default allocentric (relative to the viewing ray through the crop's box centre,
+``--rotation-frame camera``: R_m2c as published), because the crop's pixels determine that rotation and not
+the camera-frame one (:mod:`cvampose.models.view_ray`).
 
 Writes ``RUN/<out-name>/model.safetensors`` (the three best heads), ``config.json`` (HeadsConfig +
 HeadCoding + settings + per-head results), ``metrics.csv`` (one row per head and epoch, column ``head``)
@@ -40,6 +46,30 @@ def rotation_angle_deg(R_pred: torch.Tensor, R_gt: torch.Tensor) -> torch.Tensor
     return torch.rad2deg(torch.arccos(cos.clamp(-1.0, 1.0)))
 
 
+def rotation_symmetries(store_root: Path, objects: list[int], step_deg: float = 10.0) -> tuple[list[torch.Tensor], str]:
+    """Per label the (S_l, 3, 3) symmetry rotations (identity first) from the store's source dataset's
+    models_info, and a note. Continuous symmetries are sampled every ``step_deg``. Without models_info
+    (e.g. a moved dataset) every object gets the identity only: the published plain L1."""
+    from cvampose.bop import layout
+    from cvampose.bop.files import read_models_info
+    from cvampose.bop.symmetries import symmetry_transforms
+
+    eye = [torch.eye(3)[None] for _ in objects]
+    try:
+        source = read_json(store_root / "train" / "manifest.json").get("source", {})
+        root = Path(source["dataset"])
+    except (CvamInputError, KeyError, TypeError):
+        return eye, "no source dataset in the store manifest: no symmetries known"
+    info_path = next((p for p in (layout.models_info_path(root), layout.models_info_path(root, eval=True)) if p.is_file()), None)
+    if info_path is None:
+        return eye, f"{root}: no models_info.json: no symmetries known"
+    infos = read_models_info(info_path)
+    per = [torch.from_numpy(symmetry_transforms(infos[o], np.radians(step_deg) / 2)[0]).float()
+           if o in infos else torch.eye(3)[None] for o in objects]
+    n_sym = sum(len(r) > 1 for r in per)
+    return per, f"symmetry-aware rotation loss and angles ({n_sym} symmetric objects, from {info_path})"
+
+
 def _run_store_root(run: Path, cfg: dict) -> Path:
     store = cfg.get("store")
     if not store:
@@ -68,24 +98,43 @@ def _split_tensors(run: Path, store_root: Path, split: str, coding, num_labels: 
     if not ok.any():
         raise CvamInputError(store_root / split, "meta.npz", "no crop with a ground-truth pose")
     mu = lat["mu"].float()[torch.from_numpy(ok)]
+    logvar = lat["logvar"].float()[torch.from_numpy(ok)] if "logvar" in lat else torch.full_like(mu, -30.0)
     feat, dfeat = coding.encode_inputs(bbox[ok], K[ok])
     ct, dt = coding.encode_targets(bbox[ok], K[ok], centre[ok], t[ok])
     f32 = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32, device=device)  # noqa: E731
     return {
         "mu": mu.to(device),
+        "sigma": torch.exp(0.5 * logvar).to(device),
         "y": torch.nn.functional.one_hot(torch.from_numpy(label[ok]), num_labels).float().to(device),
         "feat": f32(feat), "dfeat": f32(dfeat), "centre_t": f32(ct), "dist_t": f32(dt),
-        "R": f32(R[ok]), "bbox": f32(bbox[ok]), "K": f32(K[ok]), "centre_px": f32(centre[ok]), "t": f32(t[ok]),
+        "R": f32(coding.encode_rotation(R[ok], bbox[ok], K[ok])), "bbox": f32(bbox[ok]), "K": f32(K[ok]), "centre_px": f32(centre[ok]), "t": f32(t[ok]),
     }, (bbox[ok], K[ok], centre[ok], t[ok])
 
 
-def _losses(coding):
-    """Per-head loss functions ``fn(head_module, batch) -> dict(loss, metric)``."""
+def posterior_sample(batch: dict[str, torch.Tensor], epoch: int, seed: int) -> dict[str, torch.Tensor]:
+    """The batch with ``mu`` replaced by one draw z = mu + sigma * eps of the CVAE posterior q(z|x) per row
+    (eps seeded by seed and epoch, so a rerun draws the same). Training the heads on draws of the code the
+    decoder was trained on, and predicting from mu, is augmentation by the CVAE's own uncertainty: on the demo
+    data it cut the rotation head's validation error far more than weight decay or width did."""
+    g = torch.Generator().manual_seed(int(seed) * 1_000_003 + int(epoch))
+    eps = torch.randn(batch["mu"].shape, generator=g).to(batch["mu"].device)
+    return {**batch, "mu": batch["mu"] + batch["sigma"] * eps}
+
+
+def _losses(coding, syms: list[torch.Tensor], symmetric_loss: bool):
+    """Per-head loss functions ``fn(head_module, batch) -> dict(loss, metric)``. ``syms[l]`` (S_l, 3, 3): the
+    rotation angle metric (and, with ``symmetric_loss``, the loss) takes the closest symmetric equivalent of
+    the GT, so the plain-L1 and symmetric variants report comparable angles."""
+    from cvampose.models.losses import symmetric_rotation_deg, symmetric_rotation_l1
     from cvampose.models.rotation import rot6d_to_rotmat
 
     def rotation(m, b):
         R = rot6d_to_rotmat(m(b["mu"], b["y"]).float())
-        return {"loss": (R - b["R"]).abs().mean(), "deg": rotation_angle_deg(R.detach(), b["R"]).mean()}
+        label = b["y"].argmax(dim=1)
+        with torch.no_grad():
+            deg = symmetric_rotation_deg(R, b["R"], label, syms)
+        loss = symmetric_rotation_l1(R, b["R"], label, syms).mean() if symmetric_loss else (R - b["R"]).abs().mean()
+        return {"loss": loss, "deg": deg.mean()}
 
     def centre(m, b):
         out = m(b["mu"], b["feat"], b["y"]).float()
@@ -114,6 +163,10 @@ def train_heads(settings: HeadsTrainSettings, progress: bool = True) -> dict[str
         raise CvamInputError(run, None, "no such run folder (train the CVAE first)")
     if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", settings.out_name) or settings.out_name in ("cvae", "latents"):
         raise CvamInputError(None, "out-name", f"must be a plain folder name other than cvae/latents, got {settings.out_name!r}")
+    if settings.latent_sampling not in ("posterior", "mean"):
+        raise CvamInputError(None, "latent-sampling", f"must be posterior or mean, got {settings.latent_sampling!r}")
+    if settings.rotation_loss not in ("symmetric", "l1"):
+        raise CvamInputError(None, "rotation-loss", f"must be symmetric or l1, got {settings.rotation_loss!r}")
     if settings.epochs < 1 or settings.lr <= 0:
         raise CvamInputError(None, "epochs/lr", "must be positive")
     cfg_path = run / "config.json"
@@ -129,7 +182,9 @@ def train_heads(settings: HeadsTrainSettings, progress: bool = True) -> dict[str
     store_root = _run_store_root(run, cfg)
     device = resolve_device(settings.device)
 
-    coding = HeadCoding(mode=settings.coding)
+    if settings.rotation_frame not in ("allocentric", "camera"):
+        raise CvamInputError(None, "rotation-frame", f"must be allocentric or camera, got {settings.rotation_frame!r}")
+    coding = HeadCoding(mode=settings.coding, rotation=settings.rotation_frame)
     # Fit the coding's standardisation on the training rows, then code both splits with it.
     _, (bb, KK, cc, tt) = _split_tensors(run, store_root, "train", HeadCoding(mode=settings.coding), len(objects), "cpu")
     coding.fit(bb, KK, cc, tt)
@@ -143,12 +198,18 @@ def train_heads(settings: HeadsTrainSettings, progress: bool = True) -> dict[str
     hcfg = HeadsConfig(latent_dim=latent_dim, num_labels=len(objects), use_labels=not settings.no_labels)
     heads = PoseHeads(hcfg).to(device)
     out = run / settings.out_name
-    losses = _losses(coding)
+    show = progress and not settings.quiet
+    syms, sym_note = rotation_symmetries(store_root, objects)
+    symmetric = settings.rotation_loss == "symmetric"
+    if not symmetric:
+        sym_note = "plain L1 rotation loss (as published); angles up to symmetry: " + sym_note
+    if show:
+        print(f"heads: {sym_note}")
+    losses = _losses(coding, syms, symmetric)
     fit_cfg = FitConfig(lr=settings.lr, max_epochs=settings.epochs, patience=settings.patience,
                         early_stop=settings.early_stop, min_lr=settings.min_lr, seed=settings.seed)
     results: dict[str, dict[str, Any]] = {}
     rows: list[dict[str, Any]] = []
-    show = progress and not settings.quiet
     # Flushing denormals keeps Adam's sqrt of near-zero second moments from crawling. On an idle 2-core CPU
     # two threads run a full-batch step 1.85x faster than one; on a crowded one, --threads 1 is faster.
     threads, denormal = torch.get_num_threads(), torch.set_flush_denormal(True)
@@ -160,7 +221,11 @@ def train_heads(settings: HeadsTrainSettings, progress: bool = True) -> dict[str
         for name in HEAD_NAMES:
             module = getattr(heads, name)
             t0 = time.perf_counter()
-            res = fit(module, lambda e: [train_b], lambda e: [val_b], losses[name], losses[name], fit_cfg,
+            if settings.latent_sampling == "posterior":
+                train_batches = lambda e: [posterior_sample(train_b, e, settings.seed)]  # noqa: E731
+            else:
+                train_batches = lambda e: [train_b]  # noqa: E731
+            res = fit(module, train_batches, lambda e: [val_b], losses[name], losses[name], fit_cfg,
                       out / name, device=device, progress=show, desc=f"heads {name}", save_every=250,
                       epoch_bar=True, tensorboard=False)
             best_row = next(r for r in res.history if r["epoch"] == res.best_epoch)
@@ -178,6 +243,6 @@ def train_heads(settings: HeadsTrainSettings, progress: bool = True) -> dict[str
     write_json(out / "config.json", {
         "heads": hcfg.to_dict(), "coding": coding.to_dict(), "objects": objects,
         "train": settings_dict(settings), "results": results, "seconds": seconds,
-        "train_crops": int(train_b["mu"].shape[0]), "val_crops": int(val_b["mu"].shape[0]),
+        "rotation_loss": sym_note, "train_crops": int(train_b["mu"].shape[0]), "val_crops": int(val_b["mu"].shape[0]),
     })
     return {"heads": results, "seconds": seconds, "out": str(out), "model": heads, "coding": coding}
