@@ -17,6 +17,11 @@ def _rot_z(a):
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
 
 
+def _rot_x(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1.0, 0, 0], [0, c, -s], [0, s, c]])
+
+
 def test_nearest_never_picks_another_object():
     # code 0 (object 1) is identical to the query, but the query is object 5: the best object-5 code wins
     cb = torch.tensor([[1.0, 0, 0], [0.6, 0.8, 0], [0, 0, 1.0], [0.9, 0.1, 0]])
@@ -74,6 +79,7 @@ def test_estimate_pose_of_neighbour():
         t=np.array([[0, 0, 500.0], [0, 0, 700.0], [0, 0, 900.0]]),
         bbox=np.array([[0, 0, 60, 60], [0, 0, 80, 40], [0, 0, 10, 10]], float),
         K=np.stack([K] * 3),
+        allocentric=False,  # AAE's plain codebook rotation
     )
     Rs, ts, valid = lut.estimate(np.array([[0.1, 1.0], [1.0, 0.0], [1.0, 0.0]]), np.array([1, 2, 7]),
                                  np.array([[320 - 20, 240 - 10, 40, 20], [0, 0, 20, 20], [0, 0, 5, 5]], float), K)
@@ -82,6 +88,20 @@ def test_estimate_pose_of_neighbour():
     assert ts[0] == pytest.approx([0, 0, 700 * 80 / 40])
     assert ts[1][2] == pytest.approx(900 * 10 / 20)
     assert np.isnan(ts[2]).all()
+
+
+def test_allocentric_lut_carries_the_rotation_along_the_viewing_rays():
+    from cvampose.models.view_ray import view_ray_rotation
+
+    R = np.stack([_rot_z(0.3) @ _rot_x(0.4)])
+    centred = np.array([[K[0, 2] - 30, K[1, 2] - 30, 60, 60]])  # the training crop looked along the axis
+    lut = LutBaseline(codes=torch.tensor([[1.0, 0.0]]), obj_ids=np.array([1]), R=R,
+                      t=np.array([[0, 0, 500.0]]), bbox=centred, K=K[None])
+    off = np.array([[20.0, 30.0, 60, 60]])
+    Rs, _, _ = lut.estimate(np.array([[1.0, 0.0], [1.0, 0.0]]), np.array([1, 1]), np.concatenate([off, centred]), K)
+    assert np.allclose(Rs[0], view_ray_rotation(K, off)[0] @ R[0])  # turned with the ray
+    assert np.allclose(Rs[1], R[0])  # same ray: the neighbour's rotation as it is
+    assert not np.allclose(Rs[0], R[0], atol=0.05)
 
 
 def test_from_run(tmp_path):

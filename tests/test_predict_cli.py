@@ -126,9 +126,17 @@ def test_predict_folder_naming_time_and_objects(setup, method):
         times = {e.time for e in est if e.im_id == im}
         assert len(times) == 1 and next(iter(times)) > 0
     assert all(np.isfinite(e.t_m2c).all() and np.isfinite(e.R_m2c).all() for e in est)
-    if method == "lut":  # box centre → projected centre, identity rotation from the codebook
+    if method == "lut":  # box centre → projected centre; the codebook's identity carried along the viewing rays
+        from cvampose.bop.dataset import BopDataset
+        from cvampose.models.view_ray import view_ray_rotation
+
+        meta = np.load(tmp / "store" / "train" / "meta.npz")
+        R_train_ray = view_ray_rotation(meta["K"][0], meta["bbox"][:1])[0]
+        K_test = BopDataset(root, split="test").annotations(2, 0).camera.K
         for e in est:
-            assert np.allclose(e.R_m2c, np.eye(3))
+            uv = K_test @ e.t_m2c
+            centre_box = np.array([[uv[0] / uv[2] - 1, uv[1] / uv[2] - 1, 2, 2]])
+            assert np.allclose(e.R_m2c, view_ray_rotation(K_test, centre_box)[0] @ R_train_ray.T, atol=1e-6)
 
 
 def test_predict_explicit_file_and_score_min(setup):

@@ -5,7 +5,10 @@ the training store's meta (obj_id, R, t, bbox, K). For a test code, the nearest 
 object** by cosine similarity gives the rotation and the distance; the detection box centre gives the
 projected centre:
 
-* ``R_test = R_train`` (the neighbour's camera-frame rotation, as AAE's codebook);
+* ``R_test = R_ray,test R_ray,train^T R_train``: the neighbour's rotation carried from its viewing ray to
+  the test box's (:mod:`cvampose.models.view_ray`): the code describes how the object looks in the crop,
+  i.e. its allocentric rotation, the same correction CVAM-Pose's rotation head gets (``allocentric=False``
+  gives AAE's plain codebook rotation ``R_test = R_train``);
 * ``t_z,test = t_z,train * (s_train / s_test) * (f_test / f_train)`` with ``s = max(w, h)`` of the box in
   pixels (the crop's side: the box the crop was cut from) and ``f = (f_x + f_y) / 2`` of each image's K
   (AAE scales by the box-size ratio and the focal ratio in the same way; it uses the box diagonal, we use the
@@ -104,6 +107,7 @@ class LutBaseline:
     t: np.ndarray  # (M, 3) float64 mm
     bbox: np.ndarray  # (M, 4) float64 px (the box each training crop was cut from)
     K: np.ndarray  # (M, 3, 3) float64
+    allocentric: bool = True  # carry the neighbour's rotation along the viewing rays (module docstring)
 
     def __post_init__(self) -> None:
         self._obj_t = torch.as_tensor(np.asarray(self.obj_ids, np.int64), device=self.codes.device)
@@ -169,6 +173,10 @@ class LutBaseline:
         if valid.any():
             j = idx[valid]
             R[valid] = self.R[j]
+            if self.allocentric:
+                from cvampose.models.view_ray import to_allocentric, to_camera
+
+                R[valid] = to_camera(to_allocentric(self.R[j], self.K[j], self.bbox[j]), K[valid], np.asarray(bbox)[valid])
             t[valid] = lut_translation(self.t[j], self.bbox[j], self.K[j], np.asarray(bbox)[valid], K[valid])
         return R, t, valid
 
