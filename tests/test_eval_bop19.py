@@ -431,3 +431,30 @@ def test_cli_bad_row_exits_2_naming_the_line(dataset_root, tmp_path, row, needle
     assert r.returncode == 2, r.stderr
     assert needle in r.stderr and str(csv) in r.stderr
     assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_oracle_ar_benchmark_attributes_a_wrong_rotation_to_the_rotation(ds, tmp_path, capsys):
+    """benchmarks/oracle_ar.py: with exact translations and turned rotations, only the variants with the GT
+    rotation reach the GT ceiling; a wrong distance alone is fixed by the z_gt variant."""
+    import dataclasses
+    import importlib.util
+    from pathlib import Path
+
+    from cvampose.bop.results import write_results_csv
+
+    spec = importlib.util.spec_from_file_location("oracle_ar", Path(__file__).parents[1] / "benchmarks" / "oracle_ar.py")
+    oracle = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(oracle)
+    turned = [dataclasses.replace(e, R_m2c=e.R_m2c @ rot([1, 0, 0], 1.2)) for e in gt_estimates(ds)]
+    csv_path = tmp_path / "turned_tiny-test.csv"
+    write_results_csv(csv_path, turned)
+    assert oracle.main([str(ds.root), str(csv_path), "--out", str(tmp_path / "o")]) == 0
+    v = json.loads(capsys.readouterr().out)["variants"]
+    assert v["all_gt"]["AR"] == 1.0 and v["R_gt"]["AR"] == 1.0 and v["R_gt_z_gt"]["AR"] == 1.0
+    assert v["estimate"]["AR"] < 0.7 and v["t_gt"]["AR"] == v["estimate"]["AR"]
+
+    far = [dataclasses.replace(e, t_m2c=e.t_m2c * 1.3) for e in gt_estimates(ds)]  # 30 % too far, same ray
+    write_results_csv(csv_path, far)
+    assert oracle.main([str(ds.root), str(csv_path), "--out", str(tmp_path / "o2")]) == 0
+    v = json.loads(capsys.readouterr().out)["variants"]
+    assert v["z_gt"]["AR"] == 1.0 and v["R_gt"]["AR"] == v["estimate"]["AR"] < 0.7
