@@ -26,13 +26,20 @@ class DemoSettings:
 
     synth_preset: str = "demo"
     cvae_preset: str = "compact"
-    cvae_epochs: int = 25  # ~27 s each with bf16 here: the whole demo stays under 20 minutes
+    cvae_epochs: int = 32  # ~21 s each with bf16 and no augmentation here: the whole demo stays under 20 minutes
     # The paper's lr 1e-4 and bootstrapped loss are tuned for ~1000 epochs on a GPU; in the CPU budget of the
     # demo the plain sum with lr 1e-3 reaches a lower validation loss (measured on the val split; see README).
     cvae_lr: float = 1e-3
     cvae_bootstrap: float = 1.0  # fraction of pixels in the training loss: 1.0 = plain sum
     bf16: bool = True  # bfloat16 autocast: several times faster than fp32 on this CPU (AMX)
-    heads_epochs: int = 1000
+    # Clean targets pixel-aligned with the input crop: on the val split the latent's same-object nearest
+    # neighbour rotation error fell from 71° to 62° at equal training time, and the val loss kept falling
+    # where the centred targets overfit after ~10 epochs without augmentation (README, "Demo diagnosis").
+    target_view: str = "crop"
+    # The synthetic images already vary light, noise, blur and background; the input augmentation on top
+    # slowed learning within the demo's budget (val loss 567 vs ~690 after 1,750 steps without it).
+    augment: bool = False
+    heads_epochs: int = 800  # posterior draws make a step ~2x dearer; the val optimum came before 800
     seed: int = 0
 
     @classmethod
@@ -41,7 +48,8 @@ class DemoSettings:
 
     def cvae_flags(self) -> list[str]:
         """Training flags of `cvampose train cvae` beyond store/out/preset/epochs."""
-        return ["--lr", str(self.cvae_lr), "--bootstrap", str(self.cvae_bootstrap)] + (["--bf16"] if self.bf16 else [])
+        return (["--lr", str(self.cvae_lr), "--bootstrap", str(self.cvae_bootstrap)] + (["--bf16"] if self.bf16 else [])
+                + ([] if self.augment else ["--no-augment"]))
 
 
 def demo_stages(out: Path, settings: DemoSettings) -> list[Stage]:
@@ -59,7 +67,7 @@ def demo_stages(out: Path, settings: DemoSettings) -> list[Stage]:
         Stage("synth", ["synth", str(dataset), "--preset", settings.synth_preset, "--seed", str(settings.seed)],
               (detections, dataset / "test_targets_bop19.json")),
         Stage("preprocess-train", ["preprocess", str(dataset), "--split", "train_pbr", "--out", str(store),
-                                   "--size", str(size)],
+                                   "--size", str(size), "--target-view", settings.target_view],
               (store / "train" / "manifest.json", store / "val" / "manifest.json")),
         Stage("preprocess-test", ["preprocess", str(dataset), "--split", "test", "--detections", str(detections),
                                   "--out", str(store), "--size", str(size)],
