@@ -50,6 +50,8 @@ def main(argv: list[str] | None = None) -> int:
                                  epilog="Example: python benchmarks/latent_probe.py --run demo_out/run --n 300")
     ap.add_argument("--run", required=True, help="run folder with latents/ (cvampose train cvae)")
     ap.add_argument("--n", type=int, default=300, help="validation crops probed (default 300)")
+    ap.add_argument("--frame", choices=["allocentric", "camera"], default="allocentric",
+                    help="compare rotations about the crops' viewing rays (default: what a crop shows) or R_m2c")
     args = ap.parse_args(argv)
 
     from safetensors.numpy import load_file
@@ -63,13 +65,18 @@ def main(argv: list[str] | None = None) -> int:
     n = min(args.n, len(val))
     lab_t, lab_v = train.meta["label"], val.meta["label"][:n]
     R_t, R_v = train.meta["R"], val.meta["R"][:n]
+    if args.frame == "allocentric":
+        from cvampose.models.view_ray import to_allocentric
+
+        R_t = to_allocentric(R_t, train.meta["K"], train.meta["bbox"])
+        R_v = to_allocentric(R_v, val.meta["K"][:n], val.meta["bbox"][:n])
     mu_t = lat_t["mu"][np.argsort(lat_t["index"])]
     mu_v = lat_v["mu"][np.argsort(lat_v["index"])][:n]
     pix_t = np.asarray(train.targets).reshape(len(train), -1).astype(np.float32) / 255
     pix_v = np.asarray(val.targets[:n]).reshape(n, -1).astype(np.float32) / 255
     rng = np.random.default_rng(0)
     out = {
-        "run": str(run), "val_crops": n,
+        "run": str(run), "val_crops": n, "frame": args.frame,
         "latent_nn": _summary(nn_rotation_errors(mu_t, mu_v, lab_t, lab_v, R_t, R_v, cosine=True)),
         "clean_target_pixel_nn": _summary(nn_rotation_errors(pix_t, pix_v, lab_t, lab_v, R_t, R_v, cosine=False)),
         "random_pairs": _summary(geodesic_deg(R_t[rng.integers(0, len(train), n)], R_v)),

@@ -207,3 +207,16 @@ def test_decoder_fast_path_matches_published_order():
         m.decoder.phase_conv = False
         slow = m.decode(z, y)
     assert (fast - slow).abs().max() < 1e-5
+
+
+def test_logvar_is_clamped_so_exp_cannot_overflow():
+    from cvampose.models.cvae import LOGVAR_MAX, LOGVAR_MIN
+    from cvampose.models.presets import build_cvae
+
+    m = build_cvae("smoke", 2).eval()
+    x, y = torch.rand(2, 3, m.config.input_size, m.config.input_size), torch.eye(2)
+    with torch.no_grad():
+        m.encoder.fc_logvar.bias.fill_(1e4)
+        assert m.encode(x, y)[1].max().item() == LOGVAR_MAX
+        m.encoder.fc_logvar.bias.fill_(-1e4)
+        assert m.encode(x, y)[1].min().item() == LOGVAR_MIN

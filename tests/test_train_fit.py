@@ -134,3 +134,28 @@ def test_bf16_autocast_trains_on_cpu(tmp_path):
     summary = train_cvae(_settings(store, tmp_path / "run", epochs=1, bf16=True), progress=False)
     assert summary["epochs"] == 1 and summary["best_val_loss"] < float("inf")
     assert summary["latents"] == {"train": 8, "val": 4}
+
+
+def test_grad_clip_bounds_the_global_gradient_norm():
+    """FitConfig.grad_clip: the optimizer only ever sees gradients of norm <= the clip."""
+    from cvampose.train.fit import _run_batches
+
+    torch.manual_seed(0)
+    net = torch.nn.Linear(4, 1)
+    seen = []
+
+    class Spy(torch.optim.SGD):
+        def step(self, closure=None):
+            seen.append(float(torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in net.parameters()]))))
+            return super().step(closure)
+
+    batches = [{"x": torch.randn(8, 4) * 100, "y": torch.randn(8, 1)} for _ in range(3)]
+    loss = lambda m, b: {"loss": ((m(b["x"]) - b["y"]) ** 2).mean()}  # noqa: E731
+    for clip in (None, 1.0):
+        seen.clear()
+        _run_batches(net, batches, loss, torch.device("cpu"), train=True, optimizer=Spy(net.parameters(), lr=0.0),
+                     bf16=False, bar=None, grad_clip=clip)
+        if clip is None:
+            assert max(seen) > 10.0  # these gradients are large
+        else:
+            assert max(seen) <= 1.0 + 1e-5

@@ -39,6 +39,9 @@ class DemoSettings:
     # The synthetic images already vary light, noise, blur and background; the input augmentation on top
     # slowed learning within the demo's budget (val loss 567 vs ~690 after 1,750 steps without it).
     augment: bool = False
+    # Gradient norms run ~300-470 late in training; clipping at ~3x that bounds a bad step (one run without
+    # it blew up at epoch 19 of 32: train KL 12,335 for an epoch, best val loss stuck at epoch 17).
+    grad_clip: float = 1000.0
     heads_epochs: int = 800  # posterior draws make a step ~2x dearer; the val optimum came before 800
     seed: int = 0
 
@@ -49,7 +52,7 @@ class DemoSettings:
     def cvae_flags(self) -> list[str]:
         """Training flags of `cvampose train cvae` beyond store/out/preset/epochs."""
         return (["--lr", str(self.cvae_lr), "--bootstrap", str(self.cvae_bootstrap)] + (["--bf16"] if self.bf16 else [])
-                + ([] if self.augment else ["--no-augment"]))
+                + ([] if self.augment else ["--no-augment"]) + ["--grad-clip", str(self.grad_clip)])
 
 
 def demo_stages(out: Path, settings: DemoSettings) -> list[Stage]:

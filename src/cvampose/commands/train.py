@@ -51,6 +51,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--patience", type=int, help="ReduceLROnPlateau patience in epochs (default 50)")
     c.add_argument("--early-stop", type=int, help="early-stop window once lr is minimal (default 50)")
     c.add_argument("--bootstrap", type=float, help="fraction of largest pixel errors in the training loss (0.25)")
+    c.add_argument("--grad-clip", type=float, metavar="NORM",
+                   help="clip the global gradient norm to NORM (default off; the demo uses 1000, ~3x the compact "
+                   "preset's typical norm late in training)")
     c.add_argument("--seed", type=int, help="random seed (default 0)")
     c.add_argument("--threads", type=int, help="torch CPU threads (default: torch's; 1 is much faster on an "
                    "oversubscribed CPU)")

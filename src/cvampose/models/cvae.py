@@ -73,6 +73,9 @@ def upsample_conv(x: Tensor, conv: nn.Conv2d) -> Tensor:
     return F.pixel_shuffle(F.conv2d(x, w4, b4, padding=K // 2), 2)
 
 
+LOGVAR_MIN, LOGVAR_MAX = -30.0, 10.0
+
+
 class ConvAct(nn.Module):
     """k×k convolution ('same' padding) → SiLU → BatchNorm, the published layer order."""
 
@@ -152,7 +155,9 @@ class Encoder(nn.Module):
             h = stage(_cat_labels(h, yl))
         h = F.silu(self.dense(_cat_labels(h.flatten(1), yl)))
         h = _cat_labels(h, yl)
-        return self.fc_mu(h), self.fc_logvar(h)
+        # log sigma^2 is clamped to [-30, 10] (sigma <= 148): a spike beyond it overflowed exp() under bf16 and
+        # blew up a demo run (train KL 12,335 in one epoch); healthy codes stay far inside (sigma ~0.5).
+        return self.fc_mu(h), self.fc_logvar(h).clamp(LOGVAR_MIN, LOGVAR_MAX)
 
 
 class Decoder(nn.Module):

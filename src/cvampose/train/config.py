@@ -43,6 +43,7 @@ class CvaeTrainSettings:
     early_stop: int = 50  # early-stop window once lr is at its minimum
     min_lr: float = 1e-6
     bootstrap: float = 0.25  # training reconstruction keeps the largest fraction of pixel errors
+    grad_clip: float | None = None  # global gradient-norm clip (None: off, as published)
     seed: int = 0
     threads: int | None = None  # torch CPU threads (None: torch's default)
     quiet: bool = False

@@ -51,6 +51,7 @@ class FitConfig:
     eps: float = 1e-8
     seed: int = 0
     bf16: bool = False  # bfloat16 autocast for the forward pass
+    grad_clip: float | None = None  # clip the global gradient norm to this (None: no clipping, as published)
 
 
 @dataclass
@@ -218,6 +219,7 @@ def _run_batches(
     optimizer: torch.optim.Optimizer | None,
     bf16: bool,
     bar,
+    grad_clip: float | None = None,
 ) -> tuple[dict[str, float], int]:
     """Sum of each loss term × batch size over ``batches``, and the number of samples."""
     sums: dict[str, float] = {}
@@ -232,6 +234,8 @@ def _run_batches(
             with autocast:
                 out = loss_fn(net, batch)
             out["loss"].backward()
+            if grad_clip is not None:
+                torch.nn.utils.clip_grad_norm_([p for g in optimizer.param_groups for p in g["params"]], grad_clip)
             optimizer.step()
         else:
             with torch.no_grad(), autocast:
@@ -331,7 +335,8 @@ def fit(
                 else None
             )
             tr_sums, tr_n = _run_batches(
-                net, train_batches(epoch), train_loss, device, train=True, optimizer=optimizer, bf16=config.bf16, bar=bar
+                net, train_batches(epoch), train_loss, device, train=True, optimizer=optimizer, bf16=config.bf16, bar=bar,
+                grad_clip=config.grad_clip,
             )
             if bar is not None:
                 bar.close()
