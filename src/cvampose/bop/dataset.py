@@ -26,11 +26,10 @@ class BopDataset:
         if not self.root.is_dir():
             raise CvamInputError(self.root, None, "dataset folder not found")
         self.camera: Camera = files.read_camera(layout.camera_path(self.root))
-        info_path = layout.models_info_path(self.root)
-        if not info_path.is_file() and layout.models_info_path(self.root, eval=True).is_file():
-            info_path = layout.models_info_path(self.root, eval=True)
-        if not info_path.is_file():
-            raise CvamInputError(info_path, None, "file not found (nor models_eval/models_info.json)")
+        info_path = layout.find_models_info(self.root)
+        if info_path is None:
+            raise CvamInputError(layout.models_info_path(self.root), None,
+                                 "file not found (nor models_eval/models_info.json)")
         self.models_info_path = info_path
         self.models_info: dict[int, ObjectInfo] = files.read_models_info(info_path)
         split_dir = layout.split_dir(self.root, split)

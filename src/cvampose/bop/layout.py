@@ -69,6 +69,14 @@ def models_info_path(root: PathLike, eval: bool = False) -> Path:
     return models_dir(root, eval) / "models_info.json"
 
 
+def find_models_info(root: PathLike) -> Path | None:
+    """``models/models_info.json`` if present, else ``models_eval/models_info.json``, else None."""
+    for path in (models_info_path(root), models_info_path(root, eval=True)):
+        if path.is_file():
+            return path
+    return None
+
+
 def model_path(root: PathLike, obj_id: int, eval: bool = False, suffix: str = ".ply") -> Path:
     """``ROOT/models[_eval]/obj_{id:06d}.ply``."""
     return models_dir(root, eval) / model_name(obj_id, suffix)

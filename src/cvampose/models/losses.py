@@ -52,6 +52,20 @@ def elbo_loss(
     return {"loss": rec_m + alpha * kl_m, "recon": rec_m, "kl": kl_m}
 
 
+def _closest_symmetric(err, R_pred: Tensor, R_gt: Tensor, label: Tensor, syms: Sequence[Tensor]) -> Tensor:
+    """Per-sample (B,) ``err(R_pred, R_gt)``, for rows of symmetric labels the minimum of ``err`` over the
+    equivalents R_gt · S, S in ``syms[label]``. ``err`` maps (..., 3, 3) pairs to (...,)."""
+    out = err(R_pred, R_gt)
+    for lab in torch.unique(label).tolist():
+        S = syms[lab]
+        if len(S) < 2:
+            continue
+        rows = label == lab
+        cand = R_gt[rows].unsqueeze(1) @ S.to(R_gt)  # (b, S, 3, 3)
+        out = out.masked_scatter(rows, err(R_pred[rows].unsqueeze(1).expand_as(cand), cand).amin(dim=1))
+    return out
+
+
 def symmetric_rotation_l1(R_pred: Tensor, R_gt: Tensor, label: Tensor, syms: Sequence[Tensor]) -> Tensor:
     """Per-sample (B,) L1 (mean over the 9 entries) between R_pred and the closest symmetric equivalent
     R_gt · S of the ground truth, S over the object's symmetry rotations.
@@ -61,29 +75,11 @@ def symmetric_rotation_l1(R_pred: Tensor, R_gt: Tensor, label: Tensor, syms: Seq
     (S_l, 3, 3) symmetry rotations of label l, identity first; a label with S_l == 1 gets the published
     plain L1. Only the rows of symmetric objects pay for the minimum over their S_l candidates.
     """
-    loss = (R_pred - R_gt).abs().mean(dim=(-1, -2))
-    for lab in torch.unique(label).tolist():
-        S = syms[lab]
-        if len(S) < 2:
-            continue
-        rows = label == lab
-        cand = R_gt[rows].unsqueeze(1) @ S.to(R_gt)  # (b, S, 3, 3)
-        loss = loss.masked_scatter(rows, (R_pred[rows].unsqueeze(1) - cand).abs().mean(dim=(-1, -2)).amin(dim=1))
-    return loss
+    return _closest_symmetric(lambda A, B: (A - B).abs().mean(dim=(-1, -2)), R_pred, R_gt, label, syms)
 
 
 def symmetric_rotation_deg(R_pred: Tensor, R_gt: Tensor, label: Tensor, syms: Sequence[Tensor]) -> Tensor:
     """Per-sample (B,) geodesic angle in degrees to the closest symmetric equivalent R_gt · S."""
-    def angle(A: Tensor, B: Tensor) -> Tensor:
-        cos = ((A.transpose(-1, -2) @ B).diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) * 0.5
-        return torch.rad2deg(torch.arccos(cos.clamp(-1.0, 1.0)))
+    from cvampose.models.rotation import rotation_angle_deg
 
-    deg = angle(R_pred, R_gt)
-    for lab in torch.unique(label).tolist():
-        S = syms[lab]
-        if len(S) < 2:
-            continue
-        rows = label == lab
-        cand = R_gt[rows].unsqueeze(1) @ S.to(R_gt)
-        deg = deg.masked_scatter(rows, angle(R_pred[rows].unsqueeze(1).expand_as(cand), cand).amin(dim=1))
-    return deg
+    return _closest_symmetric(rotation_angle_deg, R_pred, R_gt, label, syms)

@@ -40,3 +40,9 @@ def rotmat_to_rot6d(R: Tensor | np.ndarray) -> Tensor | np.ndarray:
     if tuple(R.shape[-2:]) != (3, 3):
         raise ValueError(f"R: expected (..., 3, 3), got shape {tuple(R.shape)}")
     return torch.cat((R[..., :, 0], R[..., :, 1]), dim=-1)
+
+
+def rotation_angle_deg(R_pred: Tensor, R_gt: Tensor) -> Tensor:
+    """Geodesic angle (...,) in degrees between two batches of rotation matrices (..., 3, 3)."""
+    cos = ((R_pred.transpose(-1, -2) @ R_gt).diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) * 0.5
+    return torch.rad2deg(torch.arccos(cos.clamp(-1.0, 1.0)))

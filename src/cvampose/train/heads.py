@@ -40,12 +40,6 @@ from cvampose.train.latents import load_latents
 HEAD_NAMES = ("rotation", "centre", "distance")
 
 
-def rotation_angle_deg(R_pred: torch.Tensor, R_gt: torch.Tensor) -> torch.Tensor:
-    """Geodesic angle (B,) in degrees between two batches of rotation matrices (B,3,3)."""
-    cos = ((R_pred.transpose(-1, -2) @ R_gt).diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) * 0.5
-    return torch.rad2deg(torch.arccos(cos.clamp(-1.0, 1.0)))
-
-
 def rotation_symmetries(store_root: Path, objects: list[int], step_deg: float = 10.0) -> tuple[list[torch.Tensor], str]:
     """Per label the (S_l, 3, 3) symmetry rotations (identity first) from the store's source dataset's
     models_info, and a note. Continuous symmetries are sampled every ``step_deg``. Without models_info
@@ -60,7 +54,7 @@ def rotation_symmetries(store_root: Path, objects: list[int], step_deg: float = 
         root = Path(source["dataset"])
     except (CvamInputError, KeyError, TypeError):
         return eye, "no source dataset in the store manifest: no symmetries known"
-    info_path = next((p for p in (layout.models_info_path(root), layout.models_info_path(root, eval=True)) if p.is_file()), None)
+    info_path = layout.find_models_info(root)
     if info_path is None:
         return eye, f"{root}: no models_info.json: no symmetries known"
     infos = read_models_info(info_path)
@@ -153,7 +147,7 @@ def _losses(coding, syms: list[torch.Tensor], symmetric_loss: bool):
 
 def train_heads(settings: HeadsTrainSettings, progress: bool = True) -> dict[str, Any]:
     """Train the three heads of a run as ``settings`` say; returns a summary (also in ``config.json``)."""
-    from cvampose.models.coding import HeadCoding
+    from cvampose.models.coding import ROTATION_FRAMES, HeadCoding
     from cvampose.models.heads import HeadsConfig, PoseHeads
     from cvampose.train.cvae import resolve_device
 
@@ -182,8 +176,8 @@ def train_heads(settings: HeadsTrainSettings, progress: bool = True) -> dict[str
     store_root = _run_store_root(run, cfg)
     device = resolve_device(settings.device)
 
-    if settings.rotation_frame not in ("allocentric", "camera"):
-        raise CvamInputError(None, "rotation-frame", f"must be allocentric or camera, got {settings.rotation_frame!r}")
+    if settings.rotation_frame not in ROTATION_FRAMES:
+        raise CvamInputError(None, "rotation-frame", f"must be one of {', '.join(ROTATION_FRAMES)}, got {settings.rotation_frame!r}")
     coding = HeadCoding(mode=settings.coding, rotation=settings.rotation_frame)
     # Fit the coding's standardisation on the training rows, then code both splits with it.
     _, (bb, KK, cc, tt) = _split_tensors(run, store_root, "train", HeadCoding(mode=settings.coding), len(objects), "cpu")
