@@ -47,10 +47,11 @@ def test_cvae_loss_decreases_and_metrics_csv(tmp_path):
     assert float(rows[0]["val_recon"]) > 0 and summary["stop_reason"] == "max_epochs"
 
 
-def test_resume_after_kill_repeats_the_uninterrupted_run(tmp_path, monkeypatch):
+@pytest.mark.parametrize("schedule", ["plateau", "cosine"])
+def test_resume_after_kill_repeats_the_uninterrupted_run(tmp_path, monkeypatch, schedule):
     """Augmentation on: its generator is derived from (seed, epoch), so the resumed run is bit-identical."""
     store = make_store(tmp_path / "store")
-    train_cvae(_settings(store, tmp_path / "full", augment=True), progress=False)
+    train_cvae(_settings(store, tmp_path / "full", augment=True, lr_schedule=schedule), progress=False)
 
     real = fitmod._run_batches
     calls = {"n": 0}
@@ -63,11 +64,11 @@ def test_resume_after_kill_repeats_the_uninterrupted_run(tmp_path, monkeypatch):
 
     monkeypatch.setattr(fitmod, "_run_batches", killing)
     with pytest.raises(KeyboardInterrupt):
-        train_cvae(_settings(store, tmp_path / "killed", augment=True), progress=False)
+        train_cvae(_settings(store, tmp_path / "killed", augment=True, lr_schedule=schedule), progress=False)
     state = json.loads((tmp_path / "killed" / "cvae" / "state.json").read_text())
     assert state["epoch"] == 2  # lost only the epoch in progress
     monkeypatch.setattr(fitmod, "_run_batches", real)
-    train_cvae(_settings(store, tmp_path / "killed", augment=True, resume=True), progress=False)
+    train_cvae(_settings(store, tmp_path / "killed", augment=True, resume=True, lr_schedule=schedule), progress=False)
 
     full = _rows(tmp_path / "full" / "cvae" / "metrics.csv")
     resumed = _rows(tmp_path / "killed" / "cvae" / "metrics.csv")
@@ -159,3 +160,23 @@ def test_grad_clip_bounds_the_global_gradient_norm():
             assert max(seen) > 10.0  # these gradients are large
         else:
             assert max(seen) <= 1.0 + 1e-5
+
+
+def test_cosine_schedule_runs_lr_from_start_to_min_and_ignores_plateaus(tmp_path):
+    """Cosine: epoch 1 at lr, the middle epoch at the mean of lr and min lr, the cap at min lr, falling
+    monotonically whatever the validation loss does (a constant one would trigger every plateau)."""
+    from cvampose.train.fit import cosine_lr
+
+    cfg = FitConfig(lr=1e-2, max_epochs=5, patience=1, early_stop=100, min_lr=1e-4, schedule="cosine")
+    assert cosine_lr(1, cfg) == pytest.approx(1e-2) and cosine_lr(5, cfg) == pytest.approx(1e-4)
+    assert cosine_lr(3, cfg) == pytest.approx((1e-2 + 1e-4) / 2)
+    model = _Toy()
+    batch = {"x": torch.zeros(4, 1)}
+    res = fit(model, lambda e: [batch], lambda e: [batch], lambda m, b: {"loss": (m.w - 1.0).square().sum()},
+              lambda m, b: {"loss": torch.tensor(1.0)}, cfg, tmp_path / "cos", progress=False)
+    lrs = [r["lr"] for r in res.history]
+    assert lrs == pytest.approx([cosine_lr(e, cfg) for e in range(1, 6)])
+    assert res.epochs == 5 and res.stop_reason == "max_epochs"
+    with pytest.raises(ValueError, match="schedule"):
+        fit(model, lambda e: [batch], lambda e: [batch], lambda m, b: {"loss": m.w.sum()},
+            lambda m, b: {"loss": m.w.sum()}, FitConfig(schedule="step"), tmp_path / "bad", progress=False)

@@ -176,3 +176,33 @@ def test_posterior_sample_draws_from_the_posterior_reproducibly():
     d = a["mu"] - mu
     assert torch.equal(d[:, 0], torch.zeros(1000))  # sigma 0: exactly mu
     np.testing.assert_allclose(d.std(0)[1:].numpy(), [0.1, 1.0, 2.0], rtol=0.1)
+
+
+def test_minibatches_cover_every_row_once_per_epoch_reproducibly():
+    from cvampose.train.heads import minibatches
+
+    b = {"mu": torch.arange(10.0)[:, None], "y": torch.arange(10)[:, None] * 10}
+    parts = minibatches(b, 4, epoch=1, seed=0)
+    assert [len(p["mu"]) for p in parts] == [4, 4, 2]
+    rows = torch.cat([p["mu"] for p in parts])[:, 0]
+    assert sorted(rows.tolist()) == list(range(10)) and rows.tolist() != list(range(10))  # all rows, shuffled
+    assert all(torch.equal(p["y"], p["mu"].long() * 10) for p in parts)  # entries stay paired
+    again, other = minibatches(b, 4, 1, 0), minibatches(b, 4, 2, 0)
+    assert all(torch.equal(x["mu"], y["mu"]) for x, y in zip(parts, again))
+    assert not all(torch.equal(x["mu"], y["mu"]) for x, y in zip(parts, other))  # a new order each epoch
+    assert minibatches(b, 0, 1, 0) == [b] and minibatches(b, 10, 1, 0) == [b]  # 0 or >= N: full batch
+
+
+def test_published_heads_full_batch_and_bad_widths(tmp_path, capsys):
+    run = _toy_run(tmp_path, n_train=16, n_val=8)
+    rc = cli.main(["train", "heads", "--run", str(run), "--epochs", "3", "--batch-size", "0", "--rotation-hidden",
+                   "128,64,32,16", "--translation-hidden", "128,64,32,16,8,4", "--quiet"])
+    assert rc == 0
+    cfg = json.loads((run / "heads" / "config.json").read_text())
+    assert cfg["heads"]["rotation_hidden"] == [128, 64, 32, 16]
+    assert cfg["heads"]["translation_hidden"] == [128, 64, 32, 16, 8, 4]
+    heads, _ = load_heads(run, device="cpu")
+    assert heads.rotation.layers[0].out_features == 128 and len(heads.distance.layers) == 6
+    capsys.readouterr()
+    assert cli.main(["train", "heads", "--run", str(run), "--rotation-hidden", "512,x", "--quiet"]) == 2
+    assert "rotation-hidden" in capsys.readouterr().err

@@ -42,7 +42,7 @@ class DemoSettings:
     # Gradient norms run ~300-470 late in training; clipping at ~3x that bounds a bad step (one run without
     # it blew up at epoch 19 of 32: train KL 12,335 for an epoch, best val loss stuck at epoch 17).
     grad_clip: float = 1000.0
-    heads_epochs: int = 800  # posterior draws make a step ~2x dearer; the val optimum came before 800
+    heads_epochs: int = 200  # minibatches of 1024 (the heads' default): the val optimum came at ~130-150
     seed: int = 0
 
     @classmethod

@@ -9,7 +9,9 @@ _CVAE_EXAMPLE = """Example: cvampose train cvae --store demo_out/store --out dem
 Several processes: torchrun --nproc_per_node 2 -m cvampose train cvae --store STORE --out RUN
 (--batch-size is the global batch, split over the processes; only rank 0 writes files)."""
 
-_HEADS_EXAMPLE = "Example: cvampose train heads --run demo_out/run --epochs 2000 --coding normalized"
+_HEADS_EXAMPLE = ("Example: cvampose train heads --run demo_out/run --epochs 200\n"
+                  "As published (small heads, full batch): cvampose train heads --run RUN --batch-size 0 "
+                  "--rotation-hidden 128,64,32,16 --translation-hidden 128,64,32,16,8,4 --epochs 2000")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -48,6 +50,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--augment", action=argparse.BooleanOptionalAction, default=None,
                    help="augment training inputs (default on)")
     c.add_argument("--resume", action="store_true", default=None, help="continue the run in --out after a kill")
+    c.add_argument("--lr-schedule", choices=["plateau", "cosine"],
+                   help="plateau (default, published): ReduceLROnPlateau on the val loss; cosine: half-cosine decay "
+                   "from --lr to 1e-6 at the --epochs cap (for a fixed, short budget)")
     c.add_argument("--patience", type=int, help="ReduceLROnPlateau patience in epochs (default 50)")
     c.add_argument("--early-stop", type=int, help="early-stop window once lr is minimal (default 50)")
     c.add_argument("--bootstrap", type=float, help="fraction of largest pixel errors in the training loss (0.25)")
@@ -64,14 +69,21 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     h = tsub.add_parser(
         "heads",
         help="train the rotation, centre and distance heads on a run's latents",
-        description="Train the three label-embedded MLP heads full-batch (the whole training set in one step) "
-        "on RUN/latents/train.safetensors, validated on the val latents, with L1 losses (rotation: between "
-        "matrices). Writes RUN/<out-name>/model.safetensors, config.json and metrics.csv.",
+        description="Train the three label-embedded MLP heads (minibatches of 1024 by default; --batch-size 0: "
+        "the whole training set in one step, as published) on RUN/latents/train.safetensors, validated on the "
+        "val latents, with L1 losses (rotation: between matrices). Writes RUN/<out-name>/model.safetensors, "
+        "config.json and metrics.csv.",
         epilog=_HEADS_EXAMPLE,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     h.add_argument("--run", help="run folder written by `cvampose train cvae`")
     h.add_argument("--no-labels", action="store_true", default=None, help="heads without the label input (ablation)")
-    h.add_argument("--epochs", type=int, help="epoch cap per head (default 2000: the demo's three heads in under 2 min on 2 CPU cores)")
+    h.add_argument("--epochs", type=int, help="epoch cap per head (default 200)")
+    h.add_argument("--batch-size", type=int, help="rows per step (default 1024; 0 = full batch, as published)")
+    h.add_argument("--rotation-hidden", help="hidden widths of the rotation head (default 512,256,128,64; "
+                   "published 128,64,32,16)")
+    h.add_argument("--translation-hidden", help="hidden widths of the centre and distance heads (default "
+                   "512,256,128,64,32,16; published 128,64,32,16,8,4)")
     h.add_argument("--coding", choices=["normalized", "paper"], help="bbox/target coding (default normalized)")
     h.add_argument("--rotation-loss", choices=["symmetric", "l1"],
                    help="symmetric (default): L1 to the closest symmetric equivalent of the GT rotation, "
@@ -85,8 +97,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     h.add_argument("--out-name", help="sub-folder of RUN for these heads (default heads)")
     h.add_argument("--device", choices=["cpu", "cuda"], help="compute device (default: cuda if available)")
     h.add_argument("--lr", type=float, help="learning rate (default 3e-3)")
-    h.add_argument("--patience", type=int, help="ReduceLROnPlateau patience (default 500)")
-    h.add_argument("--early-stop", type=int, help="early-stop window once lr is minimal (default 1000)")
+    h.add_argument("--patience", type=int, help="ReduceLROnPlateau patience in epochs (default 20; full batch 500)")
+    h.add_argument("--early-stop", type=int, help="early-stop window once lr is minimal (default 40; full batch 1000)")
     h.add_argument("--seed", type=int, help="random seed (default 0)")
     h.add_argument("--threads", type=int, help="torch CPU threads (default: torch's; 1 is faster on a crowded CPU)")
     h.add_argument("--config", help="JSON file of settings (keys are flag names)")

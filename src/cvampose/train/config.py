@@ -18,7 +18,10 @@ from cvampose.fileio import read_json
 # Epoch caps per CVAE preset when --epochs is not given. The paper trains until the early-stop rule
 # fires; the cap only bounds the wall time (compact: a few minutes on the demo store on 2 CPU cores).
 DEFAULT_CVAE_EPOCHS = {"paper": 1000, "compact": 30, "smoke": 3}
-DEFAULT_HEADS_EPOCHS = 2000  # three heads on the demo store (~1.9k crops): ~105 s on the shared 2-core CPU
+DEFAULT_HEADS_EPOCHS = 200  # minibatches of 1024: ~3,200 steps per head on the demo store (16k crops)
+# The published heads (DESIGN.md 5); `train heads` defaults to 4x these widths (see HeadsTrainSettings).
+PAPER_ROTATION_HIDDEN = (128, 64, 32, 16)
+PAPER_TRANSLATION_HIDDEN = (128, 64, 32, 16, 8, 4)
 
 
 @dataclass
@@ -39,6 +42,7 @@ class CvaeTrainSettings:
     bf16: bool = False  # bfloat16 autocast
     augment: bool = True  # augment training inputs (cvampose.data.augment)
     resume: bool = False
+    lr_schedule: str = "plateau"  # plateau: ReduceLROnPlateau (published) | cosine: decay to min_lr by the epoch cap
     patience: int = 50  # ReduceLROnPlateau patience
     early_stop: int = 50  # early-stop window once lr is at its minimum
     min_lr: float = 1e-6
@@ -54,11 +58,17 @@ class CvaeTrainSettings:
 
 @dataclass
 class HeadsTrainSettings:
-    """Everything ``cvampose train heads`` uses (full batch, lr 3e-3, patience 500, early stop 1000)."""
+    """Everything ``cvampose train heads`` uses. The paper trains the published widths full batch with
+    lr 3e-3, patience 500, early stop 1000 (``--batch-size 0 --rotation-hidden 128,64,32,16
+    --translation-hidden 128,64,32,16,8,4 --epochs 2000``); on the demo's 16k crops and CPU budget,
+    minibatches of 1024 and 4x wider heads reach a much lower validation error (README, "Demo diagnosis")."""
 
     run: str = ""
     no_labels: bool = False
     epochs: int = DEFAULT_HEADS_EPOCHS
+    batch_size: int = 1024  # rows per step; 0 = the whole training set in one step (published)
+    rotation_hidden: str = "512,256,128,64"  # hidden widths of the rotation head (published: 128,64,32,16)
+    translation_hidden: str = "512,256,128,64,32,16"  # centre and distance heads (published: 128,64,32,16,8,4)
     coding: str = "normalized"  # normalized | paper
     rotation_loss: str = "symmetric"  # symmetric | l1 (published)
     rotation_frame: str = "allocentric"  # allocentric | camera (published)
@@ -66,8 +76,8 @@ class HeadsTrainSettings:
     out_name: str = "heads"
     device: str | None = None
     lr: float = 3e-3
-    patience: int = 500
-    early_stop: int = 1000
+    patience: int | None = None  # ReduceLROnPlateau patience, epochs (None: 500 full batch, 20 with minibatches)
+    early_stop: int | None = None  # early stop once lr is minimal (None: 1000 full batch, 40 with minibatches)
     min_lr: float = 1e-6
     seed: int = 0
     threads: int | None = None  # torch CPU threads (default: torch's)
@@ -98,7 +108,8 @@ def _coerce(name: str, value: Any, example: Any, path: Any) -> Any:
     return value
 
 
-_TYPE_EXAMPLES = {"epochs": 1, "latent_dim": 1, "label_embedding": "", "device": "", "threads": 1}
+_TYPE_EXAMPLES = {"epochs": 1, "latent_dim": 1, "label_embedding": "", "device": "", "threads": 1, "patience": 1,
+                  "early_stop": 1}
 
 
 def read_config_file(path: str | Path, cls: type) -> dict[str, Any]:

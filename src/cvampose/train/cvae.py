@@ -107,6 +107,8 @@ def train_cvae(settings: CvaeTrainSettings, progress: bool = True) -> dict[str, 
         torch.set_num_threads(settings.threads)
     if settings.grad_clip is not None and not (isinstance(settings.grad_clip, (int, float)) and settings.grad_clip > 0):
         raise CvamInputError(None, "grad-clip", f"must be a positive number, got {settings.grad_clip!r}")
+    if settings.lr_schedule not in ("plateau", "cosine"):
+        raise CvamInputError(None, "lr-schedule", f"must be plateau or cosine, got {settings.lr_schedule!r}")
     ctx = init_distributed(device_type)
     try:
         device = resolve_device(device_type, ctx)
@@ -186,7 +188,7 @@ def train_cvae(settings: CvaeTrainSettings, progress: bool = True) -> dict[str, 
 
         fit_cfg = FitConfig(lr=settings.lr, max_epochs=settings.resolved_epochs(), patience=settings.patience,
                             early_stop=settings.early_stop, min_lr=settings.min_lr, seed=settings.seed,
-                            bf16=settings.bf16, grad_clip=settings.grad_clip)
+                            bf16=settings.bf16, grad_clip=settings.grad_clip, schedule=settings.lr_schedule)
         show = progress and not settings.quiet
         result = fit(model, train_batches, val_batches, train_loss, val_loss, fit_cfg, run / "cvae",
                      device=device, net=net, dist=ctx, resume=settings.resume, progress=show, desc="cvae",

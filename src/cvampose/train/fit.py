@@ -1,7 +1,7 @@
 """One small training loop for the CVAE and the heads alike (DESIGN.md point 6).
 
 AdamW (β 0.9/0.999, ε 1e-8, weight decay 0.01); ReduceLROnPlateau on the validation loss (factor 0.2,
-patience P, min lr 1e-6); early stopping once the lr sits at its minimum and the validation loss has not
+patience P, min lr 1e-6) or, with ``schedule="cosine"``, a half-cosine decay to the min lr at the epoch cap; early stopping once the lr sits at its minimum and the validation loss has not
 improved for N epochs; an epoch cap. Validation every epoch; the best weights are kept in
 ``OUT/model.safetensors``. A metrics CSV row per epoch; TensorBoard events if ``torch.utils.tensorboard``
 imports. ``OUT/state.safetensors`` holds everything ``resume=True`` needs (weights, optimizer, scheduler,
@@ -52,6 +52,19 @@ class FitConfig:
     seed: int = 0
     bf16: bool = False  # bfloat16 autocast for the forward pass
     grad_clip: float | None = None  # clip the global gradient norm to this (None: no clipping, as published)
+    schedule: str = "plateau"  # plateau: ReduceLROnPlateau on the val loss (published); cosine: lr → min_lr by max_epochs
+
+
+SCHEDULES = ("plateau", "cosine")
+
+
+def cosine_lr(epoch: int, config: FitConfig) -> float:
+    """The learning rate of 1-based ``epoch`` under the cosine schedule: ``config.lr`` at epoch 1, falling
+    along half a cosine to ``config.min_lr`` at ``config.max_epochs`` (a pure function of the epoch, so a
+    resumed run continues on the same curve)."""
+    span = max(1, config.max_epochs - 1)
+    frac = min(1.0, max(0.0, (epoch - 1) / span))
+    return config.min_lr + (config.lr - config.min_lr) * 0.5 * (1.0 + math.cos(math.pi * frac))
 
 
 @dataclass
@@ -291,6 +304,9 @@ def fit(
     optimizer = torch.optim.AdamW(
         params, lr=config.lr, betas=tuple(config.betas), eps=config.eps, weight_decay=config.weight_decay
     )
+    if config.schedule not in SCHEDULES:
+        raise ValueError(f"schedule: must be one of {', '.join(SCHEDULES)}, got {config.schedule!r}")
+    cosine = config.schedule == "cosine"
     scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
         optimizer, mode="min", factor=config.factor, patience=config.patience, min_lr=config.min_lr
     )
@@ -327,6 +343,9 @@ def fit(
     try:
         for epoch in epochs:
             seed_everything(config.seed, epoch, dist.rank)
+            if cosine:
+                for group in optimizer.param_groups:
+                    group["lr"] = cosine_lr(epoch, config)
             t0 = time.perf_counter()
             model.train()
             bar = (
@@ -357,7 +376,8 @@ def fit(
             val = row["val_loss"]
             if not math.isfinite(val) or not math.isfinite(row.get("train_loss", 0.0)):
                 raise CvamInputError(None, "lr", f"training diverged (non-finite loss at epoch {epoch}); lower --lr")
-            scheduler.step(val)
+            if not cosine:
+                scheduler.step(val)
             lr = float(optimizer.param_groups[0]["lr"])
             seconds = time.perf_counter() - t0
             row.update({"lr": lr, "seconds": seconds, "crops_per_s": tr_n_all / max(train_seconds, 1e-9)})

@@ -2,9 +2,12 @@
 
 Inputs are the CVAE codes (``RUN/latents/{train,val}.safetensors``; validated and predicted from ``mu``,
 trained by default on one posterior draw z = mu + sigma·eps per row and epoch, :func:`posterior_sample`;
-``--latent-sampling mean`` trains on ``mu`` as published), the one-hot label and the crop boxes coded by :class:`cvampose.models.coding.HeadCoding` (fitted on the training rows). Each head is
-trained on its own, full batch (the whole training set in one step, as in the paper), with lr 3e-3,
-ReduceLROnPlateau patience 500, early stop 1000 and an epoch cap, validated on the val latents:
+``--latent-sampling mean`` trains on ``mu`` as published), the one-hot label and the crop boxes coded by
+:class:`cvampose.models.coding.HeadCoding` (fitted on the training rows). Each head is trained on its own
+with lr 3e-3, ReduceLROnPlateau and an epoch cap, validated on the val latents. The paper trains its small
+heads full batch (``--batch-size 0``, patience 500, early stop 1000); by default the heads here are 4x wider
+and take shuffled minibatches of 1024 (patience 20, early stop 40), which on the demo data reached a lower
+validation error in a quarter of the time (README, "Demo diagnosis"). Losses:
 
 - rotation: L1 between ``rot6d_to_rotmat(head(mu, y))`` and the GT rotation matrix (mean over entries),
   by default to the closest symmetric equivalent of the GT (``--rotation-loss l1``: the published plain L1);
@@ -115,6 +118,28 @@ def posterior_sample(batch: dict[str, torch.Tensor], epoch: int, seed: int) -> d
     return {**batch, "mu": batch["mu"] + batch["sigma"] * eps}
 
 
+def minibatches(batch: dict[str, torch.Tensor], batch_size: int, epoch: int, seed: int) -> list[dict[str, torch.Tensor]]:
+    """``batch`` cut into shuffled minibatches of ``batch_size`` rows (the permutation seeded by seed and
+    epoch); ``batch_size`` 0, or one at least the row count, gives the whole batch in one step."""
+    n = int(batch["mu"].shape[0])
+    if batch_size <= 0 or batch_size >= n:
+        return [batch]
+    g = torch.Generator().manual_seed(int(seed) * 1_000_003 + int(epoch) + 7)
+    order = torch.randperm(n, generator=g).to(batch["mu"].device)
+    return [{k: v[order[i:i + batch_size]] for k, v in batch.items()} for i in range(0, n, batch_size)]
+
+
+def parse_widths(text: str, flag: str) -> tuple[int, ...]:
+    """'512,256,128' → (512, 256, 128); anything else is a CvamInputError naming the flag."""
+    try:
+        widths = tuple(int(w) for w in str(text).split(","))
+    except ValueError:
+        widths = ()
+    if not widths or min(widths) < 1:
+        raise CvamInputError(None, flag, f"must be comma-separated positive integers, got {text!r}")
+    return widths
+
+
 def _losses(coding, syms: list[torch.Tensor], symmetric_loss: bool):
     """Per-head loss functions ``fn(head_module, batch) -> dict(loss, metric)``. ``syms[l]`` (S_l, 3, 3): the
     rotation angle metric (and, with ``symmetric_loss``, the loss) takes the closest symmetric equivalent of
@@ -163,6 +188,13 @@ def train_heads(settings: HeadsTrainSettings, progress: bool = True) -> dict[str
         raise CvamInputError(None, "rotation-loss", f"must be symmetric or l1, got {settings.rotation_loss!r}")
     if settings.epochs < 1 or settings.lr <= 0:
         raise CvamInputError(None, "epochs/lr", "must be positive")
+    if settings.batch_size < 0:
+        raise CvamInputError(None, "batch-size", f"must be >= 0 (0 = full batch), got {settings.batch_size}")
+    rotation_hidden = parse_widths(settings.rotation_hidden, "rotation-hidden")
+    translation_hidden = parse_widths(settings.translation_hidden, "translation-hidden")
+    full_batch = settings.batch_size == 0
+    patience = settings.patience if settings.patience is not None else (500 if full_batch else 20)
+    early_stop = settings.early_stop if settings.early_stop is not None else (1000 if full_batch else 40)
     cfg_path = run / "config.json"
     cfg = read_json(cfg_path)
     for key in ("objects", "cvae"):
@@ -189,7 +221,8 @@ def train_heads(settings: HeadsTrainSettings, progress: bool = True) -> dict[str
                              f"latent size {train_b['mu'].shape[1]} differs from the CVAE's {latent_dim}")
 
     seed_everything(settings.seed)
-    hcfg = HeadsConfig(latent_dim=latent_dim, num_labels=len(objects), use_labels=not settings.no_labels)
+    hcfg = HeadsConfig(latent_dim=latent_dim, num_labels=len(objects), use_labels=not settings.no_labels,
+                       rotation_hidden=rotation_hidden, translation_hidden=translation_hidden)
     heads = PoseHeads(hcfg).to(device)
     out = run / settings.out_name
     show = progress and not settings.quiet
@@ -200,8 +233,8 @@ def train_heads(settings: HeadsTrainSettings, progress: bool = True) -> dict[str
     if show:
         print(f"heads: {sym_note}")
     losses = _losses(coding, syms, symmetric)
-    fit_cfg = FitConfig(lr=settings.lr, max_epochs=settings.epochs, patience=settings.patience,
-                        early_stop=settings.early_stop, min_lr=settings.min_lr, seed=settings.seed)
+    fit_cfg = FitConfig(lr=settings.lr, max_epochs=settings.epochs, patience=patience,
+                        early_stop=early_stop, min_lr=settings.min_lr, seed=settings.seed)
     results: dict[str, dict[str, Any]] = {}
     rows: list[dict[str, Any]] = []
     # Flushing denormals keeps Adam's sqrt of near-zero second moments from crawling. On an idle 2-core CPU
@@ -215,12 +248,13 @@ def train_heads(settings: HeadsTrainSettings, progress: bool = True) -> dict[str
         for name in HEAD_NAMES:
             module = getattr(heads, name)
             t0 = time.perf_counter()
-            if settings.latent_sampling == "posterior":
-                train_batches = lambda e: [posterior_sample(train_b, e, settings.seed)]  # noqa: E731
-            else:
-                train_batches = lambda e: [train_b]  # noqa: E731
+            def train_batches(epoch: int) -> list[dict[str, torch.Tensor]]:
+                rows = posterior_sample(train_b, epoch, settings.seed) if settings.latent_sampling == "posterior" else train_b
+                return minibatches(rows, settings.batch_size, epoch, settings.seed)
+
             res = fit(module, train_batches, lambda e: [val_b], losses[name], losses[name], fit_cfg,
-                      out / name, device=device, progress=show, desc=f"heads {name}", save_every=250,
+                      out / name, device=device, progress=show, desc=f"heads {name}",
+                      save_every=250 if full_batch else 10,
                       epoch_bar=True, tensorboard=False)
             best_row = next(r for r in res.history if r["epoch"] == res.best_epoch)
             results[name] = {"epochs": res.epochs, "best_epoch": res.best_epoch, "best_val": res.best_val,
