@@ -26,7 +26,7 @@ class DemoSettings:
 
     synth_preset: str = "demo"
     cvae_preset: str = "compact"
-    cvae_epochs: int = 32  # ~21 s each with bf16 and no augmentation here: the whole demo stays under 20 minutes
+    cvae_epochs: int = 16  # ~45 s each (32k crops) with bf16, no augmentation: the whole demo stays under 20 minutes
     # The paper's lr 1e-4 and bootstrapped loss are tuned for ~1000 epochs on a GPU; in the CPU budget of the
     # demo the plain sum with lr 1e-3 reaches a lower validation loss (measured on the val split; see README).
     cvae_lr: float = 1e-3
@@ -42,7 +42,7 @@ class DemoSettings:
     # Gradient norms run ~300-470 late in training; clipping at ~3x that bounds a bad step (one run without
     # it blew up at epoch 19 of 32: train KL 12,335 for an epoch, best val loss stuck at epoch 17).
     grad_clip: float = 1000.0
-    heads_epochs: int = 200  # minibatches of 1024 (the heads' default): the val optimum came at ~130-150
+    heads_epochs: int = 100  # minibatches of 1024 on 32k crops: the val error flattened by epoch ~90 (demo data)
     seed: int = 0
 
     @classmethod

@@ -26,7 +26,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("out_dir", metavar="OUT_DIR", help="dataset folder to write (or complete)")
     p.add_argument("--preset", choices=("demo", "tiny"), default="demo",
-                   help="sizes: demo (default: 2,500 train + 100 test images, ~165 CPU-seconds, about 1.5 min "
+                   help="sizes: demo (default: 5,000 train + 100 test images, ~230 CPU-seconds, about 2 min "
                         "on 2 free cores) or tiny (16 images, seconds, for tests)")
     p.add_argument("--models", metavar="DIR", default=None,
                    help="your meshes instead of the procedural objects: a BOP models/ folder with "

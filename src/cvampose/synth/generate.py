@@ -42,7 +42,7 @@ _SPLIT_CODE = {TRAIN_SPLIT: 0, TEST_SPLIT: 1}
 class SynthConfig:
     """Everything that decides the generated dataset (sizes, seeds, camera, scene statistics)."""
 
-    train_images: int = 2500
+    train_images: int = 5000
     test_images: int = 100
     seed: int = 0
     images_per_scene: int = 1000  # train_pbr scenes hold up to this many images
@@ -97,7 +97,8 @@ class SynthConfig:
 
 
 PRESETS: dict[str, SynthConfig] = {
-    # ~2,100+ visible training instances per object, ~650 test targets; see benchmarks/synth.py
+    # ~4,400 training crops per object (after the val split), ~700 test targets; see benchmarks/synth.py.
+    # 2,500 images (half) let the compact CVAE overfit within the demo's budget (README, "Demo diagnosis").
     "demo": SynthConfig(preset="demo"),
     # seconds: 2 train scenes (resume is exercised), a handful of test images
     "tiny": SynthConfig(train_images=10, test_images=6, images_per_scene=6, n_distractor_models=4, preset="tiny"),
