@@ -92,7 +92,8 @@ def main(argv: list[str] | None = None) -> int:
     from cvampose.data.store import CropStore
 
     run = Path(args.run)
-    store_root = Path(json.loads((run / "config.json").read_text())["store"])
+    run_cfg = json.loads((run / "config.json").read_text())
+    store_root = Path(run_cfg["store"])
     train, val = CropStore(store_root / "train"), CropStore(store_root / "val")
     lat_t, lat_v = load_file(str(run / "latents" / "train.safetensors")), load_file(str(run / "latents" / "val.safetensors"))
     n = min(args.n, len(val))
@@ -109,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.plain_angles:
         from cvampose.train.heads import rotation_symmetries
 
-        syms, _ = rotation_symmetries(store_root, list(json.loads((run / "config.json").read_text())["objects"]))
+        syms, _ = rotation_symmetries(store_root, list(run_cfg["objects"]))
     pix_t = np.asarray(train.targets).reshape(len(train), -1).astype(np.float32) / 255
     pix_v = np.asarray(val.targets[:n]).reshape(n, -1).astype(np.float32) / 255
     rng = np.random.default_rng(0)

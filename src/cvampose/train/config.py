@@ -19,9 +19,6 @@ from cvampose.fileio import read_json
 # fires; the cap only bounds the wall time (compact: a few minutes on the demo store on 2 CPU cores).
 DEFAULT_CVAE_EPOCHS = {"paper": 1000, "compact": 30, "smoke": 3}
 DEFAULT_HEADS_EPOCHS = 200  # minibatches of 1024: ~3,200 steps per head on the demo store (16k crops)
-# The published heads (DESIGN.md 5); `train heads` defaults to 4x these widths (see HeadsTrainSettings).
-PAPER_ROTATION_HIDDEN = (128, 64, 32, 16)
-PAPER_TRANSLATION_HIDDEN = (128, 64, 32, 16, 8, 4)
 
 
 @dataclass

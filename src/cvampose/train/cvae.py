@@ -20,7 +20,7 @@ from cvampose.errors import CvamInputError
 from cvampose.fileio import write_json
 from cvampose.train.config import CvaeTrainSettings, settings_dict
 from cvampose.train.distributed import DistContext, barrier, init_distributed, shutdown, wrap_ddp
-from cvampose.train.fit import FitConfig, epoch_generator, fit, seed_everything
+from cvampose.train.fit import SCHEDULES, FitConfig, epoch_generator, fit, seed_everything
 
 
 def resolve_device(name: str | None, ctx: DistContext | None = None) -> torch.device:
@@ -107,8 +107,8 @@ def train_cvae(settings: CvaeTrainSettings, progress: bool = True) -> dict[str, 
         torch.set_num_threads(settings.threads)
     if settings.grad_clip is not None and not (isinstance(settings.grad_clip, (int, float)) and settings.grad_clip > 0):
         raise CvamInputError(None, "grad-clip", f"must be a positive number, got {settings.grad_clip!r}")
-    if settings.lr_schedule not in ("plateau", "cosine"):
-        raise CvamInputError(None, "lr-schedule", f"must be plateau or cosine, got {settings.lr_schedule!r}")
+    if settings.lr_schedule not in SCHEDULES:
+        raise CvamInputError(None, "lr-schedule", f"must be one of {', '.join(SCHEDULES)}, got {settings.lr_schedule!r}")
     ctx = init_distributed(device_type)
     try:
         device = resolve_device(device_type, ctx)

@@ -244,14 +244,16 @@ def train_heads(settings: HeadsTrainSettings, progress: bool = True) -> dict[str
         raise CvamInputError(None, "threads", f"must be >= 1, got {settings.threads}")
     if device.type == "cpu" and settings.threads:
         torch.set_num_threads(settings.threads)
+
+    def train_batches(epoch: int) -> list[dict[str, torch.Tensor]]:
+        """One epoch of training batches, the same for every head: a posterior draw (or mu), shuffled."""
+        drawn = posterior_sample(train_b, epoch, settings.seed) if settings.latent_sampling == "posterior" else train_b
+        return minibatches(drawn, settings.batch_size, epoch, settings.seed)
+
     try:
         for name in HEAD_NAMES:
             module = getattr(heads, name)
             t0 = time.perf_counter()
-            def train_batches(epoch: int) -> list[dict[str, torch.Tensor]]:
-                rows = posterior_sample(train_b, epoch, settings.seed) if settings.latent_sampling == "posterior" else train_b
-                return minibatches(rows, settings.batch_size, epoch, settings.seed)
-
             res = fit(module, train_batches, lambda e: [val_b], losses[name], losses[name], fit_cfg,
                       out / name, device=device, progress=show, desc=f"heads {name}",
                       save_every=250 if full_batch else 10,
