@@ -59,6 +59,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--grad-clip", type=float, metavar="NORM",
                    help="clip the global gradient norm to NORM (default off; the demo uses 1000, ~3x the compact "
                    "preset's typical norm late in training)")
+    c.add_argument("--pose-weight", type=float, metavar="W",
+                   help="train small pose heads on mu with the CVAE and add W x their L1 loss (default 0: the "
+                   "published two-stage method)")
     c.add_argument("--seed", type=int, help="random seed (default 0)")
     c.add_argument("--threads", type=int, help="torch CPU threads (default: torch's; 1 is much faster on an "
                    "oversubscribed CPU)")

@@ -51,11 +51,16 @@ def save_module(path: str | os.PathLike, module: nn.Module, metadata: dict[str, 
     save_tensors(path, module.state_dict(), metadata)
 
 
-def load_module_weights(path: str | os.PathLike, module: nn.Module) -> dict[str, str]:
-    """Load weights saved by :func:`save_module` into ``module`` (strict); returns the file's metadata."""
+def load_module_weights(path: str | os.PathLike, module: nn.Module, prefix: str = "") -> dict[str, str]:
+    """Load weights saved by :func:`save_module` into ``module`` (strict); returns the file's metadata.
+
+    With ``prefix`` only the file's tensors named ``prefix + key`` are loaded (as ``key``): the CVAE part of a
+    pose-aware run's weights (``cvae.*``, beside the auxiliary heads' ``pose.*``)."""
     param = next(iter(module.state_dict().values()), None)
     device = param.device if param is not None else "cpu"
     tensors, metadata = load_tensors(path, device)
+    if prefix:
+        tensors = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
     try:
         module.load_state_dict(tensors, strict=True)
     except RuntimeError as exc:
@@ -97,7 +102,7 @@ def load_cvae(run_dir: str | os.PathLike, device: str | torch.device | None = No
         raise CvamInputError(cfg_path, "cvae", "missing: not a cvampose run folder")
     model = Cvae(_dataclass_from_dict(CvaeConfig, cfg["cvae"], cfg_path, "cvae"))
     model.to(_device(device))
-    load_module_weights(run_dir / "cvae" / "model.safetensors", model)
+    load_module_weights(run_dir / "cvae" / "model.safetensors", model, prefix="cvae." if "pose_heads" in cfg else "")
     return model.eval()
 
 

@@ -45,6 +45,7 @@ class CvaeTrainSettings:
     min_lr: float = 1e-6
     bootstrap: float = 0.25  # training reconstruction keeps the largest fraction of pixel errors
     grad_clip: float | None = None  # global gradient-norm clip (None: off, as published)
+    pose_weight: float = 0.0  # weight of the pose heads' loss on mu during CVAE training (0: published two-stage)
     seed: int = 0
     threads: int | None = None  # torch CPU threads (None: torch's default)
     quiet: bool = False

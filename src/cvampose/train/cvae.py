@@ -89,6 +89,49 @@ def _crop_loader(dataset, indices_sampler, batch_size: int, workers: int, pin: b
                                        num_workers=workers, pin_memory=pin)
 
 
+def _pose_setup(settings: CvaeTrainSettings, train_store, cvae, num_labels: int) -> dict[str, Any]:
+    """The pose-aware training's parts (:mod:`cvampose.train.pose_aware`): the wrapped model, the batch
+    target coder, the symmetries and the record for ``RUN/config.json``."""
+    from cvampose.train.heads import rotation_symmetries
+    from cvampose.train.pose_aware import PoseAwareCvae, PoseTargets, pose_heads_record
+
+    targets = PoseTargets.fitted_on(train_store.meta)
+    syms, _ = rotation_symmetries(Path(settings.store), list(train_store.objects))
+    model = PoseAwareCvae(cvae, num_labels)
+    return {"model": model, "targets": targets, "syms": syms,
+            "record": pose_heads_record(model, settings.pose_weight, targets.coding)}
+
+
+def _with_pose_targets(batches, pose: dict[str, Any] | None):
+    """The loader's batches, with the pose heads' inputs and targets added when pose-aware."""
+    if pose is None:
+        return batches
+    return (pose["targets"](b) for b in batches)
+
+
+def _cvae_loss(alpha: float, bootstrap: float | None, pose: dict[str, Any] | None, weight: float):
+    """The loss ``fn(net, batch)``: the ELBO (``bootstrap`` None = the plain sum), plus ``weight`` × the
+    pose heads' L1 terms when pose-aware (then also reporting deg, px and mm)."""
+    from cvampose.models import elbo_loss
+
+    if pose is None:
+        def loss(m, batch):
+            recon, mu, logvar = m(batch["image"], batch["label"])
+            return elbo_loss(recon, batch["target"], mu, logvar, alpha=alpha, bootstrap=bootstrap)
+        return loss
+
+    from cvampose.train.pose_aware import pose_terms
+
+    coding, syms = pose["targets"].coding, pose["syms"]
+
+    def pose_loss(m, batch):
+        recon, mu, logvar, out = m(batch["image"], batch["label"], batch["feat"])
+        terms = elbo_loss(recon, batch["target"], mu, logvar, alpha=alpha, bootstrap=bootstrap)
+        extra = pose_terms(out, batch, coding, syms)
+        return {**terms, **extra, "loss": terms["loss"] + weight * extra["pose"]}
+    return pose_loss
+
+
 def train_cvae(settings: CvaeTrainSettings, progress: bool = True) -> dict[str, Any]:
     """Train (or resume) a CVAE run as ``settings`` say; returns a summary dict (also ``RUN/cvae/summary.json``).
 
@@ -96,7 +139,6 @@ def train_cvae(settings: CvaeTrainSettings, progress: bool = True) -> dict[str, 
     under ``"model"`` (not JSON-saved).
     """
     from cvampose.data.loader import CropDataset
-    from cvampose.models import elbo_loss
     from cvampose.models.cvae import Cvae
     from cvampose.models.presets import CvaeConfig
 
@@ -107,6 +149,8 @@ def train_cvae(settings: CvaeTrainSettings, progress: bool = True) -> dict[str, 
         torch.set_num_threads(settings.threads)
     if settings.grad_clip is not None and not (isinstance(settings.grad_clip, (int, float)) and settings.grad_clip > 0):
         raise CvamInputError(None, "grad-clip", f"must be a positive number, got {settings.grad_clip!r}")
+    if not (isinstance(settings.pose_weight, (int, float)) and 0 <= settings.pose_weight < float("inf")):
+        raise CvamInputError(None, "pose-weight", f"must be a finite number >= 0, got {settings.pose_weight!r}")
     if settings.lr_schedule not in SCHEDULES:
         raise CvamInputError(None, "lr-schedule", f"must be one of {', '.join(SCHEDULES)}, got {settings.lr_schedule!r}")
     ctx = init_distributed(device_type)
@@ -152,11 +196,15 @@ def train_cvae(settings: CvaeTrainSettings, progress: bool = True) -> dict[str, 
         augment = make_augment(settings.augment, train_store.manifest.get("target_view"))
         if augment is not None:
             run_config["augment"] = asdict(augment.config)
-        if ctx.is_main:
-            write_json(run / "config.json", run_config)
 
         seed_everything(settings.seed)
         model = Cvae(cfg).to(device)
+        pose = _pose_setup(settings, train_store, model, len(objects)) if settings.pose_weight > 0 else None
+        if pose is not None:
+            model = pose["model"].to(device)
+            run_config["pose_heads"] = pose["record"]
+        if ctx.is_main:
+            write_json(run / "config.json", run_config)
         net = wrap_ddp(model, ctx)
         per_rank_batch = max(1, settings.batch_size // ctx.world_size)
         pin = device.type == "cuda"
@@ -171,20 +219,14 @@ def train_cvae(settings: CvaeTrainSettings, progress: bool = True) -> dict[str, 
                 sampler.set_epoch(epoch)
             else:
                 sampler = torch.utils.data.RandomSampler(ds, generator=epoch_generator(settings.seed, epoch))
-            return _crop_loader(ds, sampler, per_rank_batch, settings.workers, pin)
+            return _with_pose_targets(_crop_loader(ds, sampler, per_rank_batch, settings.workers, pin), pose)
 
         def val_batches(epoch: int):
-            return _crop_loader(val_ds, val_idx, max(per_rank_batch, 64), settings.workers, pin)
+            return _with_pose_targets(_crop_loader(val_ds, val_idx, max(per_rank_batch, 64), settings.workers, pin), pose)
 
         alpha, boot = float(settings.alpha), float(settings.bootstrap)
-
-        def train_loss(m, batch):
-            recon, mu, logvar = m(batch["image"], batch["label"])
-            return elbo_loss(recon, batch["target"], mu, logvar, alpha=alpha, bootstrap=boot)
-
-        def val_loss(m, batch):
-            recon, mu, logvar = m(batch["image"], batch["label"])
-            return elbo_loss(recon, batch["target"], mu, logvar, alpha=alpha, bootstrap=None)
+        train_loss = _cvae_loss(alpha, boot, pose, settings.pose_weight)
+        val_loss = _cvae_loss(alpha, None, pose, settings.pose_weight)
 
         fit_cfg = FitConfig(lr=settings.lr, max_epochs=settings.resolved_epochs(), patience=settings.patience,
                             early_stop=settings.early_stop, min_lr=settings.min_lr, seed=settings.seed,
@@ -207,7 +249,7 @@ def train_cvae(settings: CvaeTrainSettings, progress: bool = True) -> dict[str, 
         }
         if ctx.is_main:
             write_json(run / "cvae" / "summary.json", summary)
-        summary["model"] = model
+        summary["model"] = model.cvae if pose is not None else model
         summary["fit_config"] = asdict(fit_cfg)
         return summary
     finally:
