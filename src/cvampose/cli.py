@@ -52,6 +52,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script; returns the process exit code."""
+    from cvampose.threads import prefer_passive_wait
+
+    prefer_passive_wait()  # before anything loads torch's OpenMP runtime
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -63,8 +63,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="train small pose heads on mu with the CVAE and add W x their L1 loss (default 0: the "
                    "published two-stage method)")
     c.add_argument("--seed", type=int, help="random seed (default 0)")
-    c.add_argument("--threads", type=int, help="torch CPU threads (default: torch's; 1 is much faster on an "
-                   "oversubscribed CPU)")
+    c.add_argument("--threads", type=int, help="torch CPU threads (default: one per core that is free at the "
+                   "start, so that a busy neighbour process does not stall every layer)")
     c.add_argument("--config", help="JSON file of settings (keys are flag names)")
     c.add_argument("--quiet", action="store_true", default=None, help="no progress bars or epoch lines")
     c.set_defaults(func=run)
@@ -103,7 +103,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     h.add_argument("--patience", type=int, help="ReduceLROnPlateau patience in epochs (default 20; full batch 500)")
     h.add_argument("--early-stop", type=int, help="early-stop window once lr is minimal (default 40; full batch 1000)")
     h.add_argument("--seed", type=int, help="random seed (default 0)")
-    h.add_argument("--threads", type=int, help="torch CPU threads (default: torch's; 1 is faster on a crowded CPU)")
+    h.add_argument("--threads", type=int, help="torch CPU threads (default: one per core that is free at the start)")
     h.add_argument("--config", help="JSON file of settings (keys are flag names)")
     h.add_argument("--quiet", action="store_true", default=None, help="no progress bars or epoch lines")
     h.set_defaults(func=run)
@@ -111,6 +111,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def _explicit(args: argparse.Namespace, skip=("func", "command", "what", "config")) -> dict:
     return {k: v for k, v in vars(args).items() if k not in skip and v is not None}
+
+
+def _auto_threads(settings) -> None:
+    """Without --threads, a CPU run takes one thread per free core, measured now (:mod:`cvampose.threads`);
+    the count is recorded with the settings, so --resume continues with the same one."""
+    if settings.threads is None and settings.device != "cuda":
+        from cvampose.threads import choose_threads, free_cores
+
+        settings.threads = choose_threads(free=free_cores())
 
 
 def run(args: argparse.Namespace) -> int:
@@ -131,6 +140,7 @@ def run(args: argparse.Namespace) -> int:
         for name in ("store", "out"):
             if not getattr(settings, name):
                 raise CvamInputError(None, name, f"--{name} is required (as a flag or in --config)")
+        _auto_threads(settings)
         from cvampose.train.cvae import train_cvae
 
         summary = train_cvae(settings)
@@ -142,6 +152,7 @@ def run(args: argparse.Namespace) -> int:
     settings = merge_settings(HeadsTrainSettings, explicit, args.config)
     if not settings.run:
         raise CvamInputError(None, "run", "--run is required (as a flag or in --config)")
+    _auto_threads(settings)
     from cvampose.train.heads import train_heads
 
     summary = train_heads(settings)

@@ -1,0 +1,45 @@
+"""Thread choice on a shared CPU: one thread per free core, the passive OpenMP wait set before torch loads."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+from cvampose.threads import choose_threads, free_cores, prefer_passive_wait
+
+
+def test_one_thread_per_free_core_never_below_one():
+    assert choose_threads(cores=2, free=2.0) == 2
+    assert choose_threads(cores=2, free=1.9) == 2
+    assert choose_threads(cores=2, free=1.0) == 1  # one busy neighbour on two cores
+    assert choose_threads(cores=2, free=0.05) == 1
+    assert choose_threads(cores=8, free=5.7) == 6
+    assert choose_threads(cores=4, free=9.0) == 4  # never more than the available cores
+    assert choose_threads(cores=3, free=None) == 3  # unknown load: every core
+
+
+def test_free_cores_is_a_share_of_the_machine():
+    free = free_cores(0.05)
+    assert free is None or 0.0 <= free <= (os.cpu_count() or 1) + 1e-9
+
+
+def test_passive_wait_is_set_before_torch_loads_and_a_users_choice_is_kept():
+    code = ("import os, sys; from cvampose.threads import prefer_passive_wait as p; r = p(); "
+            "print(r, os.environ.get('OMP_WAIT_POLICY'), 'torch' in sys.modules)")
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout
+    assert out.split() == ["True", "PASSIVE", "False"]
+    out = subprocess.run([sys.executable, "-c", code], env={**env, "OMP_WAIT_POLICY": "ACTIVE"},
+                         capture_output=True, text=True, check=True).stdout
+    assert out.split() == ["False", "ACTIVE", "False"]
+    # torch already loaded here: too late to change the policy, so the environment is left alone
+    saved = os.environ.pop("OMP_WAIT_POLICY", None)
+    try:
+        import torch  # noqa: F401
+
+        prefer_passive_wait()
+        assert "OMP_WAIT_POLICY" not in os.environ
+    finally:
+        if saved is not None:
+            os.environ["OMP_WAIT_POLICY"] = saved
