@@ -236,3 +236,28 @@ def test_target_view_renders_the_configured_clean_target(dataset, tmp_path, view
         np.testing.assert_array_equal(st.targets[i], expect)
     with pytest.raises(CvamInputError, match="target-view"):
         PreprocessConfig(size=16, target_view="side").validate()
+
+
+def test_context_training_crops_cut_back_to_the_plain_crops(dataset, tmp_path):
+    """--context 1.5: train crops are stored as 1.5x squares (24 px for 16), val stays plain; the loader's
+    un-jittered window of each train crop is the plain crop of its box, and crop targets follow the input."""
+    import dataclasses
+
+    from cvampose.data.jitter import context_box
+    from cvampose.data.loader import CropDataset
+
+    cfg = dataclasses.replace(CFG, context=1.5, target_view="crop")
+    mans = preprocess_gt(dataset, "train_pbr", tmp_path / "store", config=cfg, workers=1, progress=False)
+    tr, va = CropStore(tmp_path / "store/train"), CropStore(tmp_path / "store/val")
+    assert mans["train"]["context"] == 1.5 and mans["val"]["context"] == 1.0
+    assert tr.inputs.shape[1:] == (24, 24, 3) and tr.targets.shape[1:] == (24, 24, 3) and tr.size == 16
+    assert va.inputs.shape[1:] == (16, 16, 3)
+    ds = CropDataset(tr)
+    batch = ds[list(range(len(tr)))]
+    assert batch["image"].shape[1:] == (3, 16, 16) and batch["target"].shape[1:] == (3, 16, 16)
+    for i in range(len(tr)):
+        im = int(tr.meta["im_id"][i])
+        np.testing.assert_array_equal(tr.inputs[i], crop_and_resize(_image(im), context_box(tr.meta["bbox"][i], 1.5), 24))
+        plain = crop_and_resize(_image(im), tr.meta["bbox"][i], 16).astype(np.float32)
+        # bilinear resampling of a 24 px context at the 16 px window: close to the direct (bicubic) crop
+        assert np.abs(batch["image"][i].permute(1, 2, 0).numpy() * 255 - plain).mean() < 25

@@ -45,6 +45,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--target-view", choices=["allocentric", "camera", "crop"], default="allocentric",
                    help="clean target: allocentric (default; centred, at the rotation the crop shows), camera "
                    "(centred, at R_m2c as the published code) or crop (pixel-aligned with the input crop)")
+    p.add_argument("--context", type=float, default=1.0, metavar="F",
+                   help="store training crops as the square of F x the box side (e.g. 1.5), so that `train cvae "
+                   "--jitter-shift/--jitter-scale` can cut them with jittered boxes (default 1: plain crops)")
     p.add_argument("--no-targets", action="store_true", help="do not render clean targets (quick looks only)")
     p.add_argument("--workers", type=int, default=None, metavar="N", help="processes (default: all cores)")
     p.add_argument("--overwrite", action="store_true", help="rebuild even if a finished store has these settings")
@@ -77,6 +80,7 @@ def run(args: argparse.Namespace) -> int:
         targets=not args.no_targets,
         target_supersample=args.target_supersample,
         target_view=args.target_view,
+        context=args.context,
     )
     objects = _parse_objects(args.objects)
     common = dict(objects=objects, config=config, workers=args.workers, progress=not args.quiet,

@@ -62,6 +62,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--pose-weight", type=float, metavar="W",
                    help="train small pose heads on mu with the CVAE and add W x their L1 loss (default 0: the "
                    "published two-stage method)")
+    c.add_argument("--jitter-shift", type=float, metavar="S",
+                   help="move each training box's centre by N(0, S x its side) (default 0; needs a store made with "
+                   "preprocess --context); match S to the detector's box error")
+    c.add_argument("--jitter-scale", type=float, metavar="S",
+                   help="scale each training box's sides by exp(N(0, S)) (default 0; needs --context crops)")
     c.add_argument("--seed", type=int, help="random seed (default 0)")
     c.add_argument("--threads", type=int, help="torch CPU threads (default: one per core that is free at the "
                    "start, so that a busy neighbour process does not stall every layer)")

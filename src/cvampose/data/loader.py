@@ -34,9 +34,16 @@ class CropDataset(torch.utils.data.Dataset):
     its generator is seeded with ``seed`` (+ the DataLoader worker id), so runs are reproducible.
     """
 
-    def __init__(self, store: CropStore | str | os.PathLike, augment: Augment | None = None, seed: int = 0):
+    def __init__(self, store: CropStore | str | os.PathLike, augment: Augment | None = None, seed: int = 0,
+                 jitter=None):
         self.store = store if isinstance(store, CropStore) else CropStore(store)
         self.augment = augment
+        self.jitter = jitter if jitter is not None and jitter.enabled else None
+        if self.jitter is not None and self.store.context <= 1.0:
+            from cvampose.errors import CvamInputError
+
+            raise CvamInputError(self.store.path / "manifest.json", "context",
+                                 "box jitter needs context crops: preprocess the training split with --context 1.5")
         self.seed = int(seed)
         self._generator: torch.Generator | None = None
         self._generator_worker: int | None = None
@@ -91,20 +98,40 @@ class CropDataset(torch.utils.data.Dataset):
         inverse = np.empty_like(order)
         inverse[order] = np.arange(order.size)
         out: dict[str, torch.Tensor] = {}
+        t_idx = torch.from_numpy(idx)
+        for key, col in self._cols.items():
+            out[key] = col[t_idx]
         image = _to_chw_float(self.store.inputs[sorted_idx], inverse)
+        target = _to_chw_float(self.store.targets[sorted_idx], inverse) if self.store.targets is not None else None
+        if self.store.input_size != self.store.size:
+            image, target, out["bbox"] = self._cut(image, target, out["bbox"])
         if self.augment is not None and image.shape[0]:
             image = self.augment(image, self._get_generator())
         out["image"] = image
-        if self.store.targets is not None:
-            out["target"] = _to_chw_float(self.store.targets[sorted_idx], inverse)
-        t_idx = torch.from_numpy(idx)
+        if target is not None:
+            out["target"] = target
         labels = self._label_index[t_idx]
         out["label"] = self._eye[labels.clamp(min=0)] if self.num_labels else torch.zeros(len(idx), 0)
         out["label_index"] = labels
-        for key, col in self._cols.items():
-            out[key] = col[t_idx]
         out["index"] = t_idx.clone()
         return out
+
+    def _cut(self, image: torch.Tensor, target: torch.Tensor | None, bbox: torch.Tensor):
+        """The network's input (and a context-sized target) cut from context crops: the store box's own
+        square, or with a jitter a randomly moved and scaled one; returns (image, target, window boxes)."""
+        from cvampose.data.jitter import clamp_to_context, cut_windows
+
+        st = self.store
+        store_box = bbox.double().numpy()
+        if self.jitter is None:
+            window, snap = store_box, True
+        else:
+            window = clamp_to_context(self.jitter(bbox.double(), self._get_generator()).numpy(), store_box, st.context)
+            snap = False
+        image = cut_windows(image, store_box, window, st.context, st.size, snap)
+        if target is not None and st.target_size != st.size:
+            target = cut_windows(target, store_box, window, st.context, st.size, snap)
+        return image, target, torch.from_numpy(window).to(bbox.dtype)
 
     def _get_generator(self) -> torch.Generator:
         info = torch.utils.data.get_worker_info()

@@ -58,6 +58,10 @@ class PreprocessConfig:
     published code) or ``crop`` (the object alone, pixel-aligned with the input crop). See _render_target."""
     target_supersample: int = 2
     """Targets are ray cast at ``size * target_supersample`` px, then resized (anti-aliasing; 1 is ~3x faster)."""
+    context: float = 1.0
+    """Training crops cover the square of ``context`` × the box side, at round(context × size) px, so that
+    training can cut its input with a jittered box (:mod:`cvampose.data.jitter`); 1 = plain crops. Val and
+    test crops are always plain crops of their box."""
 
     def validate(self) -> None:
         """Raise CvamInputError for values that make no sense."""
@@ -75,6 +79,10 @@ class PreprocessConfig:
             raise CvamInputError(None, "--target-view", f"expected one of {TARGET_VIEWS}, got {self.target_view!r}")
         if int(self.target_supersample) != self.target_supersample or not 1 <= self.target_supersample <= 4:
             raise CvamInputError(None, "--target-supersample", f"expected 1..4, got {self.target_supersample}")
+        if not 1.0 <= float(self.context) <= 3.0:
+            raise CvamInputError(None, "--context", f"expected 1..3, got {self.context}")
+        if self.context > 1.0 and self.border != "pad":
+            raise CvamInputError(None, "--context", "context crops need --border pad (a clipped square cannot be re-cut)")
         if self.limit_per_object is not None and self.limit_per_object < 1:
             raise CvamInputError(None, "--limit-per-object", f"expected >= 1, got {self.limit_per_object}")
 
@@ -144,7 +152,7 @@ def preprocess_gt(
         per_object = Counter(int(o) for o in rows["obj_id"][keep])
         skipped = dict(plan.skipped + failed)
         manifest = dict(base, split=s, per_object={str(o): per_object.get(o, 0) for o in objects},
-                        skipped=skipped, ignored=dict(plan.ignored))
+                        skipped=skipped, ignored=dict(plan.ignored), context=_split_context(config, s))
         writer.finalize(rows, manifest, keep)
         manifests[s] = read_manifest(out / s)
     return manifests
@@ -492,15 +500,23 @@ def _work(task) -> tuple[list[tuple[str, int, str | None]], tuple[int, int] | No
         return [(s, slot, "unreadable_image") for s, slot, *_ in items], None
     wh = (int(rgb.shape[1]), int(rgb.shape[0]))
     for s, slot, bbox, obj_id, pose in items:
+        context = _split_context(cfg, s)
+        if context > 1.0:
+            from cvampose.data.jitter import context_box, context_size
+
+            box, side = context_box(bbox, context), context_size(cfg["size"], context)
+        else:
+            box, side = bbox, cfg["size"]
         try:
-            crop = crop_and_resize(rgb, bbox, cfg["size"], cfg["border"], cfg["interpolation"])
+            check_box(bbox, wh)
+            crop = crop_and_resize(rgb, box, side, cfg["border"], cfg["interpolation"])
         except CropError as exc:
             status.append((s, slot, exc.reason))
             continue
         inputs, targets = _W["slots"][s]
         inputs[slot] = crop
         if targets is not None and pose is not None:
-            targets[slot] = _render_target(obj_id, pose, bbox, cfg)
+            targets[slot] = _render_target(obj_id, pose, box, dict(cfg, size=side) if cfg["target_view"] == "crop" else cfg)
         status.append((s, slot, None))
     return status, wh
 
@@ -539,7 +555,8 @@ def _execute(plan: _Plan, dataset, out: Path, config: PreprocessConfig, workers:
         import cvampose.bop.models  # noqa: F401
     import cvampose.bop.images  # noqa: F401
 
-    writers = {s: StoreWriter(out / s, len(plan.rows[s]["obj_id"]), config.size, with_targets) for s in plan.splits}
+    writers = {s: StoreWriter(out / s, len(plan.rows[s]["obj_id"]), config.size, with_targets,
+                              *_stored_sizes(config, s)) for s in plan.splits}
     slot_paths = {}
     for s, w in writers.items():
         i, t = w.partial_paths()
@@ -575,6 +592,21 @@ def _execute(plan: _Plan, dataset, out: Path, config: PreprocessConfig, workers:
     finally:
         bar.close()
     return {s: (plan.rows[s], keep[s], failed[s], writers[s]) for s in plan.splits}
+
+
+def _split_context(config: PreprocessConfig | dict, split: str) -> float:
+    """The context factor of a store split's crops: the configured one for ``train``, 1 elsewhere."""
+    context = float(config["context"] if isinstance(config, dict) else config.context)
+    return context if split == TRAIN else 1.0
+
+
+def _stored_sizes(config: PreprocessConfig, split: str) -> tuple[int, int]:
+    """(input side, target side) in px of a split's stored crops: context crops for a ``train`` split with
+    ``context`` > 1, and pixel-aligned (``crop``) targets over the same squares."""
+    from cvampose.data.jitter import context_size
+
+    side = context_size(config.size, _split_context(config, split))
+    return side, side if config.target_view == "crop" else int(config.size)
 
 
 def _n_workers(workers: int | None, n_tasks: int) -> int:

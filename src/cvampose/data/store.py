@@ -75,7 +75,11 @@ def read_manifest(split_dir: str | os.PathLike) -> dict | None:
 class CropStore:
     """A finished crop store split, opened read-only: ``.inputs`` / ``.targets`` are memmaps of
     (N,S,S,3) uint8 (``targets`` is None for test), ``.meta`` a dict of in-memory arrays of length N,
-    ``.manifest`` the JSON dict, ``.objects`` the obj ids in label order, ``.size`` the crop side."""
+    ``.manifest`` the JSON dict, ``.objects`` the obj ids in label order, ``.size`` the network's crop side.
+
+    A training split made with ``preprocess --context F`` stores context crops (``.context`` F > 1,
+    ``.input_size`` round(F·size) px; :mod:`cvampose.data.jitter`) and, for ``crop`` targets, targets over the
+    same squares (``.target_size``); :class:`~cvampose.data.loader.CropDataset` cuts the network's input."""
 
     def __init__(self, path: str | os.PathLike):
         self.path = Path(path)
@@ -94,9 +98,12 @@ class CropStore:
                 raise CvamInputError(self.path / MANIFEST, key, "missing key")
         self.objects: list[int] = [int(o) for o in manifest["objects"]]
         self.size: int = int(manifest["size"])
+        self.context: float = float(manifest.get("context", 1.0))
+        self.input_size: int = int(manifest.get("input_size", self.size))
+        self.target_size: int = int(manifest.get("target_size", self.size))
         n = int(manifest["count"])
-        self.inputs = self._open(INPUTS, n)
-        self.targets = self._open(TARGETS, n) if (self.path / TARGETS).is_file() else None
+        self.inputs = self._open(INPUTS, n, self.input_size)
+        self.targets = self._open(TARGETS, n, self.target_size) if (self.path / TARGETS).is_file() else None
         meta_path = self.path / META
         if not meta_path.is_file():
             raise CvamInputError(meta_path, None, "missing file of a finished store")
@@ -108,7 +115,7 @@ class CropStore:
             if len(self.meta[name]) != n:
                 raise CvamInputError(meta_path, name, f"has {len(self.meta[name])} rows, manifest count is {n}")
 
-    def _open(self, name: str, n: int) -> np.ndarray:
+    def _open(self, name: str, n: int, side: int) -> np.ndarray:
         path = self.path / name
         if not path.is_file():
             raise CvamInputError(path, None, "missing file of a finished store")
@@ -116,7 +123,7 @@ class CropStore:
             arr = np.load(path, mmap_mode="r", allow_pickle=False)
         except ValueError as exc:
             raise CvamInputError(path, None, f"not a readable .npy array ({exc})") from None
-        expected = (n, self.size, self.size, 3)
+        expected = (n, side, side, 3)
         if arr.shape != expected or arr.dtype != np.uint8:
             raise CvamInputError(path, None, f"shape {arr.shape} {arr.dtype}, expected {expected} uint8")
         return arr
@@ -145,14 +152,16 @@ class StoreWriter:
     complete), then removes the old arrays. Workers fill slots through :func:`open_slots`.
     """
 
-    def __init__(self, path: str | os.PathLike, n: int, size: int, with_targets: bool):
+    def __init__(self, path: str | os.PathLike, n: int, size: int, with_targets: bool,
+                 input_size: int | None = None, target_size: int | None = None):
         self.path = Path(path)
         self.n, self.size, self.with_targets = int(n), int(size), bool(with_targets)
+        self.sides = {INPUTS: int(input_size or size), TARGETS: int(target_size or size)}
         clear_split(self.path)
         self.path.mkdir(parents=True, exist_ok=True)
-        shape = (self.n, self.size, self.size, 3)
         names = [INPUTS, TARGETS] if with_targets else [INPUTS]
         for name in names:
+            shape = (self.n, self.sides[name], self.sides[name], 3)
             mm = np.lib.format.open_memmap(self.path / _PARTIAL[name], mode="w+", dtype=np.uint8, shape=shape)
             del mm  # zero-filled file on disk; workers reopen it
 
@@ -195,6 +204,10 @@ class StoreWriter:
         manifest = dict(manifest)
         manifest["count"] = n_out
         manifest["size"] = self.size
+        if self.sides[INPUTS] != self.size:
+            manifest["input_size"] = self.sides[INPUTS]
+        if self.with_targets and self.sides[TARGETS] != self.size:
+            manifest["target_size"] = self.sides[TARGETS]
         manifest["has_targets"] = self.with_targets
         manifest.setdefault("format_version", FORMAT_VERSION)
         manifest.setdefault("created", _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"))

@@ -46,6 +46,8 @@ class CvaeTrainSettings:
     bootstrap: float = 0.25  # training reconstruction keeps the largest fraction of pixel errors
     grad_clip: float | None = None  # global gradient-norm clip (None: off, as published)
     pose_weight: float = 0.0  # weight of the pose heads' loss on mu during CVAE training (0: published two-stage)
+    jitter_shift: float = 0.0  # std of the training box's centre shift, fraction of its side (needs --context crops)
+    jitter_scale: float = 0.0  # std of the log of the training box's side scale (needs --context crops)
     seed: int = 0
     threads: int | None = None  # torch CPU threads (None: torch's default)
     quiet: bool = False

@@ -102,6 +102,18 @@ def _pose_setup(settings: CvaeTrainSettings, train_store, cvae, num_labels: int)
             "record": pose_heads_record(model, settings.pose_weight, targets.coding)}
 
 
+def _box_jitter(settings: CvaeTrainSettings):
+    """The training box jitter of the settings (:class:`cvampose.data.jitter.BoxJitter`), or None when off."""
+    from cvampose.data.jitter import BoxJitter
+
+    for name in ("jitter_shift", "jitter_scale"):
+        v = getattr(settings, name)
+        if not (isinstance(v, (int, float)) and 0 <= v <= 1):
+            raise CvamInputError(None, name.replace("_", "-"), f"must be a number in 0..1, got {v!r}")
+    jitter = BoxJitter(float(settings.jitter_shift), float(settings.jitter_scale))
+    return jitter if jitter.enabled else None
+
+
 def _with_pose_targets(batches, pose: dict[str, Any] | None):
     """The loader's batches, with the pose heads' inputs and targets added when pose-aware."""
     if pose is None:
@@ -211,8 +223,10 @@ def train_cvae(settings: CvaeTrainSettings, progress: bool = True) -> dict[str, 
         val_ds = CropDataset(val_store, augment=None)
         val_idx = list(range(ctx.rank, len(val_ds), ctx.world_size))
 
+        jitter = _box_jitter(settings)
+
         def train_batches(epoch: int):
-            ds = CropDataset(train_store, augment=augment, seed=settings.seed * 100_003 + epoch)
+            ds = CropDataset(train_store, augment=augment, seed=settings.seed * 100_003 + epoch, jitter=jitter)
             if ctx.enabled:
                 sampler = torch.utils.data.DistributedSampler(ds, num_replicas=ctx.world_size, rank=ctx.rank,
                                                               shuffle=True, seed=settings.seed, drop_last=False)
