@@ -43,3 +43,14 @@ def test_passive_wait_is_set_before_torch_loads_and_a_users_choice_is_kept():
     finally:
         if saved is not None:
             os.environ["OMP_WAIT_POLICY"] = saved
+
+
+def test_bf16_is_native_only_with_the_cpu_flags(tmp_path):
+    from cvampose.hardware import cpu_flags, native_bf16
+
+    info = tmp_path / "cpuinfo"
+    info.write_text("processor\t: 0\nflags\t\t: fpu sse avx2 avx512f avx512bw\n")
+    assert "avx512f" in cpu_flags(info) and not native_bf16("cpu", cpu_flags(info))
+    info.write_text("processor\t: 0\nflags\t\t: fpu avx512f amx_bf16 amx_tile\n")
+    assert native_bf16("cpu", cpu_flags(info))
+    assert cpu_flags(tmp_path / "missing") == set()

@@ -25,13 +25,14 @@ class DemoSettings:
     """What the demo runs; ``quick`` is the tiny version used by the end-to-end test."""
 
     synth_preset: str = "demo"
+    train_images: int | None = None  # synthetic training images (None: the preset's, 5,000 for demo)
     cvae_preset: str = "compact"
     cvae_epochs: int = 16  # ~45 s each (32k crops) with bf16, no augmentation: the whole demo stays under 20 minutes
     # The paper's lr 1e-4 and bootstrapped loss are tuned for ~1000 epochs on a GPU; in the CPU budget of the
     # demo the plain sum with lr 1e-3 reaches a lower validation loss (measured on the val split; see README).
     cvae_lr: float = 1e-3
     cvae_bootstrap: float = 1.0  # fraction of pixels in the training loss: 1.0 = plain sum
-    bf16: bool = True  # bfloat16 autocast: several times faster than fp32 on this CPU (AMX)
+    bf16: bool | None = None  # bfloat16 autocast; None: where it is native (AMX/AVX512_BF16; emulated it is slower)
     # Clean targets pixel-aligned with the input crop: on the val split the latent's same-object nearest
     # neighbour rotation error fell from 71° to 62° at equal training time, and the val loss kept falling
     # where the centred targets overfit after ~10 epochs without augmentation (README, "Demo diagnosis").
@@ -51,7 +52,10 @@ class DemoSettings:
 
     def cvae_flags(self) -> list[str]:
         """Training flags of `cvampose train cvae` beyond store/out/preset/epochs."""
-        return (["--lr", str(self.cvae_lr), "--bootstrap", str(self.cvae_bootstrap)] + (["--bf16"] if self.bf16 else [])
+        from cvampose.hardware import native_bf16
+
+        bf16 = native_bf16("cpu") if self.bf16 is None else self.bf16
+        return (["--lr", str(self.cvae_lr), "--bootstrap", str(self.cvae_bootstrap)] + (["--bf16"] if bf16 else [])
                 + ([] if self.augment else ["--no-augment"]) + ["--grad-clip", str(self.grad_clip)])
 
 
@@ -67,7 +71,8 @@ def demo_stages(out: Path, settings: DemoSettings) -> list[Stage]:
     csv = {m: run / "results" / f"{m}_{DATASET_NAME}-test.csv" for m in ("cvam", "lut")}
     evals = {m: run / "eval" / f"{m}.json" for m in ("cvam", "lut")}
     stages = [
-        Stage("synth", ["synth", str(dataset), "--preset", settings.synth_preset, "--seed", str(settings.seed)],
+        Stage("synth", ["synth", str(dataset), "--preset", settings.synth_preset, "--seed", str(settings.seed),
+                        *([] if settings.train_images is None else ["--train-images", str(settings.train_images)])],
               (detections, dataset / "test_targets_bop19.json")),
         Stage("preprocess-train", ["preprocess", str(dataset), "--split", "train_pbr", "--out", str(store),
                                    "--size", str(size), "--target-view", settings.target_view],

@@ -1,0 +1,34 @@
+"""What the compute device does fast: whether bfloat16 is native (and so worth autocasting to).
+
+On CPUs without bf16 instructions (no AMX, no AVX512_BF16: e.g. Skylake/Cascade Lake Xeons) torch emulates
+bf16 and autocast makes the compact preset's training step ~1.4x *slower* than fp32 (measured here: 79 vs
+113 crops/s), while on AMX CPUs it is several times faster; so the demo autocasts only where it is native.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
+
+
+def cpu_flags(cpuinfo: str | Path = "/proc/cpuinfo") -> set[str]:
+    """The CPU's feature flags (empty where /proc/cpuinfo is missing)."""
+    try:
+        text = Path(cpuinfo).read_text()
+    except OSError:
+        return set()
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            return set(line.split(":", 1)[1].split())
+    return set()
+
+
+def native_bf16(device: str = "cpu", flags: set[str] | None = None) -> bool:
+    """True where bf16 arithmetic is native: a CUDA GPU that supports it, or a CPU with AMX/AVX512_BF16."""
+    if device == "cuda":
+        import torch
+
+        return bool(torch.cuda.is_available() and torch.cuda.is_bf16_supported())
+    flags = cpu_flags() if flags is None else flags
+    return any(f in flags for f in BF16_CPU_FLAGS)
