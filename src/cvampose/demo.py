@@ -54,7 +54,9 @@ class DemoSettings:
         """Training flags of `cvampose train cvae` beyond store/out/preset/epochs."""
         from cvampose.hardware import native_bf16
 
-        bf16 = native_bf16("cpu") if self.bf16 is None else self.bf16
+        import torch
+
+        bf16 = native_bf16("cuda" if torch.cuda.is_available() else "cpu") if self.bf16 is None else self.bf16
         return (["--lr", str(self.cvae_lr), "--bootstrap", str(self.cvae_bootstrap)] + (["--bf16"] if bf16 else [])
                 + ([] if self.augment else ["--no-augment"]) + ["--grad-clip", str(self.grad_clip)])
 
