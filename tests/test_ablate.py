@@ -32,3 +32,14 @@ def test_quick_label_embedding_ablation_writes_table(tmp_path, capsys):
     out = capsys.readouterr().out
     for row in ("AR_VSD", "AR_MSSD", "AR_MSPD"):
         assert row in out
+
+
+def test_pose_weight_ablation_compares_the_published_two_stage_run_with_the_demo():
+    plan = plan_ablation("pose-weight", Path("/tmp/never-written"), None, DemoSettings())
+    labels = list(plan.evals)
+    assert labels[0].startswith("W=0") and any("(demo)" in lbl for lbl in labels)
+    demo_label = next(lbl for lbl in labels if "(demo)" in lbl)
+    assert plan.evals[demo_label] == Path("/tmp/never-written/run/eval/cvam.json")  # the demo's own run
+    w0 = next(s for s in plan.stages if s.name.startswith("pose-weight/") and s.name.endswith("train-cvae"))
+    i = len(w0.argv) - 1 - w0.argv[::-1].index("--pose-weight")
+    assert w0.argv[i + 1] == "0"  # typed after the demo's flags: the last --pose-weight wins

@@ -43,6 +43,8 @@ class DemoSettings:
     # Gradient norms run ~300-470 late in training; clipping at ~3x that bounds a bad step (one run without
     # it blew up at epoch 19 of 32: train KL 12,335 for an epoch, best val loss stuck at epoch 17).
     grad_clip: float = 1000.0
+    # Pose-aware code (beyond the paper): small pose heads on mu trained with the CVAE (README, "Demo diagnosis").
+    pose_weight: float = 100.0
     heads_epochs: int = 100  # minibatches of 1024 on 32k crops: the val error flattened by epoch ~90 (demo data)
     seed: int = 0
 
@@ -58,7 +60,8 @@ class DemoSettings:
 
         bf16 = native_bf16("cuda" if torch.cuda.is_available() else "cpu") if self.bf16 is None else self.bf16
         return (["--lr", str(self.cvae_lr), "--bootstrap", str(self.cvae_bootstrap)] + (["--bf16"] if bf16 else [])
-                + ([] if self.augment else ["--no-augment"]) + ["--grad-clip", str(self.grad_clip)])
+                + ([] if self.augment else ["--no-augment"]) + ["--grad-clip", str(self.grad_clip)]
+                + ["--pose-weight", str(self.pose_weight)])
 
 
 def demo_stages(out: Path, settings: DemoSettings) -> list[Stage]:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-NAMES = ("label-embedding", "alpha", "latent-dim")
+NAMES = ("label-embedding", "alpha", "latent-dim", "pose-weight")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
