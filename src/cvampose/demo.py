@@ -27,7 +27,7 @@ class DemoSettings:
     synth_preset: str = "demo"
     train_images: int | None = None  # synthetic training images (None: the preset's, 5,000 for demo)
     cvae_preset: str = "compact"
-    cvae_epochs: int = 16  # ~45 s each (32k crops) with bf16, no augmentation: the whole demo stays under 20 minutes
+    cvae_epochs: int = 3  # ~210 s each (32k crops, fp32, 2 Skylake cores): the whole demo stays near 20 minutes
     # The paper's lr 1e-4 and bootstrapped loss are tuned for ~1000 epochs on a GPU; in the CPU budget of the
     # demo the plain sum with lr 1e-3 reaches a lower validation loss (measured on the val split; see README).
     cvae_lr: float = 1e-3
@@ -44,8 +44,8 @@ class DemoSettings:
     # it blew up at epoch 19 of 32: train KL 12,335 for an epoch, best val loss stuck at epoch 17).
     grad_clip: float = 1000.0
     # Pose-aware code (beyond the paper): small pose heads on mu trained with the CVAE (README, "Demo diagnosis").
-    pose_weight: float = 100.0
-    heads_epochs: int = 100  # minibatches of 1024 on 32k crops: the val error flattened by epoch ~90 (demo data)
+    pose_weight: float = 0.0
+    heads_epochs: int = 80  # minibatches of 1024 on 32k crops: the val error flattened by epoch ~90 (demo data)
     seed: int = 0
 
     @classmethod
