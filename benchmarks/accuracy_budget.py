@@ -1,6 +1,6 @@
 """What more compute buys: the demo pipeline at several budgets, AR of CVAM-Pose and of the LUT against minutes.
 
-A budget b scales the demo's synthetic training images (5,000 × b) at the demo's epochs, so synthesis,
+A budget b scales the demo's synthetic training images (b × the demo's 2,500) at the demo's epochs, so synthesis,
 cropping and every CVAE epoch scale together with b (the test split is the same at every budget: the
 generator draws it independently of the training images). Each budget runs as `cvampose demo` does, in
 ``DIR/b<b>/`` (resumable: finished stages are skipped), with ``--demo-dir`` reusing an existing demo folder
@@ -19,19 +19,19 @@ import shutil
 import sys
 from pathlib import Path
 
-DEMO_TRAIN_IMAGES = 5000
 
 
 def run_budget(out: Path, budget: float, demo_dir: Path | None) -> dict:
     """One budget's demo run (or the existing demo folder for b = 1); returns its budget.json row."""
     from cvampose.demo import DemoSettings, run_demo
 
-    settings = dataclasses.replace(DemoSettings(), train_images=int(round(DEMO_TRAIN_IMAGES * budget)))
+    base = DemoSettings()
+    settings = dataclasses.replace(base, train_images=int(round(base.train_images * budget)))
     folder = out / f"b{budget:g}"
     if demo_dir is not None and budget == 1.0:
         folder = demo_dir
         summary_path = demo_dir / "summary.json"
-        summary = json.loads(summary_path.read_text()) if summary_path.is_file() else run_demo(demo_dir, DemoSettings())
+        summary = json.loads(summary_path.read_text()) if summary_path.is_file() else run_demo(demo_dir, base)
     else:
         summary = run_demo(folder, settings)
     row = {"budget": budget, "train_images": settings.train_images, "folder": str(folder),

@@ -25,7 +25,9 @@ class DemoSettings:
     """What the demo runs; ``quick`` is the tiny version used by the end-to-end test."""
 
     synth_preset: str = "demo"
-    train_images: int | None = None  # synthetic training images (None: the preset's, 5,000 for demo)
+    # Synthetic training images (None: the preset's 5,000). 2,500 keeps the demo near 20 minutes on a 2-core
+    # Skylake Xeon without bf16, where synthesis alone runs at ~11 images/s (README, "Figures measured here").
+    train_images: int | None = 2500
     cvae_preset: str = "compact"
     cvae_epochs: int = 3  # ~210 s each (32k crops, fp32, 2 Skylake cores): the whole demo stays near 20 minutes
     # The paper's lr 1e-4 and bootstrapped loss are tuned for ~1000 epochs on a GPU; in the CPU budget of the
