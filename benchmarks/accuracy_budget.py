@@ -19,16 +19,23 @@ import shutil
 import sys
 from pathlib import Path
 
+PRESET_TRAIN_IMAGES = 5000  # `synth --preset demo` without --train-images (what older demo folders used)
 
 
-def run_budget(out: Path, budget: float, demo_dir: Path | None) -> dict:
+def run_budget(out: Path, budget: float, demo_dir: Path | None, reuse: dict[float, Path]) -> dict:
     """One budget's demo run (or the existing demo folder for b = 1); returns its budget.json row."""
     from cvampose.demo import DemoSettings, run_demo
 
     base = DemoSettings()
     settings = dataclasses.replace(base, train_images=int(round(base.train_images * budget)))
     folder = out / f"b{budget:g}"
-    if demo_dir is not None and budget == 1.0:
+    reused = reuse.get(budget)
+    if reused is not None:  # a finished demo folder run with these settings (e.g. earlier, by hand)
+        folder = reused
+        summary = json.loads((reused / "summary.json").read_text())
+        if (summary["settings"].get("train_images") or PRESET_TRAIN_IMAGES) != settings.train_images:
+            raise SystemExit(f"accuracy_budget: {reused}: its train_images differ from budget {budget:g}")
+    elif demo_dir is not None and budget == 1.0:
         folder = demo_dir
         summary_path = demo_dir / "summary.json"
         summary = json.loads(summary_path.read_text()) if summary_path.is_file() else run_demo(demo_dir, base)
@@ -75,6 +82,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", required=True)
     ap.add_argument("--budgets", default="0.5,1,2", help="comma-separated multiples of the demo's budget")
     ap.add_argument("--demo-dir", help="an existing (or to be made) `cvampose demo` folder used as the 1x point")
+    ap.add_argument("--reuse", action="append", default=[], metavar="B=DIR",
+                    help="take budget B from a finished demo folder DIR (its summary.json) instead of running it")
     args = ap.parse_args(argv)
     try:
         budgets = sorted(float(b) for b in args.budgets.split(","))
@@ -83,7 +92,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    rows = [run_budget(out, b, Path(args.demo_dir) if args.demo_dir else None) for b in budgets]
+    reuse = {float(k): Path(v) for k, v in (item.split("=", 1) for item in args.reuse)}
+    budgets = sorted(set(budgets) | set(reuse))
+    rows = [run_budget(out, b, Path(args.demo_dir) if args.demo_dir else None, reuse) for b in budgets]
     from cvampose.fileio import write_json
 
     write_json(out / "budget.json", {"budgets": rows})
