@@ -41,6 +41,13 @@ MODELS_INFO_JSON = """{
 TARGETS_JSON = '[{"im_id": 3, "inst_count": 1, "obj_id": 1, "scene_id": 2}, {"im_id": 0, "inst_count": 2, "obj_id": 5, "scene_id": 2}]'
 
 
+def _random_rotation(rng):
+    """A random proper rotation (QR of a Gaussian matrix, det +1), with float64 round-off in every digit."""
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    q = q * np.sign(np.diag(r))
+    return q if np.linalg.det(q) > 0 else -q
+
+
 def _write(tmp_path, name, text):
     p = tmp_path / name
     p.write_text(text)
@@ -113,8 +120,8 @@ def test_scene_gt_reads_round_trips_and_sorts_keys(tmp_path):
 
     rng = np.random.default_rng(0)
     poses = {
-        10: [GtPose(3, rng.normal(size=(3, 3)), rng.normal(size=3) * 1000)],
-        2: [GtPose(1, rng.normal(size=(3, 3)), rng.normal(size=3)), GtPose(2, np.eye(3), np.zeros(3))],
+        10: [GtPose(3, _random_rotation(rng), rng.normal(size=3) * 1000 + [0, 0, 5000])],
+        2: [GtPose(1, _random_rotation(rng), rng.normal(size=3) + [0, 0, 9]), GtPose(2, np.eye(3), np.array([0, 0, 1.0]))],
     }
     q1, q2 = tmp_path / "a.json", tmp_path / "b.json"
     files.write_scene_gt(q1, poses)

@@ -10,13 +10,20 @@ from cvampose.errors import CvamInputError
 ROW = "2,3,1,0.9,1 0 0 0 1 0 0 0 1,10.5 -20 800,0.25"
 
 
+def _random_rotation(rng):
+    """A random proper rotation (QR of a Gaussian matrix), full float64 digits."""
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    q = q * np.sign(np.diag(r))
+    return q if np.linalg.det(q) > 0 else -q
+
+
 def test_round_trip_bit_for_bit(tmp_path):
     rng = np.random.default_rng(0)
     ests = []
     for i in range(50):
-        ests.append(PoseEstimate(2, i // 3, 1 + i % 4, float(rng.random()), rng.normal(size=(3, 3)),
+        ests.append(PoseEstimate(2, i // 3, 1 + i % 4, float(rng.random()), _random_rotation(rng),
                                  rng.normal(size=3) * 1e3, float(rng.random() * 1e-3)))
-    ests.append(PoseEstimate(0, 0, 1, 1e-300, np.full((3, 3), 1 / 3), np.array([1e20, -0.0, 5e-324]), -1.0))
+    ests.append(PoseEstimate(0, 0, 1, 1e-300, np.array([[1, -0.0, 5e-324], [0, 1, 1e-300], [-5e-324, 0, 1.0]]), np.array([1e20, -0.0, 5e-324]), -1.0))
     p = tmp_path / "r.csv"
     write_results_csv(p, ests)
     assert p.read_text().splitlines()[0] == HEADER

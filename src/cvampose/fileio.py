@@ -53,17 +53,41 @@ def save_npy(path: str | os.PathLike, array: np.ndarray) -> None:
         np.save(tmp, array, allow_pickle=False)
 
 
+MAX_JSON_BYTES = 2_000_000_000
+"""Largest JSON file read (a bound on what an input can make us allocate)."""
+
+
+def load_json(path: str | os.PathLike) -> Any:
+    """Parse any JSON file; a missing file, a folder, non-UTF-8 bytes, bad syntax, nesting too deep or a
+    number too long to convert is a CvamInputError naming the file (and the position where known)."""
+    path = Path(path)
+    try:
+        if path.stat().st_size > MAX_JSON_BYTES:
+            raise CvamInputError(path, None, f"larger than {MAX_JSON_BYTES} bytes; not a JSON file of this format")
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise CvamInputError(path, None, "file not found") from None
+    except (IsADirectoryError, NotADirectoryError):
+        raise CvamInputError(path, None, "is a folder (or under a file), expected a JSON file") from None
+    except PermissionError:
+        raise CvamInputError(path, None, "cannot read it (permission denied)") from None
+    except UnicodeDecodeError as exc:
+        raise CvamInputError(path, None, f"not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise CvamInputError(path, f"line {exc.lineno} column {exc.colno}", f"invalid JSON: {exc.msg}") from None
+    except RecursionError:
+        raise CvamInputError(path, None, "invalid JSON: nested too deeply") from None
+    except ValueError as exc:  # e.g. an integer literal longer than Python's 4,300-digit conversion limit
+        raise CvamInputError(path, None, f"invalid JSON: {str(exc).splitlines()[0][:120]}") from None
+
+
 def read_json(path: str | os.PathLike) -> dict[str, Any]:
     """Read a JSON object (a run's config, a settings file); missing file or bad JSON is a CvamInputError."""
-    path = Path(path)
-    if not path.is_file():
-        raise CvamInputError(path, None, "file not found")
-    try:
-        obj = json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
-        raise CvamInputError(path, None, f"invalid JSON ({exc.msg} at line {exc.lineno})") from None
+    obj = load_json(path)
     if not isinstance(obj, dict):
-        raise CvamInputError(path, None, "expected a JSON object")
+        raise CvamInputError(path, None, f"expected a JSON object, got {type(obj).__name__}")
     return obj
 
 

@@ -99,19 +99,18 @@ class Predictor:
         method: str = "cvam",
     ) -> "Predictor":
         """Load ``RUN/config.json``, the best CVAE and ``RUN/<heads>/`` (or, for ``method="lut"``, the LUT)."""
-        from cvampose.train.checkpoint import load_cvae
+        from cvampose.fileio import read_json
+        from cvampose.train.checkpoint import check_run_values, load_cvae
 
         run_dir = Path(run_dir)
         cfg_path = run_dir / "config.json"
         if not cfg_path.is_file():
             raise CvamInputError(cfg_path, None, "missing: not a run folder (train the CVAE first)")
-        try:
-            cfg = json.loads(cfg_path.read_text())
-        except json.JSONDecodeError as exc:
-            raise CvamInputError(cfg_path, None, f"not valid JSON ({exc.msg}, line {exc.lineno})") from None
-        objects = run_config_value(cfg, ("objects", "obj_ids"), cfg_path)
-        crop_size = run_config_value(cfg, ("crop_size", "size", "input_size"), cfg_path)
-        border = run_config_value(cfg, ("border",), cfg_path, default="pad")
+        cfg = read_json(cfg_path)
+        objects, crop_size, border = check_run_values(
+            run_config_value(cfg, ("objects", "obj_ids"), cfg_path),
+            run_config_value(cfg, ("crop_size", "size", "input_size"), cfg_path),
+            run_config_value(cfg, ("border",), cfg_path, default="pad"), cfg_path)
         dev = _default_device(device)
         cvae = load_cvae(run_dir, device=dev)
         head_module, coding, lut = None, None, None

@@ -115,26 +115,21 @@ class LutBaseline:
     @classmethod
     def from_run(cls, run_dir: str | Path, device: str | torch.device | None = None) -> "LutBaseline":
         """Codebook from ``RUN/latents/train.safetensors`` (mu, index) + the run's training store meta."""
-        from safetensors.torch import load_file
+        from cvampose.data.store import load_meta
+        from cvampose.train.latents import load_latents
 
         run_dir = Path(run_dir)
         lat_path = run_dir / "latents" / "train.safetensors"
         if not lat_path.is_file():
             raise CvamInputError(lat_path, None, "missing: the LUT baseline needs the run's training latents")
-        lat = load_file(str(lat_path))
-        if "mu" not in lat:
-            raise CvamInputError(lat_path, "mu", "missing tensor")
+        lat = load_latents(run_dir, "train")
         mu = lat["mu"].float()
-        index = lat["index"].long().numpy() if "index" in lat else np.arange(len(mu))
+        index = lat["index"].long().numpy()
         store_dir = _train_store_dir(run_dir)
         meta_path = store_dir / "meta.npz"
         if not meta_path.is_file():
             raise CvamInputError(meta_path, None, "missing: the LUT baseline needs the training store's meta")
-        with np.load(meta_path, allow_pickle=False) as z:
-            meta = {k: z[k] for k in ("obj_id", "R", "t", "bbox", "K") if k in z.files}
-        for k in ("obj_id", "R", "t", "bbox", "K"):
-            if k not in meta:
-                raise CvamInputError(meta_path, k, "missing column")
+        meta = load_meta(meta_path, columns=("obj_id", "R", "t", "bbox", "K"))
         if index.max(initial=-1) >= len(meta["obj_id"]):
             raise CvamInputError(lat_path, "index", f"points past the training store ({len(meta['obj_id'])} rows)")
         dev = torch.device(device) if device is not None else torch.device("cpu")

@@ -19,9 +19,13 @@ import numpy as np
 
 from cvampose import fileio
 from cvampose.bop.records import Camera, GtInfo, GtPose, ObjectInfo, SceneCamera, TestTarget
+from cvampose.checks import check_intrinsics, check_rotation
 from cvampose.errors import CvamInputError
 
 PathLike = str | os.PathLike
+
+MAX_IMAGE_SIDE = 100_000
+"""Largest image width or height accepted from a camera file (bounds what an input can make us allocate)."""
 
 # --------------------------------------------------------------------------------------------------
 # Reading helpers (shared with detections.py and dataset.py)
@@ -30,19 +34,7 @@ PathLike = str | os.PathLike
 
 def read_json(path: PathLike) -> Any:
     """Parse a JSON file; a missing file or a syntax error is a CvamInputError naming the position."""
-    path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise CvamInputError(path, None, "file not found") from None
-    except IsADirectoryError:
-        raise CvamInputError(path, None, "is a folder, expected a JSON file") from None
-    except UnicodeDecodeError as exc:
-        raise CvamInputError(path, None, f"not UTF-8 text ({exc.reason} at byte {exc.start})") from None
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise CvamInputError(path, f"line {exc.lineno} column {exc.colno}", f"invalid JSON: {exc.msg}") from None
+    return fileio.load_json(path)
 
 
 def field_name(*keys: str | int) -> str:
@@ -201,6 +193,11 @@ def read_camera(path: PathLike) -> Camera:
     depth_scale = as_float(obj.get("depth_scale", 1.0), path, "depth_scale")
     if width <= 0 or height <= 0:
         raise CvamInputError(path, "width" if width <= 0 else "height", "must be positive")
+    if width > MAX_IMAGE_SIDE or height > MAX_IMAGE_SIDE:
+        raise CvamInputError(path, "width" if width > MAX_IMAGE_SIDE else "height",
+                             f"larger than {MAX_IMAGE_SIDE} px; not a camera of this format")
+    if not (fx > 0 and fy > 0):
+        raise CvamInputError(path, "fx" if not fx > 0 else "fy", "focal lengths must be positive")
     K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=np.float64)
     return Camera(K=K, width=width, height=height, depth_scale=depth_scale)
 
@@ -235,6 +232,7 @@ def read_scene_camera(path: PathLike) -> dict[int, SceneCamera]:
 
     def parse(e: Any, where: tuple) -> SceneCamera:
         K = as_vector(require(e, "cam_K", path, where), 9, path, field_name(*where, "cam_K")).reshape(3, 3)
+        check_intrinsics(K, path, field_name(*where, "cam_K"))
         depth_scale = as_float(e.get("depth_scale", 1.0), path, field_name(*where, "depth_scale"))
         R = t = None
         if "cam_R_w2c" in e or "cam_t_w2c" in e:
@@ -274,8 +272,12 @@ def read_scene_gt(path: PathLike) -> dict[int, list[GtPose]]:
     def parse(e: Any, where: tuple) -> GtPose:
         obj_id = as_int(require(e, "obj_id", path, where), path, field_name(*where, "obj_id"))
         R = as_vector(require(e, "cam_R_m2c", path, where), 9, path, field_name(*where, "cam_R_m2c"))
+        R = check_rotation(R.reshape(3, 3), path, field_name(*where, "cam_R_m2c"))
         t = as_vector(require(e, "cam_t_m2c", path, where), 3, path, field_name(*where, "cam_t_m2c"))
-        return GtPose(obj_id=obj_id, R_m2c=R.reshape(3, 3), t_m2c=t)
+        if not t[2] > 0:
+            raise CvamInputError(path, field_name(*where, "cam_t_m2c"),
+                                 f"t_z must be positive (the object in front of the camera), got {t[2]:g}")
+        return GtPose(obj_id=obj_id, R_m2c=R, t_m2c=t)
 
     return _id_lists(read_json(path), path, parse)
 

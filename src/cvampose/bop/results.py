@@ -17,6 +17,7 @@ import numpy as np
 
 from cvampose import fileio
 from cvampose.bop.records import PoseEstimate
+from cvampose.checks import rotation_problem
 from cvampose.errors import CvamInputError
 
 PathLike = str | os.PathLike
@@ -101,6 +102,10 @@ def read_results_csv(path: PathLike) -> list[PoseEstimate]:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise CvamInputError(path, None, "file not found") from None
+    except (IsADirectoryError, NotADirectoryError):
+        raise CvamInputError(path, None, "is a folder (or under a file), expected a results CSV") from None
+    except PermissionError:
+        raise CvamInputError(path, None, "cannot read it (permission denied)") from None
     except UnicodeDecodeError as exc:
         raise CvamInputError(path, None, f"not UTF-8 text ({exc.reason} at byte {exc.start})") from None
     lines = text.splitlines()
@@ -117,6 +122,9 @@ def read_results_csv(path: PathLike) -> list[PoseEstimate]:
         scene_id, im_id, obj_id = (_int(cols[k], path, n, COLUMNS[k]) for k in range(3))
         (score,) = _nums(cols[3], 1, path, n, "score")
         R = _nums(cols[4], 9, path, n, "R")
+        problem = rotation_problem(np.array(R).reshape(3, 3))
+        if problem:
+            raise CvamInputError(path, f"line {n}: R", problem)
         t = _nums(cols[5], 3, path, n, "t")
         (time,) = _nums(cols[6], 1, path, n, "time")
         out.append(

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from cvampose.data.crop import BORDER_MODES, INTERPOLATIONS, CropError, check_box, crop_and_resize
-from cvampose.data.store import StoreWriter, clear_split, empty_meta, open_slots, read_manifest
+from cvampose.data.store import StoreWriter, clear_split, empty_meta, open_slots, read_manifest, store_lock
 from cvampose.errors import CvamInputError
 from cvampose.fileio import write_json
 
@@ -112,7 +112,25 @@ class _Plan:
 # --------------------------------------------------------------------------------------------------
 
 
-def preprocess_gt(
+def preprocess_gt(dataset_root: str | os.PathLike, split: str, out: str | os.PathLike, **kwargs: Any) -> dict[str, dict]:
+    """Crop every GT instance (visib_fract >= visib_min) of ``split`` into ``OUT/train`` and ``OUT/val``,
+    holding the store's lock (keyword arguments: ``objects, config, workers, progress, overwrite``).
+
+    Returns ``{"train": manifest, "val": manifest}``. Boxes are ``bbox_visib``; targets are clean renders.
+    """
+    with store_lock(out):
+        return _preprocess_gt(dataset_root, split, out, **kwargs)
+
+
+def preprocess_test(dataset_root: str | os.PathLike, split: str, detections: str | os.PathLike,
+                    out: str | os.PathLike, **kwargs: Any) -> dict:
+    """Crop, for every target of ``test_targets_bop19.json``, that object's best detections into
+    ``OUT/test`` (see :func:`_preprocess_test`), holding the store's lock. Returns the manifest."""
+    with store_lock(out):
+        return _preprocess_test(dataset_root, split, detections, out, **kwargs)
+
+
+def _preprocess_gt(
     dataset_root: str | os.PathLike,
     split: str,
     out: str | os.PathLike,
@@ -158,7 +176,7 @@ def preprocess_gt(
     return manifests
 
 
-def preprocess_test(
+def _preprocess_test(
     dataset_root: str | os.PathLike,
     split: str,
     detections: str | os.PathLike,
@@ -179,9 +197,9 @@ def preprocess_test(
     config = config or PreprocessConfig()
     config.validate()
     dataset = BopDataset(dataset_root, split=split)
-    objects = _select_objects(dataset, objects)
-    detections = Path(detections)
     out = Path(out)
+    objects = _select_objects(dataset, objects if objects else _train_objects(out))
+    detections = Path(detections)
     settings = _settings(dataset, split, objects, config,
                          extra={"detections": str(detections.resolve()), "detections_sha1": _sha1(detections)})
     if not overwrite:
@@ -220,6 +238,15 @@ def preprocess_test(
 # --------------------------------------------------------------------------------------------------
 # planning
 # --------------------------------------------------------------------------------------------------
+
+
+def _train_objects(store_root: Path) -> list[int] | None:
+    """The objects of a finished train split in the same store (the label space the test crops must use)."""
+    from cvampose.data.store import CropStore
+
+    if not (store_root / TRAIN / "manifest.json").is_file():
+        return None
+    return list(CropStore(store_root / TRAIN).objects)
 
 
 def _select_objects(dataset, objects: list[int] | None) -> list[int]:
@@ -621,7 +648,26 @@ def _n_workers(workers: int | None, n_tasks: int) -> int:
 
 
 def _settings(dataset, split: str, objects: list[int], config: PreprocessConfig, extra: dict) -> dict:
-    return dict(asdict(config), dataset=str(Path(dataset.root).resolve()), split=split, objects=objects, **extra)
+    return dict(asdict(config), dataset=str(Path(dataset.root).resolve()), split=split, objects=objects,
+                inputs=inputs_fingerprint(dataset.root, split), **extra)
+
+
+def inputs_fingerprint(root: str | os.PathLike, split: str) -> str:
+    """SHA-1 over (path, size, mtime) of every file of the split, the models and camera.json: a store made
+    from other inputs (an edited annotation, a replaced image) is rebuilt rather than reported complete."""
+    root = Path(root)
+    h = hashlib.sha1()
+    folders = [root / split, root / "models", root / "models_eval"]
+    for folder in folders:
+        for dirpath, dirnames, filenames in os.walk(folder):
+            dirnames.sort()
+            for name in sorted(filenames):
+                st = os.stat(os.path.join(dirpath, name))
+                h.update(f"{os.path.relpath(os.path.join(dirpath, name), root)}|{st.st_size}|{st.st_mtime_ns}\n".encode())
+    cam = root / "camera.json"
+    if cam.is_file():
+        h.update(f"camera.json|{cam.stat().st_size}|{cam.stat().st_mtime_ns}".encode())
+    return h.hexdigest()
 
 
 def _manifest_base(dataset, split, objects, config, settings, version) -> dict:

@@ -12,12 +12,12 @@ the next run of the same split restarts it from scratch (no resume).
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
-import json
 import os
 import shutil
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 
@@ -63,13 +63,73 @@ def is_complete(split_dir: str | os.PathLike) -> bool:
 
 def read_manifest(split_dir: str | os.PathLike) -> dict | None:
     """The manifest of a finished store, or None if there is none (incomplete or absent)."""
+    from cvampose.fileio import load_json
+
     path = Path(split_dir) / MANIFEST
     if not path.is_file():
         return None
+    manifest = load_json(path)
+    if not isinstance(manifest, dict):
+        raise CvamInputError(path, None, f"expected a JSON object, got {type(manifest).__name__}")
+    return manifest
+
+
+def _check_manifest(manifest: dict, path: Path) -> tuple[list[int], int, int]:
+    """(objects, size, count) of a manifest, each checked: a list of distinct positive ints, ints >= 1 / >= 0."""
+    for key in ("objects", "size", "count"):
+        if key not in manifest:
+            raise CvamInputError(path, key, "missing key")
+    objects, size, count = manifest["objects"], manifest["size"], manifest["count"]
+    if (not isinstance(objects, list) or not objects
+            or not all(isinstance(o, int) and not isinstance(o, bool) and o >= 0 for o in objects)
+            or len(set(objects)) != len(objects)):
+        raise CvamInputError(path, "objects", f"expected a non-empty list of distinct obj ids, got {objects!r:.60}")
+    for key, value, low in (("size", size, 1), ("count", count, 0)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < low or value > 10**9:
+            raise CvamInputError(path, key, f"expected an integer >= {low}, got {value!r:.40}")
+    if size > 4096:
+        raise CvamInputError(path, "size", f"crops of {size} px are beyond this format (at most 4096)")
+    return objects, size, count
+
+
+def _check_context(manifest: dict, size: int, path: Path) -> tuple[float, int, int]:
+    """(context, input_size, target_size) of a manifest (defaults 1.0, size, size), each checked."""
+    context = manifest.get("context", 1.0)
+    if isinstance(context, bool) or not isinstance(context, (int, float)) or not 1.0 <= context <= 3.0:
+        raise CvamInputError(path, "context", f"expected a number in 1..3, got {context!r:.40}")
+    sides = []
+    for key in ("input_size", "target_size"):
+        value = manifest.get(key, size)
+        if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 4096:
+            raise CvamInputError(path, key, f"expected an integer in 1..4096, got {value!r:.40}")
+        sides.append(value)
+    return float(context), sides[0], sides[1]
+
+
+def load_meta(meta_path: Path, n: int | None = None, columns: Any = None) -> dict[str, np.ndarray]:
+    """``meta.npz`` as a dict of arrays, every column of :data:`META_COLUMNS` (or ``columns``) present with
+    its dtype kind and trailing shape (and ``n`` rows if given); anything else is a CvamInputError."""
+    import zipfile
+
+    if not meta_path.is_file():
+        raise CvamInputError(meta_path, None, "missing file of a finished store")
+    names = list(columns if columns is not None else META_COLUMNS)
     try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise CvamInputError(path, None, f"unreadable manifest ({exc})") from None
+        with np.load(meta_path, allow_pickle=False) as z:
+            missing = [k for k in names if k not in z.files]
+            if missing:
+                raise CvamInputError(meta_path, missing[0], "missing column")
+            meta = {k: z[k] for k in names}
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile, AttributeError, KeyError) as exc:
+        raise CvamInputError(meta_path, None, f"not a readable .npz table ({str(exc)[:100]})") from None
+    for name, col in meta.items():
+        dtype, shape, _fill = META_COLUMNS[name]
+        if col.shape[1:] != shape or col.dtype.kind != np.dtype(dtype).kind:
+            raise CvamInputError(meta_path, name, f"expected {np.dtype(dtype).name} rows of shape {shape}, "
+                                 f"got {col.dtype} {col.shape}")
+        if n is not None and len(col) != n:
+            raise CvamInputError(meta_path, name, f"has {len(col)} rows, manifest count is {n}")
+    return meta
 
 
 class CropStore:
@@ -93,27 +153,29 @@ class CropStore:
                 problem = "missing: the store is incomplete (interrupted `cvampose preprocess`?); rerun it"
             raise CvamInputError(self.path, MANIFEST, problem)
         self.manifest: dict = manifest
-        for key in ("objects", "size", "count"):
-            if key not in manifest:
-                raise CvamInputError(self.path / MANIFEST, key, "missing key")
-        self.objects: list[int] = [int(o) for o in manifest["objects"]]
-        self.size: int = int(manifest["size"])
-        self.context: float = float(manifest.get("context", 1.0))
-        self.input_size: int = int(manifest.get("input_size", self.size))
-        self.target_size: int = int(manifest.get("target_size", self.size))
-        n = int(manifest["count"])
+        objects, self.size, n = _check_manifest(manifest, self.path / MANIFEST)
+        self.objects: list[int] = [int(o) for o in objects]
+        self.context, self.input_size, self.target_size = _check_context(manifest, self.size, self.path / MANIFEST)
         self.inputs = self._open(INPUTS, n, self.input_size)
         self.targets = self._open(TARGETS, n, self.target_size) if (self.path / TARGETS).is_file() else None
         meta_path = self.path / META
-        if not meta_path.is_file():
-            raise CvamInputError(meta_path, None, "missing file of a finished store")
-        with np.load(meta_path, allow_pickle=False) as z:
-            self.meta: dict[str, np.ndarray] = {k: z[k] for k in z.files}
-        for name in META_COLUMNS:
-            if name not in self.meta:
-                raise CvamInputError(meta_path, name, "missing column")
-            if len(self.meta[name]) != n:
-                raise CvamInputError(meta_path, name, f"has {len(self.meta[name])} rows, manifest count is {n}")
+        self.meta: dict[str, np.ndarray] = load_meta(meta_path, n)
+        self._check_labels(meta_path)
+
+    def _check_labels(self, meta_path: Path) -> None:
+        """Every label indexes ``objects`` and names the row's obj_id (a label outside is a CvamInputError)."""
+        label, obj_id = self.meta["label"], self.meta["obj_id"]
+        if len(label) == 0:
+            return
+        bad = np.flatnonzero((label < 0) | (label >= len(self.objects)))
+        if len(bad):
+            raise CvamInputError(meta_path, "label", f"row {int(bad[0])}: label {int(label[bad[0]])} is outside "
+                                 f"the manifest's {len(self.objects)} objects")
+        wrong = np.flatnonzero(np.asarray(self.objects)[label] != obj_id)
+        if len(wrong):
+            r = int(wrong[0])
+            raise CvamInputError(meta_path, "obj_id", f"row {r}: obj_id {int(obj_id[r])} but label {int(label[r])} "
+                                 f"is object {self.objects[label[r]]}")
 
     def _open(self, name: str, n: int, side: int) -> np.ndarray:
         path = self.path / name
@@ -121,7 +183,7 @@ class CropStore:
             raise CvamInputError(path, None, "missing file of a finished store")
         try:
             arr = np.load(path, mmap_mode="r", allow_pickle=False)
-        except ValueError as exc:
+        except (ValueError, OSError, EOFError) as exc:
             raise CvamInputError(path, None, f"not a readable .npy array ({exc})") from None
         expected = (n, side, side, 3)
         if arr.shape != expected or arr.dtype != np.uint8:
@@ -138,6 +200,26 @@ class CropStore:
 
     def __repr__(self) -> str:
         return f"CropStore({str(self.path)!r}, n={len(self)}, size={self.size}, objects={self.objects})"
+
+
+@contextlib.contextmanager
+def store_lock(store_root: str | os.PathLike) -> Iterator[None]:
+    """Hold an exclusive lock on ``STORE/.lock`` while writing a store: a second writer of the same store
+    gets a CvamInputError at once instead of racing on the same temporary files."""
+    import fcntl
+
+    root = Path(store_root)
+    root.mkdir(parents=True, exist_ok=True)
+    with open(root / ".lock", "a+") as f:
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise CvamInputError(root, None, "another `cvampose preprocess` is writing this store; wait for it "
+                                 "to finish or choose another --out") from None
+        try:
+            yield
+        finally:
+            fcntl.flock(f.fileno(), fcntl.LOCK_UN)
 
 
 def open_split(store_root: str | os.PathLike, split: str) -> CropStore:

@@ -8,6 +8,7 @@ Run folder: ``RUN/config.json``, ``RUN/cvae/model.safetensors`` (best by validat
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 from pathlib import Path
 from typing import Any
@@ -17,6 +18,7 @@ from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 from torch import nn
 
+from cvampose.checks import check_finite_tensors
 from cvampose.errors import CvamInputError
 from cvampose.fileio import atomic_path, read_json
 
@@ -68,7 +70,30 @@ def load_module_weights(path: str | os.PathLike, module: nn.Module, prefix: str 
     return metadata
 
 
-def _dataclass_from_dict(cls: type, d: dict[str, Any], path: Path, field: str):
+def _json_type_problem(value: Any, default: Any) -> str | None:
+    """Why a JSON value cannot stand for a dataclass field whose default is ``default`` (None if it can)."""
+    if default is None:
+        return None
+    if isinstance(default, bool):
+        return None if isinstance(value, bool) else "must be true or false"
+    if isinstance(default, int):
+        return None if isinstance(value, int) and not isinstance(value, bool) else "must be an integer"
+    if isinstance(default, float):
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        return None if ok else "must be a finite number"
+    if isinstance(default, str):
+        return None if isinstance(value, str) else "must be a string"
+    if isinstance(default, tuple):
+        ok = isinstance(value, list) and all(isinstance(v, int) and not isinstance(v, bool) for v in value)
+        return None if ok else "must be a list of integers"
+    return None
+
+
+def _dataclass_from_dict(cls: type, d: Any, path: Path, field: str):
+    """``cls(**d)`` from a JSON object, every value type-checked against the field's default; any problem
+    (unknown key, wrong type, a value the class refuses) is a CvamInputError naming ``field.key``."""
+    if not isinstance(d, dict):
+        raise CvamInputError(path, field, f"expected a JSON object, got {type(d).__name__}")
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = set(d) - names
     if unknown:
@@ -79,10 +104,57 @@ def _dataclass_from_dict(cls: type, d: dict[str, Any], path: Path, field: str):
         if f.name in d:
             v = d[f.name]
             default = f.default if f.default is not dataclasses.MISSING else None
+            problem = _json_type_problem(v, default)
+            if problem:
+                raise CvamInputError(path, f"{field}.{f.name}", f"{problem}, got {v!r:.40}")
             if isinstance(v, list) and isinstance(default, tuple):
                 v = tuple(v)
             kwargs[f.name] = v
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as exc:
+        name, _, problem = str(exc).partition(": ")
+        where = f"{field}.{name}" if problem and name.isidentifier() else field
+        raise CvamInputError(path, where, problem if problem and name.isidentifier() else str(exc)) from None
+
+
+BORDERS = ("pad", "clip")
+
+
+def check_run_values(objects: Any, crop_size: Any, border: Any, path: Path) -> tuple[list[int], int, str]:
+    """A run config's object ids (distinct ints), crop size (int 1..4096) and border (pad | clip), checked."""
+    if (not isinstance(objects, list) or not objects or len(set(map(repr, objects))) != len(objects)
+            or not all(isinstance(o, int) and not isinstance(o, bool) and o >= 0 for o in objects)):
+        raise CvamInputError(path, "objects", f"expected a non-empty list of distinct obj ids, got {objects!r:.60}")
+    if isinstance(crop_size, bool) or not isinstance(crop_size, int) or not 1 <= crop_size <= 4096:
+        raise CvamInputError(path, "crop_size", f"expected an integer in 1..4096, got {crop_size!r:.40}")
+    if border not in BORDERS:
+        raise CvamInputError(path, "border", f"must be one of {', '.join(BORDERS)}, got {border!r:.40}")
+    return list(objects), int(crop_size), str(border)
+
+
+def file_sha1(path: str | os.PathLike) -> str | None:
+    """SHA-1 of a file's bytes (None if it does not exist): what a later artifact records it was made from."""
+    import hashlib
+
+    path = Path(path)
+    if not path.is_file():
+        return None
+    h = hashlib.sha1()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def check_made_from(recorded: Any, source: str | os.PathLike, path: Path, field: str, remedy: str) -> None:
+    """Refuse an artifact whose recorded SHA-1 of ``source`` differs from the file now there (stale)."""
+    if not recorded:
+        return  # made before fingerprints were recorded
+    now = file_sha1(source)
+    if now is not None and now != recorded:
+        raise CvamInputError(path, field, f"made from another {Path(source).name} than the one now in the run "
+                             f"(it was retrained since); {remedy}")
 
 
 def _device(device: str | torch.device | None) -> torch.device:
@@ -137,11 +209,14 @@ def load_heads(run_dir: str | os.PathLike, device: str | torch.device | None = N
     for key in ("heads", "coding"):
         if key not in cfg:
             raise CvamInputError(cfg_path, key, "missing: not a heads config written by `cvampose train heads`")
+    check_made_from(cfg.get("cvae_sha1"), run_dir / "cvae" / "model.safetensors", cfg_path, "cvae_sha1",
+                    f"rerun `cvampose train heads --run {run_dir}`")
     heads = PoseHeads(_dataclass_from_dict(HeadsConfig, cfg["heads"], cfg_path, "heads"))
     heads.to(_device(device))
     load_module_weights(run_dir / name / "model.safetensors", heads)
     try:
         coding = coding_from_dict(cfg["coding"])
-    except (TypeError, ValueError, KeyError) as exc:
-        raise CvamInputError(cfg_path, "coding", f"cannot rebuild the head coding ({exc})") from exc
+    except (TypeError, ValueError, KeyError, AttributeError) as exc:
+        raise CvamInputError(cfg_path, "coding", f"cannot rebuild the head coding ({exc})") from None
     return heads.eval(), coding
+

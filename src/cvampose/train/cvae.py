@@ -54,6 +54,13 @@ def open_store(store_root: str | Path):
                              f"{val.objects} differ from train's {train.objects}")
     if len(train) == 0 or len(val) == 0:
         raise CvamInputError(root, None, f"empty split (train {len(train)}, val {len(val)} crops)")
+    if (root / "test" / "manifest.json").is_file():  # latents of the test split come after the whole training
+        test = CropStore(root / "test")
+        if list(test.objects) != list(train.objects) or test.size != train.size:
+            raise CvamInputError(root / "test" / "manifest.json", "objects",
+                                 f"{test.objects} at {test.size} px differ from train's {train.objects} at "
+                                 f"{train.size} px; rerun `cvampose preprocess --split test --overwrite` into this "
+                                 "store (it takes the train split's objects)")
     return train, val
 
 

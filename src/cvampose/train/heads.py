@@ -35,7 +35,7 @@ import torch
 from cvampose.errors import CvamInputError
 from cvampose.fileio import write_json
 from cvampose.fileio import read_json
-from cvampose.train.checkpoint import save_module
+from cvampose.train.checkpoint import check_run_values, file_sha1, save_module
 from cvampose.train.config import HeadsTrainSettings, settings_dict
 from cvampose.train.fit import FitConfig, fit, seed_everything, write_metrics_csv
 from cvampose.train.latents import load_latents
@@ -200,7 +200,7 @@ def train_heads(settings: HeadsTrainSettings, progress: bool = True) -> dict[str
     for key in ("objects", "cvae"):
         if key not in cfg:
             raise CvamInputError(cfg_path, key, "missing key in run config")
-    objects = list(cfg["objects"])
+    objects, _, _ = check_run_values(cfg["objects"], cfg.get("crop_size", 1), cfg.get("border", "pad"), cfg_path)
     try:
         latent_dim = int(cfg["cvae"]["latent_dim"])
     except (KeyError, TypeError, ValueError):
@@ -272,6 +272,7 @@ def train_heads(settings: HeadsTrainSettings, progress: bool = True) -> dict[str
     seconds = time.perf_counter() - t_start
     write_json(out / "config.json", {
         "heads": hcfg.to_dict(), "coding": coding.to_dict(), "objects": objects,
+        "cvae_sha1": file_sha1(run / "cvae" / "model.safetensors"),
         "train": settings_dict(settings), "results": results, "seconds": seconds,
         "rotation_loss": sym_note, "train_crops": int(train_b["mu"].shape[0]), "val_crops": int(val_b["mu"].shape[0]),
     })

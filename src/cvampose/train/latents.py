@@ -13,7 +13,8 @@ from pathlib import Path
 import torch
 
 from cvampose.errors import CvamInputError
-from cvampose.train.checkpoint import load_tensors, save_tensors
+from cvampose.checks import check_finite_tensors
+from cvampose.train.checkpoint import check_made_from, file_sha1, load_tensors, save_tensors
 
 SPLITS = ("train", "val", "test")
 
@@ -60,8 +61,9 @@ def extract_latents(model, store_root: str | os.PathLike, run_dir: str | os.Path
             continue
         ds = CropDataset(CropStore(store_root / split), augment=None)
         lat = encode_split(model, ds, device, batch_size, progress, desc=f"latents {split}")
+        made_from = file_sha1(Path(run_dir) / "cvae" / "model.safetensors") or ""
         save_tensors(run_dir / "latents" / f"{split}.safetensors", lat,
-                     {"split": split, "count": str(len(ds)), "store": str(store_root / split)})
+                     {"split": split, "count": str(len(ds)), "store": str(store_root / split), "cvae_sha1": made_from})
         counts[split] = len(ds)
     return counts
 
@@ -71,8 +73,16 @@ def load_latents(run_dir: str | os.PathLike, split: str) -> dict[str, torch.Tens
     path = Path(run_dir) / "latents" / f"{split}.safetensors"
     if not path.is_file():
         raise CvamInputError(path, None, "missing: train the CVAE first (`cvampose train cvae`), which extracts latents")
-    tensors, _ = load_tensors(path)
+    tensors, metadata = load_tensors(path)
+    check_made_from(metadata.get("cvae_sha1"), Path(run_dir) / "cvae" / "model.safetensors", path, "cvae_sha1",
+                    f"rerun `cvampose train cvae --out {run_dir} --resume` to extract them again")
     for key in ("mu", "logvar", "index"):
         if key not in tensors:
             raise CvamInputError(path, key, "missing tensor")
+    check_finite_tensors(tensors, path)
+    mu, logvar, index = tensors["mu"], tensors["logvar"], tensors["index"]
+    if mu.ndim != 2 or logvar.shape != mu.shape:
+        raise CvamInputError(path, "mu", f"expected (N, n) mu and logvar, got {tuple(mu.shape)} and {tuple(logvar.shape)}")
+    if index.ndim != 1 or len(index) != len(mu) or index.is_floating_point() or (len(index) and int(index.min()) < 0):
+        raise CvamInputError(path, "index", f"expected {len(mu)} non-negative integer row numbers")
     return tensors
