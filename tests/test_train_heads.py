@@ -34,7 +34,8 @@ def _toy_run(root, n_train=96, n_val=32):
         off = rng.uniform(-0.1, 0.1, (n, 2)) * side[:, None]
         bbox = np.stack([centre[:, 0] + off[:, 0] - side / 2, centre[:, 1] + off[:, 1] - side / 2, side, side], 1)
         meta = empty_meta(n)
-        meta.update(label=rng.integers(0, 2, n).astype(np.int32), obj_id=np.ones(n, np.int32),
+        label = rng.integers(0, 2, n).astype(np.int32)
+        meta.update(label=label, obj_id=label + 1,
                     bbox=bbox.astype(np.float32), K=np.tile(K_TOY, (n, 1, 1)), R=R, t=t, centre=centre)
         imgs = np.zeros((n, 16, 16, 3), np.uint8)
         write_split(store / split, imgs, imgs, meta, {"objects": [1, 2]})
@@ -141,6 +142,7 @@ def _flip_run(root):
         path = root / "store" / split
         meta = dict(np.load(path / "meta.npz"))
         meta["label"] = np.zeros_like(meta["label"])  # every crop is object 1, the symmetric one
+        meta["obj_id"] = np.ones_like(meta["obj_id"])
         flipped = rng.random(len(meta["R"])) < 0.5
         meta["R"] = np.where(flipped[:, None, None], meta["R"] @ flip, meta["R"])  # GT is either equivalent
         np.savez(path / "meta.npz", **meta)

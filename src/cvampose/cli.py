@@ -62,6 +62,10 @@ def main(argv: list[str] | None = None) -> int:
     except CvamInputError as exc:
         print(f"cvampose {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # a path the checks could not foresee (disk full, permissions changed mid-run)
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"cvampose {args.command}: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print(f"cvampose {args.command}: interrupted", file=sys.stderr)
         return 130

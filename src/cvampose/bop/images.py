@@ -25,10 +25,34 @@ def _imread(path: PathLike, flags: int) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise CvamInputError(path, None, "image file not found")
+    _check_complete(path)
     img = cv2.imread(str(path), flags)
     if img is None:
         raise CvamInputError(path, None, "cannot decode the image (corrupt or unsupported format)")
     return img
+
+
+def _check_complete(path: Path) -> None:
+    """Refuse a truncated PNG (no IEND chunk at the end) or JPEG (no end-of-image marker): cv2 would decode
+    the part that is there, and the missing rows would become black crops without a word."""
+    suffix = path.suffix.lower()
+    if suffix not in (".png", ".jpg", ".jpeg"):
+        return
+    with open(path, "rb") as f:
+        f.seek(0, os.SEEK_END)
+        size = f.tell()
+        f.seek(max(0, size - 64))
+        tail = f.read()
+    complete = b"IEND" in tail[-16:] if suffix == ".png" else tail.rstrip(b"\x00").endswith(b"\xff\xd9")
+    if not complete:
+        raise CvamInputError(path, None, "cannot decode the image: truncated or not an image (no end marker)")
+
+
+def check_image_size(rgb: np.ndarray, width: int, height: int, path: PathLike) -> None:
+    """Refuse an image whose size contradicts the camera (crops and K would be at different scales)."""
+    h, w = rgb.shape[:2]
+    if (w, h) != (int(width), int(height)):
+        raise CvamInputError(path, None, f"image is {w}x{h} px but camera.json says {width}x{height}")
 
 
 def _imwrite(path: PathLike, img: np.ndarray, params: list[int] | None = None) -> None:

@@ -28,7 +28,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from cvampose.ablate import ablation_table, run_ablation
+    from cvampose.checks import check_output_dir, integer
     from cvampose.pipeline import StageFailed
+
+    check_output_dir(args.demo_dir, "--demo-dir")
+    integer(args.epochs, "--epochs", low=1, allow_none=True)
 
     try:
         result = run_ablation(args.name, args.demo_dir, args.epochs, args.quick)

@@ -22,6 +22,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from cvampose.checks import check_output_dir
     from cvampose.demo import main_demo
+
+    check_output_dir(args.out, "--out")
 
     return main_demo(args.out, args.quick)

@@ -50,8 +50,13 @@ def run(args: argparse.Namespace) -> int:
     from cvampose.errors import CvamInputError
     from cvampose.eval.bop19 import evaluate_bop19, format_table, validate_estimates
 
+    from cvampose.checks import check_input_file, check_output_file
+
     if args.workers is not None and args.workers < 1:
         raise CvamInputError(None, "--workers", f"must be at least 1, got {args.workers}")
+    check_input_file(args.results, "RESULTS", "results CSV")
+    if args.out:
+        check_output_file(args.out, "--out", inputs=(args.dataset,))
     dataset = BopDataset(args.dataset, split=args.split)
     estimates = read_results_csv(args.results)
     lines = csv_line_numbers(args.results)

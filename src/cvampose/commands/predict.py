@@ -57,6 +57,12 @@ def run(args: argparse.Namespace) -> int:
     from cvampose.errors import CvamInputError
     from cvampose.predict import Predictor
 
+    from cvampose.checks import check_output_file, device_name, finite_number
+
+    device_name(args.device)
+    finite_number(args.score_min, "--score-min", allow_none=True)
+    out = output_path(args.out, args.method, args.dataset, args.split)
+    check_output_file(out, "--out", inputs=(args.dataset,))
     dataset = BopDataset(args.dataset, split=args.split)
     det_path = Path(args.detections)
     if not det_path.is_file():
@@ -69,7 +75,6 @@ def run(args: argparse.Namespace) -> int:
             raise CvamInputError(None, "--device", f"{args.device} requested but CUDA is not available")
     predictor = Predictor.from_run(args.run, device=args.device, heads=args.heads, method=args.method)
     n_known = sum(1 for d in detections if d.obj_id in predictor.label_of)
-    out = output_path(args.out, args.method, dataset.root, args.split)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         estimates = predictor.predict_many(dataset, detections, progress=not args.quiet,

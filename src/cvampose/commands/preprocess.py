@@ -50,6 +50,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "--jitter-shift/--jitter-scale` can cut them with jittered boxes (default 1: plain crops)")
     p.add_argument("--no-targets", action="store_true", help="do not render clean targets (quick looks only)")
     p.add_argument("--workers", type=int, default=None, metavar="N", help="processes (default: all cores)")
+    p.add_argument("--skip-broken", action="store_true",
+                   help="count the crops of an unreadable, truncated or mis-sized image as skipped (default: stop "
+                   "with an error naming the image)")
     p.add_argument("--overwrite", action="store_true", help="rebuild even if a finished store has these settings")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -61,13 +64,22 @@ def _parse_objects(text: str | None) -> list[int] | None:
     if text is None or text.strip() == "":
         return None
     try:
-        return [int(v) for v in text.split(",") if v.strip()]
+        ids = [int(v) for v in text.split(",") if v.strip()]
     except ValueError:
         raise CvamInputError(None, "--objects", f"expected comma-separated integers, got {text!r}") from None
+    if any(o < 0 for o in ids):
+        raise CvamInputError(None, "--objects", f"obj ids are non-negative, got {text!r}")
+    return ids
 
 
 def run(args: argparse.Namespace) -> int:
+    from cvampose.checks import check_input_file, check_output_dir, integer
     from cvampose.data.preprocess import PreprocessConfig, preprocess_gt, preprocess_test
+
+    integer(args.workers, "--workers", low=1, allow_none=True)
+    check_output_dir(args.out, "--out", inputs=(args.dataset,))
+    if args.detections is not None:
+        check_input_file(args.detections, "--detections", "detection file")
 
     config = PreprocessConfig(
         size=args.size,
@@ -81,6 +93,7 @@ def run(args: argparse.Namespace) -> int:
         target_supersample=args.target_supersample,
         target_view=args.target_view,
         context=args.context,
+        skip_broken=args.skip_broken,
     )
     objects = _parse_objects(args.objects)
     common = dict(objects=objects, config=config, workers=args.workers, progress=not args.quiet,

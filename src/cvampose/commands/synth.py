@@ -45,6 +45,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from cvampose.checks import check_output_dir, check_output_file
     from cvampose.errors import CvamInputError
     from cvampose.synth.generate import SynthConfig, generate_dataset
     from cvampose.synth.preview import contact_sheet
@@ -55,13 +56,19 @@ def run(args: argparse.Namespace) -> int:
             raise CvamInputError(None, "--" + name.replace("_", "-"), f"must be >= 0, got {v}")
     if args.workers is not None and args.workers < 1:
         raise CvamInputError(None, "--workers", f"must be >= 1, got {args.workers}")
+    if args.seed is not None and not 0 <= args.seed < 2**32:
+        raise CvamInputError(None, "--seed", f"must be in 0..2**32-1, got {args.seed}")
+    check_output_dir(args.out_dir, "OUT_DIR", inputs=(args.models,))
+    png = None
+    if args.preview is not None:
+        png = Path(args.preview) if args.preview else Path(args.out_dir) / "preview.png"
+        check_output_file(png, "--preview", inputs=(args.models,))
     config = SynthConfig.preset_config(
         args.preset, seed=args.seed, train_images=args.train_images, test_images=args.test_images
     )
     counts = generate_dataset(args.out_dir, config, models_dir=args.models, workers=args.workers,
                               progress=not args.quiet)
-    if args.preview is not None:
-        png = Path(args.preview) if args.preview else Path(args.out_dir) / "preview.png"
+    if png is not None:
         counts["preview"] = str(contact_sheet(args.out_dir, png))
     if args.json:
         print(json.dumps(counts, indent=2))

@@ -131,7 +131,8 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from cvampose.errors import CvamInputError
-    from cvampose.train.config import CvaeTrainSettings, HeadsTrainSettings, merge_settings
+    from cvampose.checks import check_output_dir
+    from cvampose.train.config import CvaeTrainSettings, HeadsTrainSettings, check_resume, merge_settings
 
     explicit = _explicit(args)
     if args.what == "cvae":
@@ -145,6 +146,10 @@ def run(args: argparse.Namespace) -> int:
         for name in ("store", "out"):
             if not getattr(settings, name):
                 raise CvamInputError(None, name, f"--{name} is required (as a flag or in --config)")
+        settings.validate()
+        if base is not None:
+            check_resume(base, settings, Path(explicit["out"]) / "config.json")
+        check_output_dir(settings.out, "--out", inputs=(settings.store,))
         _auto_threads(settings)
         from cvampose.train.cvae import train_cvae
 
@@ -157,6 +162,8 @@ def run(args: argparse.Namespace) -> int:
     settings = merge_settings(HeadsTrainSettings, explicit, args.config)
     if not settings.run:
         raise CvamInputError(None, "run", "--run is required (as a flag or in --config)")
+    settings.validate()
+    check_output_dir(Path(settings.run) / settings.out_name, "--out-name")
     _auto_threads(settings)
     from cvampose.train.heads import train_heads
 

@@ -12,6 +12,7 @@ A rerun with identical settings over a complete store is skipped (``overwrite=Tr
 from __future__ import annotations
 
 import hashlib
+import math
 import os
 import sys
 from collections import Counter, defaultdict
@@ -62,6 +63,9 @@ class PreprocessConfig:
     """Training crops cover the square of ``context`` × the box side, at round(context × size) px, so that
     training can cut its input with a jittered box (:mod:`cvampose.data.jitter`); 1 = plain crops. Val and
     test crops are always plain crops of their box."""
+    skip_broken: bool = False
+    """Count the crops of an unreadable, truncated or mis-sized image as skipped instead of stopping with
+    an error naming the image."""
 
     def validate(self) -> None:
         """Raise CvamInputError for values that make no sense."""
@@ -83,6 +87,8 @@ class PreprocessConfig:
             raise CvamInputError(None, "--context", f"expected 1..3, got {self.context}")
         if self.context > 1.0 and self.border != "pad":
             raise CvamInputError(None, "--context", "context crops need --border pad (a clipped square cannot be re-cut)")
+        if not math.isfinite(self.score_min):
+            raise CvamInputError(None, "--score-min", f"expected a finite number, got {self.score_min}")
         if self.limit_per_object is not None and self.limit_per_object < 1:
             raise CvamInputError(None, "--limit-per-object", f"expected >= 1, got {self.limit_per_object}")
 
@@ -489,6 +495,7 @@ def _init_worker(dataset_root: str, split: str, slot_paths: dict, config: dict, 
     _W["slots"] = {s: open_slots(Path(i), None if t is None else Path(t)) for s, (i, t) in slot_paths.items()}
     _W["models"] = {}
     _W["dataset"] = None
+    _W["camera_wh"] = config.get("camera_wh")
 
 
 def _render_model(obj_id: int):
@@ -516,15 +523,22 @@ def _read_rgb(path: str) -> np.ndarray:
     return read_rgb(path)
 
 
-def _work(task) -> tuple[list[tuple[str, int, str | None]], tuple[int, int] | None]:
-    """Crop (and render the target of) every planned item of one image; returns per-slot status."""
+def _work(task) -> tuple[list[tuple[str, int, str | None]], tuple[int, int] | None, str | None]:
+    """Crop (and render the target of) every planned item of one image; returns per-slot status, the
+    image size and, for a broken image (without ``skip_broken``), its one-line error instead."""
     scene_id, im_id, rgb_path, items = task
     cfg = _W["config"]
     status: list[tuple[str, int, str | None]] = []
     try:
         rgb = _read_rgb(rgb_path)
-    except Exception:  # unreadable or missing image: every crop of it is skipped and counted
-        return [(s, slot, "unreadable_image") for s, slot, *_ in items], None
+        if _W.get("camera_wh") is not None:
+            from cvampose.bop.images import check_image_size
+
+            check_image_size(rgb, *_W["camera_wh"], rgb_path)
+    except Exception as exc:  # unreadable, missing or mis-sized image: an error unless --skip-broken
+        if not cfg.get("skip_broken"):
+            return [], None, str(exc)
+        return [(s, slot, "unreadable_image") for s, slot, *_ in items], None, None
     wh = (int(rgb.shape[1]), int(rgb.shape[0]))
     for s, slot, bbox, obj_id, pose in items:
         context = _split_context(cfg, s)
@@ -545,7 +559,7 @@ def _work(task) -> tuple[list[tuple[str, int, str | None]], tuple[int, int] | No
         if targets is not None and pose is not None:
             targets[slot] = _render_target(obj_id, pose, box, dict(cfg, size=side) if cfg["target_view"] == "crop" else cfg)
         status.append((s, slot, None))
-    return status, wh
+    return status, wh, None
 
 
 def _render_target(obj_id: int, pose: tuple, bbox: np.ndarray, cfg: dict) -> np.ndarray:
@@ -590,13 +604,16 @@ def _execute(plan: _Plan, dataset, out: Path, config: PreprocessConfig, workers:
         slot_paths[s] = (str(i), None if t is None else str(t))
     keep = {s: np.zeros(len(plan.rows[s]["obj_id"]), dtype=bool) for s in plan.splits}
     failed: dict[str, Counter] = {s: Counter() for s in plan.splits}
-    init_args = (str(dataset.root), dataset.split, slot_paths, asdict(config), with_targets)
+    worker_cfg = dict(asdict(config), camera_wh=(dataset.camera.width, dataset.camera.height))
+    init_args = (str(dataset.root), dataset.split, slot_paths, worker_cfg, with_targets)
     total = sum(len(t[3]) for t in plan.tasks)
     n_workers = _n_workers(workers, len(plan.tasks))
     bar = tqdm(total=total, unit="crop", desc=f"preprocess {dataset.split}", disable=not progress, file=sys.stderr)
 
     def consume(results):
-        for status, wh in results:
+        for status, wh, broken in results:
+            if broken is not None:
+                raise CvamInputError(None, None, broken + " (--skip-broken counts such images as skipped)")
             for s, slot, reason in status:
                 if reason is None:
                     keep[s][slot] = True

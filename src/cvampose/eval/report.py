@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import math
 import sys
-import traceback
 from pathlib import Path
 from typing import Any
 
@@ -58,13 +57,19 @@ class _Page:
 
 
 def _section(page: _Page, name: str, fn, *args) -> Any:
-    """Run one section; an unexpected failure is stated on the page (and on stderr), never a crash."""
+    """Run one section. A broken input (CvamInputError: a corrupt checkpoint, a malformed dataset) stops the
+    report with its one-line error before report.md is written; any other failure is stated on the page and
+    as one warning line on stderr, never a traceback."""
+    from cvampose.errors import CvamInputError
+
     try:
         return fn(*args)
+    except CvamInputError:
+        raise
     except Exception as exc:  # noqa: BLE001 - the report must still be written
-        print(f"cvampose report: warning: {name} failed: {exc}", file=sys.stderr)
-        traceback.print_exc(limit=3, file=sys.stderr)
-        page.miss(f"{name} ({type(exc).__name__}: {exc})")
+        first = (str(exc).splitlines() or [""])[0][:200]
+        print(f"cvampose report: warning: {name} failed: {type(exc).__name__}: {first}", file=sys.stderr)
+        page.miss(f"{name} ({type(exc).__name__}: {first})")
         return None
 
 
@@ -128,7 +133,13 @@ def build_report(
     if not run.is_dir():
         raise CvamInputError(run, None, "run folder not found")
     out = Path(out_dir) if out_dir is not None else run / "report"
+    if dataset is not None and not Path(dataset).is_dir():
+        raise CvamInputError(dataset, "--dataset", "no such dataset folder")
+    from cvampose.checks import check_output_dir
+
+    check_output_dir(out, "--out", inputs=(dataset,))
     out.mkdir(parents=True, exist_ok=True)
+    (out / "report.md").unlink(missing_ok=True)  # an older page must not pass for this one if we stop early
     page = _Page()
     summary: dict[str, Any] = {"run": str(run.resolve()), "figures": []}
     page.add(f"# CVAM-Pose report: `{run.resolve()}`", "")

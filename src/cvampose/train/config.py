@@ -55,6 +55,26 @@ class CvaeTrainSettings:
     def resolved_epochs(self) -> int:
         return int(self.epochs if self.epochs is not None else DEFAULT_CVAE_EPOCHS.get(self.preset, 30))
 
+    def validate(self) -> None:
+        """Refuse, before anything is written, a setting outside its range (CvamInputError naming the flag)."""
+        from cvampose import checks
+
+        for name, low in (("epochs", 1), ("latent_dim", 1), ("threads", 1)):
+            checks.integer(getattr(self, name), _flag(name), low=low, allow_none=True)
+        for name, low in (("batch_size", 1), ("workers", 0), ("patience", 0), ("early_stop", 1), ("seed", 0)):
+            checks.integer(getattr(self, name), _flag(name), low=low)
+        checks.finite_number(self.lr, "--lr", low=0, low_open=True)
+        checks.finite_number(self.min_lr, "--min-lr", low=0)
+        checks.finite_number(self.alpha, "--alpha", low=0)
+        checks.finite_number(self.bootstrap, "--bootstrap", low=0, low_open=True, high=1)
+        checks.finite_number(self.grad_clip, "--grad-clip", low=0, low_open=True, allow_none=True)
+        checks.finite_number(self.pose_weight, "--pose-weight", low=0)
+        checks.device_name(self.device)
+        _choice(self.preset, "--preset", ("compact", "paper", "smoke"))
+        _choice(self.lr_schedule, "--lr-schedule", ("plateau", "cosine"))
+        if self.label_embedding is not None:
+            _choice(self.label_embedding, "--label-embedding", ("layerwise", "input"))
+
 
 @dataclass
 class HeadsTrainSettings:
@@ -82,6 +102,51 @@ class HeadsTrainSettings:
     seed: int = 0
     threads: int | None = None  # torch CPU threads (default: torch's)
     quiet: bool = False
+
+    def validate(self) -> None:
+        """Refuse, before anything is written, a setting outside its range (CvamInputError naming the flag)."""
+        from cvampose import checks
+
+        checks.integer(self.epochs, "--epochs", low=1)
+        checks.integer(self.batch_size, "--batch-size", low=0)
+        checks.integer(self.seed, "--seed", low=0)
+        for name, low in (("patience", 0), ("early_stop", 1), ("threads", 1)):
+            checks.integer(getattr(self, name), _flag(name), low=low, allow_none=True)
+        checks.finite_number(self.lr, "--lr", low=0, low_open=True)
+        checks.finite_number(self.min_lr, "--min-lr", low=0)
+        checks.device_name(self.device)
+        _choice(self.coding, "--coding", ("normalized", "paper"))
+        _choice(self.rotation_loss, "--rotation-loss", ("symmetric", "l1"))
+        _choice(self.rotation_frame, "--rotation-frame", ("allocentric", "camera"))
+        _choice(self.latent_sampling, "--latent-sampling", ("posterior", "mean"))
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def _choice(value: Any, flag: str, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise CvamInputError(None, flag, f"must be one of {', '.join(choices)}, got {value!r}")
+
+
+# Settings a resumed run may change: how it runs, not what it computes.
+RESUMABLE_CHANGES = ("epochs", "resume", "quiet", "workers", "threads", "device", "world_size")
+
+
+def check_resume(saved: Mapping[str, Any], settings: Any, path: Path) -> None:
+    """Refuse ``--resume`` with a setting (lr, seed, store, augment, ...) that differs from the saved run's."""
+    for f in fields(settings):
+        if f.name in RESUMABLE_CHANGES or f.name not in saved:
+            continue
+        now, before = getattr(settings, f.name), saved[f.name]
+        if f.name == "store" and now and before:
+            same = Path(now).resolve() == Path(before).resolve()
+        else:
+            same = now == before
+        if not same:
+            raise CvamInputError(path, f"train.{f.name}", f"the run was started with {before!r}, --resume asks for "
+                                 f"{now!r}; resume with the same settings or start a new run in another --out")
 
 
 def _coerce(name: str, value: Any, example: Any, path: Any) -> Any:
