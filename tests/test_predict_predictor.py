@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from cvampose.errors import CvamInputError
 from cvampose.models.coding import HeadCoding
 from cvampose.models.heads import HeadsConfig, PoseHeads
 from cvampose.models.presets import build_cvae
@@ -64,19 +65,24 @@ def test_bad_detections_warn_and_are_skipped_never_nan():
         {"obj_id": 1, "bbox": [10, 10, -5, 20], "score": 1.0},  # negative
         {"obj_id": 1, "bbox": [np.nan, 10, 5, 20], "score": 1.0},  # non-finite
         {"obj_id": 1, "bbox": [1000, 1000, 5, 5], "score": 1.0},  # outside the image
-        {"obj_id": 1, "bbox": [10, 10, 13, 20], "score": 1.0},  # the heads give NaN
         {"obj_id": 5, "bbox": [10, 10, 20, 20], "score": 0.5},  # fine
     ]
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         out = pred.predict(_image(), dets, K)
-    assert len(caught) == 6
+    assert len(caught) == 5
     assert len(out) == 1 and out[0]["obj_id"] == 5
     assert all(np.isfinite(o["R"]).all() and np.isfinite(o["t"]).all() for o in out)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         assert pred.predict(_image(), [], K) == []
     assert not caught
+
+
+def test_non_finite_network_output_is_refused_not_skipped():
+    pred = _predictor()
+    with pytest.raises(CvamInputError, match=r"detections\[1\].*non-finite pose"):
+        pred.predict(_image(), [{"obj_id": 5, "bbox": [10, 10, 20, 20]}, {"obj_id": 1, "bbox": [10, 10, 13, 20]}], K)
 
 
 def test_real_heads_normalized_coding_consistent():

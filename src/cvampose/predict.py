@@ -182,31 +182,28 @@ class Predictor:
     def predict(self, rgb: np.ndarray, detections: Iterable[dict], K: np.ndarray) -> list[dict]:
         """Poses for one image: rgb H×W×3 uint8, detections [{obj_id, bbox [x,y,w,h], score}], K 3×3.
 
-        Returns [{obj_id, score, R (3,3), t (3,) mm, bbox (4,)}] in input order; unknown objects, empty or
-        non-finite boxes and non-finite poses are skipped, each with one ``warnings.warn``.
+        Returns [{obj_id, score, R (3,3), t (3,) mm, bbox (4,)}] in input order; unknown objects and boxes
+        that cannot be cropped (empty, non-finite, tiny, huge, outside) are skipped, each with one
+        ``warnings.warn``. A detection of the wrong type (not a dict, a non-integer obj_id, a bbox that is not
+        4 numbers, a score that is not a finite number), a bad K or a non-finite network output is a
+        :class:`CvamInputError` naming ``detections[i].field``.
         """
         from cvampose.data.crop import CropError, crop_and_resize
 
         rgb = np.asarray(rgb)
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
             raise CvamInputError(None, "rgb", f"expected an H×W×3 uint8 image, got {rgb.dtype} {rgb.shape}")
-        K = np.asarray(K, np.float64)
-        if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
-            raise CvamInputError(None, "K", "expected a finite 3×3 intrinsic matrix with positive focal lengths")
+        from cvampose.checks import check_intrinsics
+
+        K = check_intrinsics(K, None, "K")
+        if isinstance(detections, (str, bytes, dict)) or not isinstance(detections, Iterable):
+            raise CvamInputError(None, "detections", f"expected a list of dicts, got {type(detections).__name__}")
         kept: list[dict] = []
         crops, labels = [], []
         for i, det in enumerate(detections):
-            obj = det.get("obj_id")
-            if obj is None or int(obj) not in self.label_of:
+            obj, box, score = _parse_detection(i, det)
+            if obj not in self.label_of:
                 warnings.warn(f"detection {i}: obj_id {obj} is not one of the run's objects {self.objects}; skipped")
-                continue
-            box = np.asarray(det.get("bbox", ()), np.float64).reshape(-1)
-            if box.shape != (4,) or not np.all(np.isfinite(box)) or box[2] <= 0 or box[3] <= 0:
-                warnings.warn(f"detection {i} (obj {obj}): box {box.tolist()} is empty or not finite; skipped")
-                continue
-            score = float(det.get("score", 1.0))
-            if not math.isfinite(score):
-                warnings.warn(f"detection {i} (obj {obj}): score {score} is not finite; skipped")
                 continue
             try:
                 crop = crop_and_resize(rgb, box, self.crop_size, border=self.border)
@@ -214,8 +211,8 @@ class Predictor:
                 warnings.warn(f"detection {i} (obj {obj}): {exc}; skipped")
                 continue
             crops.append(crop)
-            labels.append(self.label_of[int(obj)])
-            kept.append({"obj_id": int(obj), "score": score, "bbox": box})
+            labels.append(self.label_of[obj])
+            kept.append({"obj_id": obj, "score": score, "bbox": box, "index": i})
         if not kept:
             return []
         labels_a = np.asarray(labels, np.int64)
@@ -227,9 +224,11 @@ class Predictor:
             R, t = self._poses_from_codes(mu.float(), labels_a, obj_ids, boxes, K, (rgb.shape[1], rgb.shape[0]))
         out = []
         for j, d in enumerate(kept):
+            i = d.pop("index")
             if not (np.all(np.isfinite(R[j])) and np.all(np.isfinite(t[j]))):
-                warnings.warn(f"detection of obj {d['obj_id']} at box {d['bbox'].tolist()}: non-finite pose; skipped")
-                continue
+                raise CvamInputError(None, f"detections[{i}]", f"the networks gave a non-finite pose for obj "
+                                     f"{d['obj_id']} at box {d['bbox'].tolist()}: the run's weights or head coding "
+                                     "are broken")
             out.append({**d, "R": np.asarray(R[j], np.float64), "t": np.asarray(t[j], np.float64)})
         return out
 
@@ -248,7 +247,7 @@ class Predictor:
         """
         from tqdm import tqdm
 
-        from cvampose.bop.images import read_rgb
+        from cvampose.bop.images import check_image_size, read_rgb
         from cvampose.bop.records import PoseEstimate
 
         per_image: dict[tuple[int, int], list] = {}
@@ -267,7 +266,9 @@ class Predictor:
                                      f"{dataset.split} split of {dataset.root}")
             dets = sorted(per_image[key], key=lambda d: -float(d.score))
             t0 = time.perf_counter()
-            rgb = read_rgb(dataset.rgb_path(*key))
+            rgb_path = dataset.rgb_path(*key)
+            rgb = read_rgb(rgb_path)
+            check_image_size(rgb, dataset.camera.width, dataset.camera.height, rgb_path)
             K = dataset.annotations(*key).camera.K
             poses = self.predict(rgb, [{"obj_id": d.obj_id, "bbox": d.bbox_xywh, "score": d.score} for d in dets], K)
             if self.device.type == "cuda":
@@ -277,6 +278,32 @@ class Predictor:
                 estimates.append(PoseEstimate(scene_id=key[0], im_id=key[1], obj_id=p["obj_id"], score=p["score"],
                                               R_m2c=p["R"], t_m2c=p["t"], time=elapsed))
         return estimates
+
+
+def _parse_detection(i: int, det: Any) -> tuple[int, np.ndarray, float]:
+    """(obj_id, bbox (4,) float64, score) of detection ``i``; a wrong type is a CvamInputError naming
+    ``detections[i].field`` (an empty or non-finite box is left to the crop, which skips it with a warning)."""
+    if not isinstance(det, dict):
+        raise CvamInputError(None, f"detections[{i}]", f"expected a dict with obj_id, bbox, score, got "
+                             f"{type(det).__name__}")
+    obj = det.get("obj_id")
+    is_int = isinstance(obj, (int, np.integer)) and not isinstance(obj, (bool, np.bool_))
+    if not is_int and not (isinstance(obj, (float, np.floating)) and float(obj).is_integer()):
+        raise CvamInputError(None, f"detections[{i}].obj_id", f"expected an integer, got {obj!r:.40}")
+    raw = det.get("bbox")
+    if raw is None or isinstance(raw, (str, bytes, dict)):
+        raise CvamInputError(None, f"detections[{i}].bbox", f"expected 4 numbers [x, y, w, h], got {raw!r:.40}")
+    try:
+        box = np.asarray(raw, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise CvamInputError(None, f"detections[{i}].bbox", f"expected 4 numbers [x, y, w, h], got {raw!r:.40}") from None
+    if box.shape != (4,):
+        raise CvamInputError(None, f"detections[{i}].bbox", f"expected 4 numbers [x, y, w, h], got {box.size}")
+    score = det.get("score", 1.0)
+    if isinstance(score, (bool, np.bool_)) or not isinstance(score, (int, float, np.integer, np.floating)) \
+            or not math.isfinite(float(score)):
+        raise CvamInputError(None, f"detections[{i}].score", f"expected a finite number, got {score!r:.40}")
+    return int(obj), box, float(score)
 
 
 def _load_heads(run_dir: Path, heads: str, device: torch.device):

@@ -53,13 +53,26 @@ def square_bounds(bbox_xywh) -> tuple[int, int, int]:
     return x0, y0, side
 
 
+MIN_BOX_SIDE = 2.0
+"""Boxes whose longer side is below this (px) are refused: a crop upsampled from a few pixels carries no
+pose, and the distance the box size implies would be a wild guess (a 1x1 px box: tens of metres)."""
+MAX_BOX_FACTOR = 4.0
+"""Boxes whose longer side exceeds this many times the image's longer side are refused (bounds the square
+a crop allocates: a 1e7 px box would need terabytes)."""
+
+
 def check_box(bbox_xywh, image_wh: tuple[int, int]) -> None:
-    """Raise :class:`CropError` unless the box is finite, has positive size and overlaps the image
+    """Raise :class:`CropError` unless the box is finite, has positive size, is neither tiny (longer side <
+    :data:`MIN_BOX_SIDE`) nor huge (> :data:`MAX_BOX_FACTOR` x the image) and overlaps the image
     (``image_wh = (width, height)``)."""
     x, y, w, h = _as_box(bbox_xywh)
     width, height = image_wh
     if w <= 0 or h <= 0:
         raise CropError("zero_size", f"box {[x, y, w, h]} has zero or negative size")
+    if max(w, h) < MIN_BOX_SIDE:
+        raise CropError("too_small", f"box {[x, y, w, h]} is under {MIN_BOX_SIDE:g} px")
+    if max(w, h) > MAX_BOX_FACTOR * max(width, height):
+        raise CropError("too_large", f"box {[x, y, w, h]} is over {MAX_BOX_FACTOR:g}x the {width}x{height} image")
     if x >= width or y >= height or x + w <= 0 or y + h <= 0:
         raise CropError("outside_image", f"box {[x, y, w, h]} lies outside the {width}x{height} image")
 
