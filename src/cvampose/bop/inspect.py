@@ -164,9 +164,7 @@ def inspect_dataset(
 
         for im_id in _sample(im_ids, rgb_sample):
             n_rgb_checked += 1
-            if layout.find_rgb_path(ds.root, split, scene_id, im_id) is None:
-                p = layout.rgb_path(ds.root, split, scene_id, im_id, "")
-                problems.add(p, None, "rgb image not found (neither .png nor .jpg)")
+            _check_rgb(ds, problems, scene_id, im_id)
 
     counts, edges = np.histogram(np.asarray(visib, dtype=np.float64), bins=10, range=(0.0, 1.0))
     report.update(
@@ -188,6 +186,7 @@ def inspect_dataset(
         }
     )
 
+    _check_models(ds, problems)
     is_test = split.startswith("test")
     report["targets"] = _inspect_targets(ds, problems, images, gt_count, check=is_test)
     report["detections"] = _inspect_detections(ds, problems, images, detections, is_test)
@@ -195,6 +194,38 @@ def inspect_dataset(
     report["problems"] = problems.items
     report["ok"] = problems.count == 0
     return report
+
+
+def _check_rgb(ds: BopDataset, problems: _Problems, scene_id: int, im_id: int) -> None:
+    """The rgb file exists, decodes completely and has the camera's size."""
+    from cvampose.bop.images import check_image_size, read_rgb
+
+    path = layout.find_rgb_path(ds.root, ds.split, scene_id, im_id)
+    if path is None:
+        p = layout.rgb_path(ds.root, ds.split, scene_id, im_id, "")
+        problems.add(p, None, "rgb image not found (neither .png nor .jpg)")
+        return
+    try:
+        check_image_size(read_rgb(path), ds.camera.width, ds.camera.height, path)
+    except CvamInputError as exc:
+        problems.add_error(exc)
+
+
+def _check_models(ds: BopDataset, problems: _Problems) -> None:
+    """Every model file present for an object of models_info loads (finite vertices, valid faces); a
+    missing one is left to the stages that need it (evaluation uses models_eval/)."""
+    for obj_id in ds.obj_ids:
+        for evaluation in (False, True):
+            try:
+                path = ds.model_path(obj_id, evaluation)
+            except CvamInputError:
+                continue
+            if not path.is_file():
+                continue
+            try:
+                ds.load_model(obj_id, evaluation)
+            except CvamInputError as exc:
+                problems.add_error(exc)
 
 
 def _check_keys(problems: _Problems, path: Path, keys: set[int], im_set: set[int]) -> None:

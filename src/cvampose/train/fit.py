@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from cvampose.checks import check_finite_tensors
 from cvampose.errors import CvamInputError
 from cvampose.fileio import write_json, write_text
 from cvampose.train.checkpoint import load_tensors, save_module, save_tensors
@@ -262,6 +263,29 @@ def _run_batches(
     return sums, count
 
 
+def _restore_state(state_path: Path, model: nn.Module, optimizer, scheduler) -> tuple:
+    """Load ``state.safetensors`` (weights, optimizer, scheduler, RNG) for a resume; returns (history,
+    best_val, best_epoch, start_epoch, stop_reason, state dict). A corrupt state is a CvamInputError."""
+    tensors, metadata = load_tensors(state_path, "cpu")
+    check_finite_tensors({k: v for k, v in tensors.items() if k.startswith("model.")}, state_path)
+    try:
+        st = json.loads(metadata["state"])
+        model_sd = {k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")}
+        model.load_state_dict(model_sd, strict=True)
+        optimizer.load_state_dict(_optimizer_state_from(tensors, st["optimizer"]))
+        scheduler.load_state_dict(st["scheduler"])
+        _restore_rng(tensors, st["rng"])
+        history = list(st["history"])
+        best_val, best_epoch = float(st["best_val"]), int(st["best_epoch"])
+        start_epoch = int(st["epoch"]) + 1
+        stop_reason = str(st.get("stop_reason", ""))
+    except (KeyError, TypeError, ValueError, RuntimeError, AttributeError, IndexError, RecursionError) as exc:
+        raise CvamInputError(state_path, "state", f"not a readable training state ({type(exc).__name__}: "
+                             f"{str(exc).splitlines()[0][:100] if str(exc) else ''}); start afresh without "
+                             "--resume") from None
+    return history, best_val, best_epoch, start_epoch, stop_reason, st
+
+
 def fit(
     model: nn.Module,
     train_batches: Callable[[int], Iterable],
@@ -315,17 +339,8 @@ def fit(
     state_path = out_dir / "state.safetensors"
 
     if resume and state_path.is_file():
-        tensors, metadata = load_tensors(state_path, "cpu")
-        st = json.loads(metadata["state"])
-        model_sd = {k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")}
-        model.load_state_dict(model_sd, strict=True)
-        optimizer.load_state_dict(_optimizer_state_from(tensors, st["optimizer"]))
-        scheduler.load_state_dict(st["scheduler"])
-        _restore_rng(tensors, st["rng"])
-        history = st["history"]
-        best_val, best_epoch = float(st["best_val"]), int(st["best_epoch"])
-        start_epoch = int(st["epoch"]) + 1
-        stop_reason = st.get("stop_reason", "")
+        history, best_val, best_epoch, start_epoch, stop_reason, st = _restore_state(
+            state_path, model, optimizer, scheduler)
         if st.get("fit_config", {}).get("max_epochs") != config.max_epochs and stop_reason == "max_epochs":
             stop_reason = ""  # the cap was raised: carry on
     elif main:
