@@ -132,6 +132,25 @@ def load_meta(meta_path: Path, n: int | None = None, columns: Any = None) -> dic
     return meta
 
 
+def check_meta_geometry(meta: dict[str, np.ndarray], meta_path: Path) -> None:
+    """Rows with a GT instance (``gt_idx >= 0``) have a finite t in front of the camera and an R that is a
+    rotation (the targets the heads and the LUT learn from)."""
+    from cvampose.checks import ROTATION_TOL
+
+    def refuse(column: str, rows: np.ndarray, problem: str) -> None:
+        if len(rows):
+            raise CvamInputError(meta_path, column, f"row {int(rows[0])}: {problem}")
+
+    gt = np.flatnonzero(meta["gt_idx"] >= 0)
+    R, t = meta["R"][gt], meta["t"][gt]
+    with np.errstate(invalid="ignore"):
+        ortho = np.linalg.norm(np.swapaxes(R, 1, 2) @ R - np.eye(3), axis=(1, 2))
+        det = np.linalg.det(R) if len(R) else np.zeros(0)
+    refuse("R", gt[~(np.isfinite(ortho) & (ortho <= ROTATION_TOL) & (np.abs(det - 1) <= ROTATION_TOL))],
+           "not a rotation")
+    refuse("t", gt[~(np.all(np.isfinite(t), 1) & (t[:, 2] > 0))], "not a finite translation in front of the camera")
+
+
 class CropStore:
     """A finished crop store split, opened read-only: ``.inputs`` / ``.targets`` are memmaps of
     (N,S,S,3) uint8 (``targets`` is None for test), ``.meta`` a dict of in-memory arrays of length N,
@@ -161,6 +180,7 @@ class CropStore:
         meta_path = self.path / META
         self.meta: dict[str, np.ndarray] = load_meta(meta_path, n)
         self._check_labels(meta_path)
+        check_meta_geometry(self.meta, meta_path)
 
     def _check_labels(self, meta_path: Path) -> None:
         """Every label indexes ``objects`` and names the row's obj_id (a label outside is a CvamInputError)."""
