@@ -19,7 +19,6 @@ projected centre:
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -178,13 +177,16 @@ class LutBaseline:
 
 def _train_store_dir(run_dir: Path) -> Path:
     """The training store folder a run was trained on (from ``RUN/config.json``)."""
+    from cvampose.fileio import read_json
     from cvampose.predict import run_config_value
 
     cfg_path = run_dir / "config.json"
     if not cfg_path.is_file():
         raise CvamInputError(cfg_path, None, "missing: not a run folder")
-    cfg = json.loads(cfg_path.read_text())
+    cfg = read_json(cfg_path)
     store = run_config_value(cfg, ("store", "store_dir", "store_path"), cfg_path)
+    if not isinstance(store, str) or not store:
+        raise CvamInputError(cfg_path, "store", f"expected the store folder as a string, got {store!r:.40}")
     store = Path(store)
     if not store.is_absolute():
         cand = (run_dir / store).resolve()

@@ -63,6 +63,7 @@ def load_module_weights(path: str | os.PathLike, module: nn.Module, prefix: str 
     tensors, metadata = load_tensors(path, device)
     if prefix:
         tensors = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
+    check_finite_tensors(tensors, path)
     try:
         module.load_state_dict(tensors, strict=True)
     except RuntimeError as exc:

@@ -131,7 +131,7 @@ def _choice(value: Any, flag: str, choices: tuple[str, ...]) -> None:
 
 
 # Settings a resumed run may change: how it runs, not what it computes.
-RESUMABLE_CHANGES = ("epochs", "resume", "quiet", "workers", "threads", "device", "world_size")
+RESUMABLE_CHANGES = ("out", "epochs", "resume", "quiet", "workers", "threads", "device", "world_size")
 
 
 def check_resume(saved: Mapping[str, Any], settings: Any, path: Path) -> None:

@@ -1,0 +1,465 @@
+"""Bad input never gets a traceback or a wrong number (issue 15): one test per class of user mistake, each
+through the commands as a user types them (``cvampose.cli.main`` in-process), asserting exit code 2, one
+stderr line naming the file / flag / field, and no output left that looks complete."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from cvampose.cli import main
+from cvampose.errors import CvamInputError
+
+
+def _build(root: Path) -> dict[str, Path]:
+    """A real tiny pipeline: synth (6 + 2 images), store (16 px), a 1-epoch smoke CVAE, heads, a results CSV."""
+    ds, store, run = root / "ds", root / "store", root / "run"
+    det = ds / "detections" / "synth-detector_test.json"
+    steps = [
+        ["synth", str(ds), "--preset", "tiny", "--train-images", "6", "--test-images", "2", "--workers", "1",
+         "--quiet", "--json"],
+        ["preprocess", str(ds), "--split", "train_pbr", "--out", str(store), "--size", "16",
+         "--target-supersample", "1", "--workers", "1", "--quiet"],
+        ["preprocess", str(ds), "--split", "test", "--detections", str(det), "--out", str(store), "--size", "16",
+         "--workers", "1", "--quiet"],
+        ["train", "cvae", "--store", str(store), "--out", str(run), "--preset", "smoke", "--epochs", "1",
+         "--threads", "1", "--quiet"],
+        ["train", "heads", "--run", str(run), "--epochs", "1", "--threads", "1", "--quiet"],
+        ["predict", "--run", str(run), "--dataset", str(ds), "--detections", str(det), "--out", str(run) + "/results/",
+         "--quiet"],
+    ]
+    for argv in steps:
+        assert main(argv) == 0, argv
+    return {"root": root, "ds": ds, "store": store, "run": run, "det": det,
+            "csv": run / "results" / "cvam_ds-test.csv"}
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory) -> dict[str, Path]:
+    return _build(tmp_path_factory.mktemp("bad_input"))
+
+
+def fails(capsys, argv: list[str], *names: str) -> str:
+    """Run ``cvampose ARGV``: exit 2, exactly one stderr line, no traceback, every name in that line."""
+    try:
+        rc = main([str(a) for a in argv])
+    except SystemExit as exc:  # argparse's own refusals (unknown choice, not a number)
+        rc = exc.code
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert rc == 2, (argv, err)
+    assert "Traceback" not in err
+    last = lines[-1]
+    if not lines[0].startswith("usage:"):  # argparse prints its usage before its one error line
+        assert len(lines) == 1, err
+    for name in names:
+        assert name in last, (name, last)
+    return last
+
+
+def copy(tiny: dict, key: str, tmp_path: Path) -> Path:
+    dst = tmp_path / key
+    shutil.copytree(tiny[key], dst)
+    return dst
+
+
+def predict_argv(run, ds, out, method="cvam", det=None) -> list:
+    det = det or Path(ds) / "detections" / "synth-detector_test.json"
+    return ["predict", "--run", run, "--dataset", ds, "--detections", det, "--out", out, "--method", method, "--quiet"]
+
+
+def _rows(csv: Path) -> list[str]:
+    return csv.read_text().splitlines()
+
+
+def _write_rows(path: Path, lines: list[str]) -> Path:
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+# -------------------------------------------------------------------------------------------- class 1
+
+
+def test_output_paths_are_checked_before_the_work(tiny, tmp_path, capsys):
+    ds, run, csv = tiny["ds"], tiny["run"], tiny["csv"]
+    camera = (ds / "camera.json").read_bytes()
+    fails(capsys, predict_argv(run, ds, ds / "camera.json"), "camera.json", "--out", "input folder")
+    assert (ds / "camera.json").read_bytes() == camera  # never write into an input dataset
+    a_file = tmp_path / "file.txt"
+    a_file.write_text("x")
+    fails(capsys, predict_argv(run, ds, a_file / "x.csv"), "--out", "is a file")
+    fails(capsys, ["evaluate", ds, tmp_path, "--quiet"], "RESULTS", "folder")
+    fails(capsys, ["evaluate", ds, csv, "--out", tmp_path, "--quiet"], "--out", "folder")
+    fails(capsys, ["evaluate", ds, csv, "--out", ds / "eval.json", "--quiet"], "--out", "input folder")
+    fails(capsys, ["preprocess", ds, "--out", a_file, "--size", "16", "--quiet"], "--out", "is a file")
+    fails(capsys, ["preprocess", ds, "--out", ds / "store", "--size", "16", "--quiet"], "--out", "input folder")
+    fails(capsys, ["synth", a_file / "ds", "--preset", "tiny", "--quiet"], "OUT_DIR")
+    fails(capsys, ["train", "cvae", "--store", tiny["store"], "--out", a_file, "--preset", "smoke"], "--out")
+    fails(capsys, ["report", run, "--out", a_file, "--quiet"], "--out")
+    fails(capsys, ["demo", "--out", a_file], "--out")
+    fails(capsys, ["ablate", "alpha", "--demo-dir", a_file], "--demo-dir")
+    assert a_file.read_text() == "x"
+
+
+# -------------------------------------------------------------------------------------------- class 2
+
+
+def _rotation_rows(csv: Path, R: np.ndarray) -> list[str]:
+    lines = _rows(csv)
+    cols = lines[1].split(",")
+    cols[4] = " ".join(repr(float(v)) for v in np.asarray(R).reshape(-1))
+    return [lines[0], ",".join(cols), *lines[2:]]
+
+
+def test_not_a_rotation_is_refused_with_the_line(tiny, tmp_path, capsys):
+    ds, csv = tiny["ds"], tiny["csv"]
+    R0 = np.array([float(v) for v in _rows(csv)[1].split(",")[4].split()]).reshape(3, 3)
+    for bad in (np.zeros((3, 3)), -R0, 3 * R0, R0 @ np.diag([1, 1, -1])):
+        p = _write_rows(tmp_path / "bad.csv", _rotation_rows(csv, bad))
+        fails(capsys, ["evaluate", ds, p, "--quiet", "--out", tmp_path / "e.json"], "bad.csv", "line 2", "R")
+        assert not (tmp_path / "e.json").exists()
+    # float32-style rounding as in published results files (|R^T R - I| ~ 1e-2) still reads
+    from cvampose.bop.results import read_results_csv
+
+    rounded = np.round(R0 + 0.003 * np.sign(R0), 2)
+    p = _write_rows(tmp_path / "ok.csv", _rotation_rows(csv, rounded))
+    assert len(read_results_csv(p)) == len(_rows(csv)) - 1
+
+
+@pytest.mark.parametrize("change, field", [("reflect", "cam_R_m2c"), ("behind", "cam_t_m2c")])
+def test_gt_pose_that_is_not_a_pose_is_refused_everywhere(tiny, tmp_path, capsys, change, field):
+    ds = copy(tiny, "ds", tmp_path)
+    gt_path = ds / "test" / "000002" / "scene_gt.json"
+    gt = json.loads(gt_path.read_text())
+    first = gt[next(iter(gt))][0]
+    if change == "reflect":
+        first["cam_R_m2c"] = [-v for v in first["cam_R_m2c"]]
+    else:
+        first["cam_t_m2c"][2] = -abs(first["cam_t_m2c"][2])
+    gt_path.write_text(json.dumps(gt))
+    fails(capsys, ["inspect", ds, "--quiet"], "scene_gt.json", field)
+    det = ds / "detections" / "synth-detector_test.json"
+    fails(capsys, ["preprocess", ds, "--split", "test", "--detections", det, "--out", tmp_path / "s", "--size",
+                   "16", "--workers", "1", "--quiet"], "scene_gt.json", field)
+    assert not (tmp_path / "s" / "test" / "manifest.json").exists()
+    fails(capsys, ["evaluate", ds, tiny["csv"], "--workers", "1", "--quiet"], "scene_gt.json", field)
+
+
+# -------------------------------------------------------------------------------------------- class 3
+
+
+def _edit_json(path: Path, fn) -> None:
+    obj = json.loads(path.read_text())
+    fn(obj)
+    path.write_text(json.dumps(obj))
+
+
+def test_run_folder_files_from_outside(tiny, tmp_path, capsys):
+    ds = tiny["ds"]
+    cases = [
+        ("config.json", lambda p: p.write_bytes(b"\x89PNG\x00\xff\xfe"), ["config.json", "UTF-8"]),
+        ("config.json", lambda p: p.write_text("[1, 2]"), ["config.json", "JSON object"]),
+        ("config.json", lambda p: _edit_json(p, lambda c: c["cvae"].update(latent_dim="8")), ["cvae.latent_dim"]),
+        ("config.json", lambda p: _edit_json(p, lambda c: c.update(objects="1,5")), ["objects"]),
+        ("config.json", lambda p: _edit_json(p, lambda c: c.update(border="mirror")), ["border"]),
+        ("heads/config.json", lambda p: _edit_json(p, lambda c: c["heads"].update(activation="swish")),
+         ["heads.activation"]),
+        ("heads/config.json", lambda p: _edit_json(p, lambda c: c["coding"].update(feat_std=[0, 1, 1, 1])),
+         ["coding"]),
+        ("cvae/model.safetensors", lambda p: p.write_bytes(p.read_bytes()[:200]), ["model.safetensors"]),
+    ]
+    for i, (name, damage, names) in enumerate(cases):
+        run = tmp_path / f"run{i}"
+        shutil.copytree(tiny["run"], run)
+        damage(run / name)
+        out = tmp_path / f"out{i}.csv"
+        fails(capsys, predict_argv(run, ds, out), *names)
+        assert not out.exists()
+
+
+def test_lut_latents_from_outside(tiny, tmp_path, capsys):
+    import pickle
+
+    for i, damage in enumerate([lambda p: p.write_bytes(p.read_bytes()[:100]),
+                                lambda p: p.write_bytes(pickle.dumps({"mu": [1.0]}))]):
+        run = tmp_path / f"run{i}"
+        shutil.copytree(tiny["run"], run)
+        damage(run / "latents" / "train.safetensors")
+        fails(capsys, predict_argv(run, tiny["ds"], tmp_path / "x.csv", method="lut"), "train.safetensors")
+        assert not (tmp_path / "x.csv").exists()
+
+
+def test_store_files_from_outside(tiny, tmp_path, capsys):
+    cases = [
+        (lambda s: (s / "train" / "manifest.json").write_text("42"), ["manifest.json", "JSON object"]),
+        (lambda s: _edit_json(s / "train" / "manifest.json", lambda m: m.update(count="many")), ["count"]),
+        (lambda s: _edit_json(s / "val" / "manifest.json", lambda m: m.update(objects=[1, "5"])), ["objects"]),
+        (lambda s: (s / "train" / "meta.npz").write_bytes(b"PK\x03\x04garbage"), ["meta.npz"]),
+        (lambda s: _edit_meta(s / "train" / "meta.npz", label=-1), ["meta.npz", "label"]),
+        (lambda s: (s / "train" / "inputs.npy").write_bytes((s / "train" / "inputs.npy").read_bytes()[:300]),
+         ["inputs.npy"]),
+    ]
+    for i, (damage, names) in enumerate(cases):
+        store = tmp_path / f"store{i}"
+        shutil.copytree(tiny["store"], store)
+        damage(store)
+        fails(capsys, ["train", "cvae", "--store", store, "--out", tmp_path / f"run{i}", "--preset", "smoke",
+                       "--quiet"], *names)
+        assert not (tmp_path / f"run{i}" / "config.json").exists()
+
+
+def _edit_meta(path: Path, **first_row) -> None:
+    meta = dict(np.load(path))
+    for k, v in first_row.items():
+        meta[k][0] = v
+    np.savez(path, **meta)
+
+
+def test_resume_state_that_is_not_json(tiny, tmp_path, capsys):
+    from safetensors.torch import load_file, save_file
+
+    run = copy(tiny, "run", tmp_path)
+    state = run / "cvae" / "state.safetensors"
+    save_file(load_file(str(state)), str(state), metadata={"state": "{not json"})
+    fails(capsys, ["train", "cvae", "--store", tiny["store"], "--out", run, "--resume", "--epochs", "2", "--quiet"],
+          "state.safetensors", "state")
+
+
+# -------------------------------------------------------------------------------------------- class 4
+
+
+@pytest.mark.parametrize("flag, value", [("--lr", "nan"), ("--lr", "0"), ("--bootstrap", "0"), ("--bootstrap", "2"),
+                                         ("--bootstrap", "-1"), ("--alpha", "-1"), ("--alpha", "nan"),
+                                         ("--patience", "-1"), ("--seed", "-1"), ("--grad-clip", "inf"),
+                                         ("--device", "tpu")])
+def test_cvae_flags_refused_before_anything_is_written(tiny, tmp_path, capsys, flag, value):
+    out = tmp_path / "run"
+    fails(capsys, ["train", "cvae", "--store", tiny["store"], "--out", out, "--preset", "smoke", flag, value,
+                   "--quiet"], flag)
+    assert not out.exists()
+
+
+def test_other_flags(tiny, tmp_path, capsys):
+    fails(capsys, ["train", "heads", "--run", tiny["run"], "--lr", "inf", "--out-name", "h2"], "--lr")
+    fails(capsys, ["train", "heads", "--run", tiny["run"], "--seed", "-3", "--out-name", "h2"], "--seed")
+    assert not (tiny["run"] / "h2").exists()
+    fails(capsys, predict_argv(tiny["run"], tiny["ds"], tmp_path / "x.csv") + ["--device", "tpu"], "--device")
+    fails(capsys, predict_argv(tiny["run"], tiny["ds"], tmp_path / "x.csv") + ["--score-min", "nan"], "--score-min")
+    fails(capsys, ["synth", tmp_path / "d", "--preset", "tiny", "--seed", "-1", "--quiet"], "--seed")
+    a_file = tmp_path / "f"
+    a_file.write_text("")
+    fails(capsys, ["synth", tmp_path / "d", "--preset", "tiny", "--preview", a_file / "p.png", "--quiet"], "--preview")
+    assert not (tmp_path / "d").exists()
+    fails(capsys, ["preprocess", tiny["ds"], "--out", tmp_path / "s", "--score-min", "nan", "--quiet"], "--score-min")
+    fails(capsys, ["preprocess", tiny["ds"], "--out", tmp_path / "s", "--visib-min", "nan", "--quiet"], "--visib-min")
+    fails(capsys, ["evaluate", tiny["ds"], tiny["csv"], "--workers", "0"], "--workers")
+
+
+# -------------------------------------------------------------------------------------------- class 5
+
+
+def _first_test_image(ds: Path) -> Path:
+    return sorted((ds / "test" / "000002" / "rgb").iterdir())[0]
+
+
+@pytest.mark.parametrize("damage", ["truncate", "resize"])
+def test_broken_or_mis_sized_image_is_an_error_everywhere(tiny, tmp_path, capsys, damage):
+    import cv2
+
+    ds = copy(tiny, "ds", tmp_path)
+    img = _first_test_image(ds)
+    if damage == "truncate":
+        img.write_bytes(img.read_bytes()[: len(img.read_bytes()) // 2])
+    else:
+        cv2.imwrite(str(img), cv2.resize(cv2.imread(str(img)), (320, 240)))
+    det = ds / "detections" / "synth-detector_test.json"
+    store = tmp_path / "s"
+    fails(capsys, ["preprocess", ds, "--split", "test", "--detections", det, "--out", store, "--size", "16",
+                   "--workers", "1", "--quiet"], img.name)
+    assert not (store / "test" / "manifest.json").exists()
+    fails(capsys, predict_argv(tiny["run"], ds, tmp_path / "x.csv"), img.name)
+    assert not (tmp_path / "x.csv").exists()
+    fails(capsys, ["inspect", ds, "--rgb-sample", "100", "--quiet"], img.name)
+    assert main(["preprocess", str(ds), "--split", "test", "--detections", str(det), "--out", str(store), "--size",
+                 "16", "--workers", "1", "--quiet", "--skip-broken"]) == 0
+    manifest = json.loads((store / "test" / "manifest.json").read_text())
+    assert manifest["skipped"]["unreadable_image"] > 0
+    capsys.readouterr()
+
+
+def test_zero_camera_and_garbage_model(tiny, tmp_path, capsys):
+    ds = copy(tiny, "ds", tmp_path)
+    cam = ds / "test" / "000002" / "scene_camera.json"
+    _edit_json(cam, lambda c: c[next(iter(c))].update(cam_K=[0.0] * 9))
+    fails(capsys, ["inspect", ds, "--quiet"], "scene_camera.json", "cam_K")
+    fails(capsys, predict_argv(tiny["run"], ds, tmp_path / "x.csv"), "scene_camera.json", "cam_K")
+    ds2 = tmp_path / "ds2"
+    shutil.copytree(tiny["ds"], ds2)
+    (ds2 / "models" / "obj_000005.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nend_header\nx y\n")
+    fails(capsys, ["inspect", ds2, "--quiet"], "obj_000005.ply")
+
+
+# -------------------------------------------------------------------------------------------- class 6
+
+
+def test_hostile_sizes(tiny, tmp_path, capsys):
+    ds = copy(tiny, "ds", tmp_path)
+    det = ds / "detections" / "synth-detector_test.json"
+    dets = json.loads(det.read_text())
+    deep = tmp_path / "deep.json"
+    deep.write_text("[" * 100_000 + "]" * 100_000)
+    fails(capsys, predict_argv(tiny["run"], ds, tmp_path / "x.csv", det=deep), "deep.json", "deep")
+    long_num = tmp_path / "long.json"
+    long_num.write_text(json.dumps(dets).replace(str(dets[0]["scene_id"]), "9" * 5000, 1))
+    fails(capsys, predict_argv(tiny["run"], ds, tmp_path / "x.csv", det=long_num), "long.json")
+    dets[0]["bbox"] = [0, 0, 1e7, 1e7]
+    dets[1]["bbox"] = [100, 100, 1, 1]
+    det.write_text(json.dumps(dets))
+    out = tmp_path / "y.csv"
+    assert main([str(a) for a in predict_argv(tiny["run"], ds, out)]) == 0  # skipped with a warning each
+    err = capsys.readouterr().err
+    assert "over 4x" in err and "under 2" in err and "Traceback" not in err
+    assert len(_rows(out)) == len(_rows(tiny["csv"])) - 2
+
+
+# -------------------------------------------------------------------------------------------- class 7
+
+
+def test_stale_heads_and_latents_after_a_new_cvae(tiny, tmp_path, capsys):
+    from safetensors.torch import load_file, save_file
+
+    run = copy(tiny, "run", tmp_path)
+    model = run / "cvae" / "model.safetensors"
+    tensors = load_file(str(model))
+    save_file({k: v + 0.01 if v.is_floating_point() else v for k, v in tensors.items()}, str(model))
+    fails(capsys, predict_argv(run, tiny["ds"], tmp_path / "x.csv"), "heads", "cvae_sha1", "train heads")
+    fails(capsys, predict_argv(run, tiny["ds"], tmp_path / "x.csv", method="lut"), "train.safetensors", "cvae_sha1")
+    assert not (tmp_path / "x.csv").exists()
+
+
+@pytest.mark.parametrize("flags, field", [(["--lr", "0.5"], "train.lr"), (["--seed", "7"], "train.seed"),
+                                          (["--no-augment"], "train.augment"), (["--alpha", "0.3"], "train.alpha")])
+def test_resume_with_changed_settings_is_refused(tiny, tmp_path, capsys, flags, field):
+    run = copy(tiny, "run", tmp_path)
+    config = (run / "config.json").read_bytes()
+    fails(capsys, ["train", "cvae", "--out", run, "--resume", "--epochs", "2", "--quiet", *flags], field)
+    assert (run / "config.json").read_bytes() == config
+
+
+def test_resume_with_another_store_is_refused(tiny, tmp_path, capsys):
+    run, store = copy(tiny, "run", tmp_path), copy(tiny, "store", tmp_path)
+    fails(capsys, ["train", "cvae", "--out", run, "--store", store, "--resume", "--quiet"], "train.store")
+
+
+def test_preprocess_rebuilds_after_its_input_changed_and_locks_the_store(tiny, tmp_path, capsys):
+    from cvampose.data.store import store_lock
+
+    ds = copy(tiny, "ds", tmp_path)
+    det = ds / "detections" / "synth-detector_test.json"
+    argv = ["preprocess", str(ds), "--split", "test", "--detections", str(det), "--out", str(tmp_path / "s"),
+            "--size", "16", "--workers", "1"]
+    assert main(argv) == 0
+    capsys.readouterr()
+    assert main(argv) == 0
+    assert "already complete" in capsys.readouterr().err
+    gt = ds / "test" / "000002" / "scene_gt_info.json"
+    _edit_json(gt, lambda g: g[next(iter(g))][0].update(visib_fract=0.5))
+    assert main(argv) == 0
+    assert "already complete" not in capsys.readouterr().err
+    with store_lock(tmp_path / "s"):
+        fails(capsys, argv, "another `cvampose preprocess`")
+
+
+# -------------------------------------------------------------------------------------------- class 8
+
+
+@pytest.mark.parametrize("which, method", [("cvae/model.safetensors", "cvam"), ("heads/model.safetensors", "cvam"),
+                                           ("latents/train.safetensors", "lut")])
+def test_non_finite_weights_are_refused_at_load(tiny, tmp_path, capsys, which, method):
+    from safetensors.torch import load_file, save_file
+
+    run = copy(tiny, "run", tmp_path)
+    path = run / which
+    tensors = load_file(str(path))
+    name = next(k for k, v in tensors.items() if v.is_floating_point() and v.numel() > 1)
+    tensors[name] = tensors[name].clone()
+    tensors[name].view(-1)[0] = float("nan")
+    save_file(tensors, str(path))
+    out = tmp_path / "x.csv"
+    fails(capsys, predict_argv(run, tiny["ds"], out, method=method), path.name, name)
+    assert not out.exists()
+
+
+# -------------------------------------------------------------------------------------------- class 9
+
+
+def test_python_api_names_the_detection_and_field(tiny):
+    from cvampose.predict import Predictor
+
+    pred = Predictor.from_run(tiny["run"], device="cpu")
+    rgb = np.zeros((480, 640, 3), np.uint8)
+    K = np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1.0]])
+    obj = pred.objects[0]
+    good = {"obj_id": obj, "bbox": [100, 100, 50, 60], "score": 0.9}
+    cases = [
+        ([{**good, "bbox": ["a", "b", "c", "d"]}], K, "detections[0].bbox"),
+        ([good, {**good, "score": "high"}], K, "detections[1].score"),
+        ([[obj, [1, 2, 3, 4], 0.5]], K, "detections[0]"),
+        ([None], K, "detections[0]"),
+        ([{**good, "obj_id": obj + 0.7}], K, "detections[0].obj_id"),
+        ([{**good, "bbox": [1, 2, 3]}], K, "detections[0].bbox"),
+        ([good], np.diag([572.4, 573.6, 0.0]), "K"),
+        ([good], np.eye(2), "K"),
+        (None, K, "detections"),
+    ]
+    for dets, KK, field in cases:
+        with pytest.raises(CvamInputError) as info:
+            pred.predict(rgb, dets, KK)
+        assert field in str(info.value)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        out = pred.predict(rgb, [{**good, "bbox": [100, 100, 1, 1]}, good], K)
+    assert len(out) == 1 and len(caught) == 1 and "under 2" in str(caught[0].message)
+
+
+# -------------------------------------------------------------------------------------------- class 10
+
+
+def test_report_stops_on_broken_inputs_without_a_page(tiny, tmp_path, capsys):
+    from safetensors.torch import load_file, save_file
+
+    run = copy(tiny, "run", tmp_path)
+    fails(capsys, ["report", run, "--dataset", tmp_path / "nope", "--quiet"], "nope", "--dataset")
+    assert not (run / "report" / "report.md").exists()
+    path = run / "cvae" / "model.safetensors"
+    tensors = load_file(str(path))
+    save_file({k: torch.full_like(v, float("nan")) if v.is_floating_point() else v for k, v in tensors.items()},
+              str(path))
+    fails(capsys, ["report", run, "--dataset", tiny["ds"], "--quiet"], "model.safetensors")
+    assert not (run / "report" / "report.md").exists()
+
+
+# -------------------------------------------------------------------------------------------- class 11
+
+
+def test_stores_that_disagree(tiny, tmp_path, capsys):
+    ds, det = tiny["ds"], tiny["det"]
+    store = tmp_path / "s"
+    common = ["--size", "16", "--workers", "1", "--quiet"]
+    assert main(["preprocess", str(ds), "--split", "train_pbr", "--out", str(store), "--objects", "1,5",
+                 "--target-supersample", "1", *common]) == 0
+    assert main(["preprocess", str(ds), "--split", "test", "--detections", str(det), "--out", str(store),
+                 *common]) == 0  # takes the train split's objects
+    assert json.loads((store / "test" / "manifest.json").read_text())["objects"] == [1, 5]
+    assert main(["preprocess", str(ds), "--split", "test", "--detections", str(det), "--out", str(store),
+                 "--objects", "1,5,6", "--overwrite", *common]) == 0
+    capsys.readouterr()
+    fails(capsys, ["train", "cvae", "--store", store, "--out", tmp_path / "run", "--preset", "smoke", "--quiet"],
+          "test", "manifest.json", "objects")
+    assert not (tmp_path / "run" / "config.json").exists()
