@@ -463,3 +463,162 @@ def test_stores_that_disagree(tiny, tmp_path, capsys):
     fails(capsys, ["train", "cvae", "--store", store, "--out", tmp_path / "run", "--preset", "smoke", "--quiet"],
           "test", "manifest.json", "objects")
     assert not (tmp_path / "run" / "config.json").exists()
+
+
+# -------------------------------------------------------------------------------------------- the sweep
+# A property-style sweep: a few hundred seeded mutations of the tiny dataset, store, run and results CSV
+# (truncations, wrong types, NaN/Inf, numbers too large for a float or too long to parse, wrong shapes), each
+# fed to the command that reads it. Every one must end in exit 2 with one line naming the file, never a
+# traceback, and leave nothing behind that looks complete. Files are mutated in place and restored.
+
+BAD_TOKENS = ['"x"', "null", "true", "[]", "{}", "NaN", "Infinity", "-Infinity", "1e400", "9" * 5000, "[1, 2]"]
+
+
+def _leaves(obj, path=()):
+    """Every (path, value) of a JSON tree whose value is a number, string, bool or null."""
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            yield from _leaves(v, (*path, k))
+    elif isinstance(obj, list):
+        for i, v in enumerate(obj):
+            yield from _leaves(v, (*path, i))
+    else:
+        yield path, obj
+
+
+def _with_token(obj, path, token: str) -> str:
+    """``obj`` as JSON text with the leaf at ``path`` replaced by the raw ``token``."""
+    import copy as _copy
+
+    obj = _copy.deepcopy(obj)
+    node = obj
+    for k in path[:-1]:
+        node = node[k]
+    node[path[-1]] = "@@SWEEP@@"
+    return json.dumps(obj).replace('"@@SWEEP@@"', token)
+
+
+def _json_mutations(path: Path, rng, n_leaves: int, keep=lambda leaf_path: True):
+    """(description, new bytes) of ``path``: leaves swapped for bad tokens, and truncations."""
+    text = path.read_text()
+    obj = json.loads(text)
+    leaves = [p for p, _ in _leaves(obj) if keep(p)]
+    for j in rng.choice(len(leaves), size=min(n_leaves, len(leaves)), replace=False):
+        token = BAD_TOKENS[int(rng.integers(len(BAD_TOKENS)))]
+        yield f"{path.name} {leaves[j]} = {token[:12]}", _with_token(obj, leaves[j], token).encode()
+    body = text.rstrip()
+    for cut in rng.integers(0, len(body) - 1, size=2):
+        yield f"{path.name} cut at {cut}", body[: int(cut)].encode()
+    yield f"{path.name} binary", b"\xff\xfe\x00garbage"
+
+
+def _csv_mutations(csv: Path, rng, n: int):
+    """(description, new bytes) of a results CSV: one bad cell per mutation, truncations, a bad header."""
+    lines = _rows(csv)
+    bad = {
+        "id": ["x", "1.5", "", "nan", "1e400", "9" * 30],
+        "score": ["x", "nan", "inf", "1e400", "", "1 2"],
+        "R": ["0 0 0 0 0 0 0 0 0", "3 0 0 0 3 0 0 0 3", "1 0 0 0 1 0 0 0 -1", "1 0 0 0 1 0 0 0", "1 " * 10,
+              "nan 0 0 0 1 0 0 0 1", "x 0 0 0 1 0 0 0 1", "1e400 0 0 0 1 0 0 0 1"],
+        "t": ["1 2", "1 2 3 4", "nan 0 500", "0 0 inf", "x 0 500", ""],
+        "time": ["x", "nan", "inf", ""],
+    }
+    kinds = ["id", "id", "id", "score", "R", "t", "time"]
+    for _ in range(n):
+        row = int(rng.integers(1, len(lines)))
+        col = int(rng.integers(len(kinds)))
+        values = bad[kinds[col]]
+        cells = lines[row].split(",")
+        cells[col] = values[int(rng.integers(len(values)))]
+        out = [*lines[:row], ",".join(cells), *lines[row + 1:]]
+        yield f"csv line {row + 1} col {col} = {cells[col][:12]!r}", ("\n".join(out) + "\n").encode()
+    last = lines[-1]
+    for cut in rng.integers(0, last.rindex(","), size=3):
+        yield f"csv last line cut at {cut}", ("\n".join([*lines[:-1], last[: int(cut)]]) + "\n").encode()
+    yield "csv header", ("\n".join(["scene_id,im_id,obj,score,R,t,time", *lines[1:]]) + "\n").encode()
+    yield "csv binary", b"\xff\xfe" + csv.read_bytes()
+
+
+def _array_mutations(split_dir: Path, rng):
+    """(path, description, new bytes) of a store split's arrays: truncations, wrong dtypes/shapes, NaN poses."""
+    import io
+
+    for name in ("inputs.npy", "targets.npy"):
+        data = (split_dir / name).read_bytes()
+        for cut in (10, 128, int(rng.integers(129, len(data) - 1))):
+            yield split_dir / name, f"{name} cut at {cut}", data[:cut]
+    meta = dict(np.load(split_dir / "meta.npz"))
+    changes = {
+        "label float": ("label", meta["label"].astype(np.float32)),
+        "label short": ("label", meta["label"][:-1]),
+        "label out of range": ("label", meta["label"] + 100),
+        "bbox shape": ("bbox", meta["bbox"][:, :3]),
+        "R nan": ("R", np.where(np.arange(len(meta["R"]))[:, None, None] == 0, np.nan, meta["R"])),
+        "R scaled": ("R", meta["R"] * 3),
+        "t behind": ("t", meta["t"] * np.array([1, 1, -1])),
+        "K missing": ("K", None),
+    }
+    for what, (col, value) in changes.items():
+        m = dict(meta)
+        if value is None:
+            del m[col]
+        else:
+            m[col] = value
+        buf = io.BytesIO()
+        np.savez(buf, **m)
+        yield split_dir / "meta.npz", f"meta.npz {what}", buf.getvalue()
+    yield split_dir / "meta.npz", "meta.npz cut", (split_dir / "meta.npz").read_bytes()[:200]
+
+
+def _sweep_cases(tiny: dict, ds: Path, rng):
+    """(file to mutate, description, bytes, argv, name the error line must hold, output that must not appear)."""
+    run, store, root = tiny["run"], tiny["store"], tiny["root"]
+    inspect = ["inspect", ds, "--rgb-sample", "0", "--quiet"]
+    scene = ds / "test" / "000002"
+    for path in (ds / "camera.json", scene / "scene_gt.json", scene / "scene_gt_info.json",
+                 scene / "scene_camera.json", ds / "models" / "models_info.json", ds / "test_targets_bop19.json",
+                 ds / "detections" / "synth-detector_test.json"):
+        for what, data in _json_mutations(path, rng, 20):
+            yield path, what, data, inspect, path.name, None
+    csv_out = root / "sweep_eval.json"
+    for what, data in _csv_mutations(tiny["csv"], rng, 80):
+        yield tiny["csv"], what, data, ["evaluate", ds, tiny["csv"], "--quiet", "--out", csv_out], "csv", csv_out
+    train_argv = ["train", "cvae", "--store", store, "--out", root / "sweep_run", "--preset", "smoke", "--quiet"]
+    used = ("objects", "size", "count")
+    for split in ("train", "val"):
+        path = store / split / "manifest.json"
+        for what, data in _json_mutations(path, rng, 8, keep=lambda p: p[0] in used):
+            yield path, what, data, train_argv, "manifest.json", root / "sweep_run" / "config.json"
+        for path, what, data in _array_mutations(store / split, rng):
+            yield path, what, data, train_argv, path.name, root / "sweep_run" / "config.json"
+    out = root / "sweep.csv"
+    pred = predict_argv(run, tiny["ds"], out)
+    keep = lambda p: p[0] in ("objects", "crop_size", "border", "cvae")  # what predict reads from the run
+    for what, data in _json_mutations(run / "config.json", rng, 30, keep=keep):
+        yield run / "config.json", what, data, pred, "config.json", out
+    for what, data in _json_mutations(run / "heads" / "config.json", rng, 30, keep=lambda p: p[0] in ("heads", "coding")):
+        yield run / "heads" / "config.json", what, data, pred, "config.json", out
+    for name in ("cvae/model.safetensors", "heads/model.safetensors"):
+        data = (run / name).read_bytes()
+        for cut in (0, 7, 100, int(rng.integers(101, len(data) - 1))):
+            yield run / name, f"{name} cut at {cut}", data[:cut], pred, "model.safetensors", out
+
+
+def test_sweep_of_mutations_never_tracebacks(tiny, tmp_path, capsys):
+    ds = tmp_path / "ds"  # a copy without model files: inspect then reads only the JSON (fast)
+    shutil.copytree(tiny["ds"], ds, ignore=shutil.ignore_patterns("*.ply"))
+    rng = np.random.default_rng(15)
+    n = 0
+    for path, what, data, argv, name, output in _sweep_cases(tiny, ds, rng):
+        original = path.read_bytes()
+        path.write_bytes(data)
+        try:
+            line = fails(capsys, argv, name)
+        except AssertionError as exc:
+            raise AssertionError(f"mutation {what}: {exc}") from None
+        finally:
+            path.write_bytes(original)
+        assert output is None or not output.exists(), what
+        assert line, what
+        n += 1
+    assert n >= 300

@@ -111,6 +111,8 @@ class HeadCoding:
                      ("distance_mean", 1), ("distance_std", 1)):
             v = getattr(self, f)
             if v is not None:
+                if isinstance(v, (str, bytes)) or any(isinstance(t, (bool, str, bytes)) for t in v):
+                    raise ValueError(f"{f}: expected {n} numbers, got {v!r:.60}")
                 v = [float(t) for t in v]
                 if len(v) != n or not all(np.isfinite(v)):
                     raise ValueError(f"{f}: expected {n} finite numbers, got {v}")
