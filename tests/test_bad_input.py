@@ -5,6 +5,7 @@ stderr line naming the file / flag / field, and no output left that looks comple
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import warnings
 from pathlib import Path
@@ -105,6 +106,18 @@ def test_output_paths_are_checked_before_the_work(tiny, tmp_path, capsys):
     fails(capsys, ["demo", "--out", a_file], "--out")
     fails(capsys, ["ablate", "alpha", "--demo-dir", a_file], "--demo-dir")
     assert a_file.read_text() == "x"
+
+
+@pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() == 0, reason="root may write anywhere")
+def test_unwritable_output_folder(tiny, tmp_path, capsys):
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o500)
+    try:
+        fails(capsys, predict_argv(tiny["run"], tiny["ds"], locked / "x.csv"), "--out", "not writable")
+        fails(capsys, ["preprocess", tiny["ds"], "--out", locked / "s", "--quiet"], "--out", "not writable")
+    finally:
+        locked.chmod(0o700)
 
 
 # -------------------------------------------------------------------------------------------- class 2

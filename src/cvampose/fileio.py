@@ -57,22 +57,28 @@ MAX_JSON_BYTES = 2_000_000_000
 """Largest JSON file read (a bound on what an input can make us allocate)."""
 
 
-def load_json(path: str | os.PathLike) -> Any:
-    """Parse any JSON file; a missing file, a folder, non-UTF-8 bytes, bad syntax, nesting too deep or a
-    number too long to convert is a CvamInputError naming the file (and the position where known)."""
-    path = Path(path)
+def read_user_text(path: Path, what: str, max_bytes: int = MAX_JSON_BYTES) -> str:
+    """The UTF-8 text of a user's file; missing, a folder, unreadable, too large or not UTF-8 is a
+    CvamInputError naming the file (``what`` says what was expected, e.g. "a results CSV")."""
     try:
-        if path.stat().st_size > MAX_JSON_BYTES:
-            raise CvamInputError(path, None, f"larger than {MAX_JSON_BYTES} bytes; not a JSON file of this format")
-        text = path.read_text(encoding="utf-8")
+        if path.stat().st_size > max_bytes:
+            raise CvamInputError(path, None, f"larger than {max_bytes} bytes; not {what} of this format")
+        return path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise CvamInputError(path, None, "file not found") from None
     except (IsADirectoryError, NotADirectoryError):
-        raise CvamInputError(path, None, "is a folder (or under a file), expected a JSON file") from None
+        raise CvamInputError(path, None, f"is a folder (or under a file), expected {what}") from None
     except PermissionError:
         raise CvamInputError(path, None, "cannot read it (permission denied)") from None
     except UnicodeDecodeError as exc:
         raise CvamInputError(path, None, f"not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+
+
+def load_json(path: str | os.PathLike) -> Any:
+    """Parse any JSON file; a missing file, a folder, non-UTF-8 bytes, bad syntax, nesting too deep or a
+    number too long to convert is a CvamInputError naming the file (and the position where known)."""
+    path = Path(path)
+    text = read_user_text(path, "a JSON file", MAX_JSON_BYTES)
     try:
         return json.loads(text)
     except json.JSONDecodeError as exc:

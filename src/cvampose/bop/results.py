@@ -98,16 +98,7 @@ def _nums(s: str, n: int, path: PathLike, line: int, col: str) -> list[float]:
 def read_results_csv(path: PathLike) -> list[PoseEstimate]:
     """All rows of a BOP19 results CSV, in file order. A malformed row is a CvamInputError with its line number."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise CvamInputError(path, None, "file not found") from None
-    except (IsADirectoryError, NotADirectoryError):
-        raise CvamInputError(path, None, "is a folder (or under a file), expected a results CSV") from None
-    except PermissionError:
-        raise CvamInputError(path, None, "cannot read it (permission denied)") from None
-    except UnicodeDecodeError as exc:
-        raise CvamInputError(path, None, f"not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    text = fileio.read_user_text(path, "a results CSV")
     lines = text.splitlines()
     if not lines or [c.strip() for c in lines[0].split(",")] != COLUMNS:
         got = lines[0][:80] if lines else "an empty file"
