@@ -183,7 +183,8 @@ class CropStore:
         check_meta_geometry(self.meta, meta_path)
 
     def _check_labels(self, meta_path: Path) -> None:
-        """Every label indexes ``objects`` and names the row's obj_id (a label outside is a CvamInputError)."""
+        """Every label indexes ``objects`` and names the row's obj_id where one is recorded (a label outside
+        is a CvamInputError)."""
         label, obj_id = self.meta["label"], self.meta["obj_id"]
         if len(label) == 0:
             return
@@ -191,7 +192,7 @@ class CropStore:
         if len(bad):
             raise CvamInputError(meta_path, "label", f"row {int(bad[0])}: label {int(label[bad[0]])} is outside "
                                  f"the manifest's {len(self.objects)} objects")
-        wrong = np.flatnonzero(np.asarray(self.objects)[label] != obj_id)
+        wrong = np.flatnonzero((obj_id >= 0) & (np.asarray(self.objects)[label] != obj_id))  # -1: not recorded
         if len(wrong):
             r = int(wrong[0])
             raise CvamInputError(meta_path, "obj_id", f"row {r}: obj_id {int(obj_id[r])} but label {int(label[r])} "
