@@ -69,6 +69,8 @@ class CvaeTrainSettings:
         checks.finite_number(self.bootstrap, "--bootstrap", low=0, low_open=True, high=1)
         checks.finite_number(self.grad_clip, "--grad-clip", low=0, low_open=True, allow_none=True)
         checks.finite_number(self.pose_weight, "--pose-weight", low=0)
+        checks.finite_number(self.jitter_shift, "--jitter-shift", low=0)
+        checks.finite_number(self.jitter_scale, "--jitter-scale", low=0)
         checks.device_name(self.device)
         _choice(self.preset, "--preset", ("compact", "paper", "smoke"))
         _choice(self.lr_schedule, "--lr-schedule", ("plateau", "cosine"))
