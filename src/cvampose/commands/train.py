@@ -1,20 +1,30 @@
-"""``cvampose train cvae|heads``: train the CVAE on a crop store, then the pose heads on its latents."""
+"""``cvampose train cvae|heads``: train the CVAE on a crop store, then the pose heads on its latents.
+
+The flags are generated from :class:`cvampose.train.config.CvaeTrainSettings` and
+:class:`~cvampose.train.config.HeadsTrainSettings` (see :mod:`cvampose.settings`); ``--recipe`` picks the
+values of a shipped recipe, ``--config`` those of a file, and typed flags win over both.
+"""
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
-_CVAE_EXAMPLE = """Example: cvampose train cvae --store demo_out/store --out demo_out/run --preset compact --epochs 30
+_CVAE_EXAMPLE = """Example: cvampose train cvae --store demo_out/store --out demo_out/run --recipe cpu
 
 Several processes: torchrun --nproc_per_node 2 -m cvampose train cvae --store STORE --out RUN
-(--batch-size is the global batch, split over the processes; only rank 0 writes files)."""
+(--batch-size is the global batch, split over the processes; only rank 0 writes files).
+A NUMBER flag whose default is none takes `none` too (e.g. --grad-clip none)."""
 
-_HEADS_EXAMPLE = ("Example: cvampose train heads --run demo_out/run --epochs 200\n"
-                  "As published (small heads, full batch): cvampose train heads --run RUN --batch-size 0 "
-                  "--rotation-hidden 128,64,32,16 --translation-hidden 128,64,32,16,8,4 --epochs 2000")
+_HEADS_EXAMPLE = ("Example: cvampose train heads --run demo_out/run --recipe cpu\n"
+                  "As published (the default recipe paper): cvampose train heads --run RUN")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
+    """Register ``train cvae`` and ``train heads``."""
+    from cvampose.settings import add_stage_arguments
+    from cvampose.train.config import CvaeTrainSettings, HeadsTrainSettings
+
     p = sub.add_parser(
         "train",
         help="train the CVAE (train cvae) and then the pose heads (train heads)",
@@ -23,99 +33,51 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         epilog="Example: cvampose train cvae --store STORE --out RUN && cvampose train heads --run RUN",
     )
     tsub = p.add_subparsers(dest="what", metavar="WHAT", required=True)
-
     c = tsub.add_parser(
         "cvae",
         help="train the CVAE and extract latents",
         description="Train the CVAE of a preset on STORE/train (validated on STORE/val) into the run folder RUN, "
-        "then write the latent codes of every store split to RUN/latents/. A JSON --config file may give any "
-        "flag (keys are flag names); flags typed explicitly win. The merged settings go to RUN/config.json.",
+        "then write the latent codes of every store split to RUN/latents/. The settings (recipe < --config < "
+        "flags) go to RUN/config.json.",
         epilog=_CVAE_EXAMPLE,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    # Defaults are None so that explicitly typed flags can be told apart from config-file values.
-    c.add_argument("--store", help="crop store root (with train/ and val/, optionally test/)")
-    c.add_argument("--out", help="run folder to write")
-    c.add_argument("--preset", choices=["compact", "paper", "smoke"], help="CVAE preset (default compact)")
-    c.add_argument("--epochs", type=int, help="epoch cap (default: compact 30, paper 1000, smoke 3)")
-    c.add_argument("--alpha", type=float, help="KL weight of the ELBO (default 0.1)")
-    c.add_argument("--latent-dim", type=int, help="latent size n (default: the preset's, 256)")
-    c.add_argument("--label-embedding", choices=["layerwise", "input"],
-                   help="layerwise (paper) or input (original CVAE)")
-    c.add_argument("--device", choices=["cpu", "cuda"], help="compute device (default: cuda if available)")
-    c.add_argument("--batch-size", type=int, help="global batch size (default 128)")
-    c.add_argument("--lr", type=float, help="learning rate (default 1e-4)")
-    c.add_argument("--workers", type=int, help="DataLoader worker processes (default 0)")
-    c.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None, help="bfloat16 autocast")
-    c.add_argument("--augment", action=argparse.BooleanOptionalAction, default=None,
-                   help="augment training inputs (default on)")
-    c.add_argument("--resume", action="store_true", default=None, help="continue the run in --out after a kill")
-    c.add_argument("--lr-schedule", choices=["plateau", "cosine"],
-                   help="plateau (default, published): ReduceLROnPlateau on the val loss; cosine: half-cosine decay "
-                   "from --lr to 1e-6 at the --epochs cap (for a fixed, short budget)")
-    c.add_argument("--patience", type=int, help="ReduceLROnPlateau patience in epochs (default 50)")
-    c.add_argument("--early-stop", type=int, help="early-stop window once lr is minimal (default 50)")
-    c.add_argument("--bootstrap", type=float, help="fraction of largest pixel errors in the training loss (0.25)")
-    c.add_argument("--grad-clip", type=float, metavar="NORM",
-                   help="clip the global gradient norm to NORM (default off; the demo uses 1000, ~3x the compact "
-                   "preset's typical norm late in training)")
-    c.add_argument("--pose-weight", type=float, metavar="W",
-                   help="train small pose heads on mu with the CVAE and add W x their L1 loss (default 0: the "
-                   "published two-stage method)")
-    c.add_argument("--jitter-shift", type=float, metavar="S",
-                   help="move each training box's centre by N(0, S x its side) (default 0; needs a store made with "
-                   "preprocess --context); match S to the detector's box error")
-    c.add_argument("--jitter-scale", type=float, metavar="S",
-                   help="scale each training box's sides by exp(N(0, S)) (default 0; needs --context crops)")
-    c.add_argument("--seed", type=int, help="random seed (default 0)")
-    c.add_argument("--threads", type=int, help="torch CPU threads (default: one per core that is free at the "
-                   "start, so that a busy neighbour process does not stall every layer)")
-    c.add_argument("--config", help="JSON file of settings (keys are flag names)")
-    c.add_argument("--quiet", action="store_true", default=None, help="no progress bars or epoch lines")
+    add_stage_arguments(c, CvaeTrainSettings, "train_cvae")
     c.set_defaults(func=run)
-
     h = tsub.add_parser(
         "heads",
         help="train the rotation, centre and distance heads on a run's latents",
-        description="Train the three label-embedded MLP heads (minibatches of 1024 by default; --batch-size 0: "
-        "the whole training set in one step, as published) on RUN/latents/train.safetensors, validated on the "
+        description="Train the three label-embedded MLP heads on RUN/latents/train.safetensors, validated on the "
         "val latents, with L1 losses (rotation: between matrices). Writes RUN/<out-name>/model.safetensors, "
         "config.json and metrics.csv.",
         epilog=_HEADS_EXAMPLE,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    h.add_argument("--run", help="run folder written by `cvampose train cvae`")
-    h.add_argument("--no-labels", action="store_true", default=None, help="heads without the label input (ablation)")
-    h.add_argument("--epochs", type=int, help="epoch cap per head (default 200)")
-    h.add_argument("--batch-size", type=int, help="rows per step (default 1024; 0 = full batch, as published)")
-    h.add_argument("--rotation-hidden", help="hidden widths of the rotation head (default 512,256,128,64; "
-                   "published 128,64,32,16)")
-    h.add_argument("--translation-hidden", help="hidden widths of the centre and distance heads (default "
-                   "512,256,128,64,32,16; published 128,64,32,16,8,4)")
-    h.add_argument("--coding", choices=["normalized", "paper"], help="bbox/target coding (default normalized)")
-    h.add_argument("--rotation-loss", choices=["symmetric", "l1"],
-                   help="symmetric (default): L1 to the closest symmetric equivalent of the GT rotation, "
-                   "symmetries from the store's source models_info.json; l1: the published plain L1")
-    h.add_argument("--rotation-frame", choices=["allocentric", "camera"],
-                   help="allocentric (default): the rotation head predicts R relative to the viewing ray through "
-                   "the box centre, which is what the crop shows; camera: R_m2c as published")
-    h.add_argument("--latent-sampling", choices=["posterior", "mean"],
-                   help="posterior (default): train on one draw z = mu + sigma*eps per crop and epoch (predict from "
-                   "mu); mean: train on mu as published")
-    h.add_argument("--out-name", help="sub-folder of RUN for these heads (default heads)")
-    h.add_argument("--device", choices=["cpu", "cuda"], help="compute device (default: cuda if available)")
-    h.add_argument("--lr", type=float, help="learning rate (default 3e-3)")
-    h.add_argument("--patience", type=int, help="ReduceLROnPlateau patience in epochs (default 20; full batch 500)")
-    h.add_argument("--early-stop", type=int, help="early-stop window once lr is minimal (default 40; full batch 1000)")
-    h.add_argument("--seed", type=int, help="random seed (default 0)")
-    h.add_argument("--threads", type=int, help="torch CPU threads (default: one per core that is free at the start)")
-    h.add_argument("--config", help="JSON file of settings (keys are flag names)")
-    h.add_argument("--quiet", action="store_true", default=None, help="no progress bars or epoch lines")
+    add_stage_arguments(h, HeadsTrainSettings, "train_heads")
     h.set_defaults(func=run)
 
 
-def _explicit(args: argparse.Namespace, skip=("func", "command", "what", "config")) -> dict:
-    return {k: v for k, v in vars(args).items() if k not in skip and v is not None}
+def resolve_cvae(args: argparse.Namespace):
+    """The CvaeTrainSettings of a parsed ``train cvae`` command (a resumed run's saved ones under its flags)."""
+    from cvampose.settings import explicit_values, stage_settings
+    from cvampose.train.config import CvaeTrainSettings
+
+    typed = explicit_values(args, CvaeTrainSettings)
+    base = None
+    if typed.get("resume") and typed.get("out") and (Path(typed["out"]) / "config.json").is_file():
+        from cvampose.fileio import read_json
+
+        saved = read_json(Path(typed["out"]) / "config.json").get("train", {})
+        base = {k: v for k, v in saved.items() if k not in ("resume", "world_size", "quiet")}
+    return stage_settings(args, CvaeTrainSettings, "train_cvae", base=base)
+
+
+def resolve_heads(args: argparse.Namespace):
+    """The HeadsTrainSettings of a parsed ``train heads`` command."""
+    from cvampose.settings import stage_settings
+    from cvampose.train.config import HeadsTrainSettings
+
+    return stage_settings(args, HeadsTrainSettings, "train_heads")
 
 
 def _auto_threads(settings) -> None:
@@ -127,36 +89,38 @@ def _auto_threads(settings) -> None:
         settings.threads = choose_threads(free=free_cores())
 
 
-def run(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
+def _require(settings, names: tuple[str, ...]) -> None:
     from cvampose.errors import CvamInputError
-    from cvampose.train.config import CvaeTrainSettings, HeadsTrainSettings, merge_settings
 
-    explicit = _explicit(args)
+    for name in names:
+        if not getattr(settings, name):
+            raise CvamInputError(None, name, f"--{name} is required (as a flag or in --config)")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Train what ``args.what`` names (or print its settings with ``--print-config``)."""
+    from cvampose.settings import print_config
+
     if args.what == "cvae":
-        base = None
-        if explicit.get("resume") and explicit.get("out") and (Path(explicit["out"]) / "config.json").is_file():
-            from cvampose.fileio import read_json
-
-            saved = read_json(Path(explicit["out"]) / "config.json").get("train", {})
-            base = {k: v for k, v in saved.items() if k not in ("resume", "world_size", "quiet")}
-        settings = merge_settings(CvaeTrainSettings, explicit, args.config, base=base)
-        for name in ("store", "out"):
-            if not getattr(settings, name):
-                raise CvamInputError(None, name, f"--{name} is required (as a flag or in --config)")
+        settings = resolve_cvae(args)
+        if args.print_config:
+            print_config(settings, "train cvae", args.recipe)
+            return 0
+        _require(settings, ("store", "out"))
         _auto_threads(settings)
         from cvampose.train.cvae import train_cvae
 
-        summary = train_cvae(settings)
+        summary = train_cvae(settings, recipe=args.recipe)
         if not settings.quiet:
             print(f"cvae: {summary['epochs']} epochs ({summary['stop_reason']}), best val loss "
                   f"{summary['best_val_loss']:.6g} at epoch {summary['best_epoch']}; latents {summary['latents']}; "
                   f"run folder {settings.out}")
         return 0
-    settings = merge_settings(HeadsTrainSettings, explicit, args.config)
-    if not settings.run:
-        raise CvamInputError(None, "run", "--run is required (as a flag or in --config)")
+    settings = resolve_heads(args)
+    if args.print_config:
+        print_config(settings, "train heads", args.recipe)
+        return 0
+    _require(settings, ("run",))
     _auto_threads(settings)
     from cvampose.train.heads import train_heads
 

@@ -21,8 +21,7 @@ from typing import Literal
 
 import numpy as np
 
-BORDER_MODES = ("pad", "clip")
-INTERPOLATIONS = ("auto", "cubic", "area", "linear", "nearest")
+from cvampose.data.config import BORDER_MODES, INTERPOLATIONS
 
 
 class CropError(ValueError):

@@ -21,70 +21,14 @@ from typing import Any
 
 import numpy as np
 
-from cvampose.data.crop import BORDER_MODES, INTERPOLATIONS, CropError, check_box, crop_and_resize
+from cvampose.bop.images import read_rgb
+from cvampose.data.config import PreprocessConfig
+from cvampose.data.crop import CropError, check_box, crop_and_resize
 from cvampose.data.store import StoreWriter, clear_split, empty_meta, open_slots, read_manifest
 from cvampose.errors import CvamInputError
 from cvampose.fileio import write_json
 
 TRAIN, VAL, TEST = "train", "val", "test"
-TARGET_VIEWS = ("allocentric", "camera", "crop")
-
-
-@dataclass
-class PreprocessConfig:
-    """Settings of one preprocess run (saved in the manifest under ``settings``)."""
-
-    size: int = 128
-    """Crop side in px (the network input size)."""
-    border: str = "pad"
-    """``pad`` (zeros outside the image, default) or ``clip`` (the published code)."""
-    interpolation: str = "auto"
-    """``auto``: bicubic, INTER_AREA when the square is more than 2x ``size`` (see crop.py)."""
-    visib_min: float = 0.1
-    """GT instances with ``visib_fract`` below this are skipped (train/val)."""
-    val_fraction: float = 0.1
-    """Fraction of each object's instances that go to ``val`` (stratified, seeded)."""
-    seed: int = 0
-    """Seed of the train/val split and of ``limit_per_object`` subsampling."""
-    limit_per_object: int | None = None
-    """Keep at most this many instances per object (a seeded random subset; None = all)."""
-    score_min: float = 0.0
-    """Test: detections with a lower score are skipped."""
-    targets: bool = True
-    """Render clean reconstruction targets (train/val); False only for quick looks and benchmarks."""
-    target_view: str = "allocentric"
-    """The clean target: ``allocentric`` (default: the object centred in its tight square, on the optical
-    axis, at the crop's allocentric rotation), ``camera`` (the same at the camera-frame rotation, as the
-    published code) or ``crop`` (the object alone, pixel-aligned with the input crop). See _render_target."""
-    target_supersample: int = 2
-    """Targets are ray cast at ``size * target_supersample`` px, then resized (anti-aliasing; 1 is ~3x faster)."""
-    context: float = 1.0
-    """Training crops cover the square of ``context`` × the box side, at round(context × size) px, so that
-    training can cut its input with a jittered box (:mod:`cvampose.data.jitter`); 1 = plain crops. Val and
-    test crops are always plain crops of their box."""
-
-    def validate(self) -> None:
-        """Raise CvamInputError for values that make no sense."""
-        if not 8 <= int(self.size) <= 1024:
-            raise CvamInputError(None, "--size", f"expected 8..1024 px, got {self.size}")
-        if self.border not in BORDER_MODES:
-            raise CvamInputError(None, "--border", f"expected one of {BORDER_MODES}, got {self.border!r}")
-        if self.interpolation not in INTERPOLATIONS:
-            raise CvamInputError(None, "--interpolation", f"expected one of {INTERPOLATIONS}")
-        if not 0.0 <= self.val_fraction < 1.0:
-            raise CvamInputError(None, "--val-fraction", f"expected 0 <= f < 1, got {self.val_fraction}")
-        if not 0.0 <= self.visib_min <= 1.0:
-            raise CvamInputError(None, "--visib-min", f"expected 0..1, got {self.visib_min}")
-        if self.target_view not in TARGET_VIEWS:
-            raise CvamInputError(None, "--target-view", f"expected one of {TARGET_VIEWS}, got {self.target_view!r}")
-        if int(self.target_supersample) != self.target_supersample or not 1 <= self.target_supersample <= 4:
-            raise CvamInputError(None, "--target-supersample", f"expected 1..4, got {self.target_supersample}")
-        if not 1.0 <= float(self.context) <= 3.0:
-            raise CvamInputError(None, "--context", f"expected 1..3, got {self.context}")
-        if self.context > 1.0 and self.border != "pad":
-            raise CvamInputError(None, "--context", "context crops need --border pad (a clipped square cannot be re-cut)")
-        if self.limit_per_object is not None and self.limit_per_object < 1:
-            raise CvamInputError(None, "--limit-per-object", f"expected >= 1, got {self.limit_per_object}")
 
 
 @dataclass
@@ -182,8 +126,10 @@ def preprocess_test(
     objects = _select_objects(dataset, objects)
     detections = Path(detections)
     out = Path(out)
+    # Test crops have no clean targets: their settings do not depend on the target options of a recipe.
     settings = _settings(dataset, split, objects, config,
                          extra={"detections": str(detections.resolve()), "detections_sha1": _sha1(detections)})
+    settings.update(target_view=None, target_supersample=None)
     if not overwrite:
         done = read_manifest(out / TEST)
         if done is not None and done.get("settings") == settings:
@@ -194,7 +140,7 @@ def preprocess_test(
     dets = read_detections(detections)
     plan, misses, n_targets, n_instances = _plan_test(dataset, objects, config, dets, detections, progress)
     base = _manifest_base(dataset, split, objects, config, settings, __version__)
-    base["target_supersample"] = None  # test crops have no targets
+    base.update(target_supersample=None, target_view=None)  # test crops have no targets
     results = _execute(plan, dataset, out, config, workers, progress, with_targets=False)
     rows, keep, failed, writer = results[TEST]
     # A target whose every planned crop failed in the worker becomes a miss as well.
@@ -476,26 +422,13 @@ def _render_model(obj_id: int):
     return models[obj_id]
 
 
-def _read_rgb(path: str) -> np.ndarray:
-    try:
-        from cvampose.bop.images import read_rgb
-    except ImportError:  # bop.images not there yet: same behaviour with cv2 directly
-        import cv2
-
-        bgr = cv2.imread(path, cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise OSError(f"cannot read image {path}")
-        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-    return read_rgb(path)
-
-
 def _work(task) -> tuple[list[tuple[str, int, str | None]], tuple[int, int] | None]:
     """Crop (and render the target of) every planned item of one image; returns per-slot status."""
     scene_id, im_id, rgb_path, items = task
     cfg = _W["config"]
     status: list[tuple[str, int, str | None]] = []
     try:
-        rgb = _read_rgb(rgb_path)
+        rgb = read_rgb(rgb_path)
     except Exception:  # unreadable or missing image: every crop of it is skipped and counted
         return [(s, slot, "unreadable_image") for s, slot, *_ in items], None
     wh = (int(rgb.shape[1]), int(rgb.shape[0]))
@@ -524,18 +457,23 @@ def _work(task) -> tuple[list[tuple[str, int, str | None]], tuple[int, int] | No
 def _render_target(obj_id: int, pose: tuple, bbox: np.ndarray, cfg: dict) -> np.ndarray:
     """The clean target of one crop as :attr:`PreprocessConfig.target_view` says.
 
+    ``published`` renders the model at its full GT pose through a camera at the origin and cuts its tight
+    square (``scripts_data/recon.py``: the object seen along its real viewing ray, bicubic resize);
     ``allocentric`` renders the centred view at the crop's allocentric rotation (about the viewing ray
-    through the box centre, :mod:`cvampose.models.view_ray`): that is how the object looks in the crop, so
-    the target is a function of the crop's pixels; at the camera-frame rotation (``camera``, the published
-    code) two crops that look the same can ask for views up to ~29° apart with the Linemod camera.
+    through the box centre, :mod:`cvampose.models.view_ray`), nearly the same view with the object moved
+    onto the optical axis; ``camera`` the centred view at R_m2c, which two crops that look the same can see
+    up to ~29° apart with the Linemod camera; ``crop`` the object alone, pixel-aligned with the input crop.
     """
     from cvampose.render.object_view import render_crop_view, render_object_view
 
     R, t, K = pose
     ss = int(cfg["target_supersample"])
-    view = cfg.get("target_view", "allocentric")
+    view = cfg["target_view"]
     if view == "crop":
         return render_crop_view(_render_model(obj_id), R, t, K, bbox, cfg["size"], supersample=ss)
+    if view == "published":
+        return render_object_view(_render_model(obj_id), R, cfg["size"], supersample=ss, t_m2c=t,
+                                  interpolation="cubic")
     if view == "allocentric":
         from cvampose.models.view_ray import to_allocentric
 

@@ -27,20 +27,27 @@ _INTERPOLATIONS = ("cubic", "area")
 
 
 def object_view_camera(
-    model: RenderModel, R_m2c: np.ndarray, pixels: int, distance: float | None = None
+    model: RenderModel, R_m2c: np.ndarray, pixels: int, distance: float | None = None,
+    t_m2c: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(K (3,3), t_m2c (3,)) of a ``pixels`` x ``pixels`` image whose borders are the tight square of the
-    silhouette of ``model`` at ``R_m2c``, origin on the optical axis at ``distance`` mm."""
+    silhouette of ``model`` at ``R_m2c``: with its origin on the optical axis at ``distance`` mm, or, given
+    ``t_m2c``, at that full pose, seen by a pinhole camera at the origin (the published target)."""
     R = np.asarray(R_m2c, dtype=np.float64)
     if R.shape != (3, 3) or not np.all(np.isfinite(R)):
         raise CvamInputError(None, "R_m2c", f"expected a finite 3x3 rotation, got shape {R.shape}")
     if model.radius <= 0:
         raise CvamInputError(model.path, "vertices", "the model has no extent (all vertices at the origin)")
-    dist = VIEW_DISTANCE_RADII * model.radius if distance is None else float(distance)
-    if not dist > model.radius:
-        raise CvamInputError(None, "distance", f"must exceed the model's radius {model.radius:.3f} mm, got {dist}")
-    t = np.array([0.0, 0.0, dist])
+    if t_m2c is None:
+        dist = VIEW_DISTANCE_RADII * model.radius if distance is None else float(distance)
+        if not dist > model.radius:
+            raise CvamInputError(None, "distance", f"must exceed the model's radius {model.radius:.3f} mm, got {dist}")
+        t = np.array([0.0, 0.0, dist])
+    else:
+        t = np.asarray(t_m2c, dtype=np.float64).reshape(3)
     p = model.hull_vertices @ R.T + t
+    if not np.all(p[:, 2] > 0):
+        raise CvamInputError(None, "t_m2c", f"the model at t = {t.tolist()} mm is not wholly in front of the camera")
     x, y = p[:, 0] / p[:, 2], p[:, 1] / p[:, 2]  # normalised image coordinates (f = 1)
     x0, x1, y0, y1 = x.min(), x.max(), y.min(), y.max()
     side = max(x1 - x0, y1 - y0)
@@ -62,8 +69,15 @@ def render_object_view(
     supersample: int = 2,
     distance: float | None = None,
     interpolation: str = "area",
+    t_m2c: np.ndarray | None = None,
 ) -> np.ndarray:
     """The clean CVAE target (size, size, 3) uint8: ``model`` at ``R_m2c`` on black, tight square, resized.
+
+    Without ``t_m2c`` the object is centred on the optical axis; with it, it stays at its full pose and the
+    square is cut around its projection through a camera at the origin, which is what the published
+    ``scripts_data/recon.py`` does with a 2 rad field of view at 3200x2400 px: every pinhole camera at the
+    origin sees the same rays, so casting them straight over the tight square gives that view without the
+    full-frame render (and without its limit of 2 rad).
 
     Rendered at ``size * supersample`` pixels over the silhouette's bounding square, then resized to
     ``size`` with ``interpolation`` "area" (cv2.INTER_AREA, default: least aliasing, see the module
@@ -79,7 +93,7 @@ def render_object_view(
         raise CvamInputError(None, "interpolation", f"expected one of {_INTERPOLATIONS}, got {interpolation!r}")
     size, supersample = int(size), int(supersample)
     n = size * supersample
-    K, t = object_view_camera(model, R_m2c, n, distance)
+    K, t = object_view_camera(model, R_m2c, n, distance, t_m2c)
     img = render([(model, R_m2c, t)], K, n, n, rgb=True, shading=shading).rgb
     if supersample == 1:
         return img

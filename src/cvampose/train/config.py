@@ -1,149 +1,116 @@
-"""Training settings: defaults < JSON config file (keys are the flag names) < flags given explicitly.
+"""Settings of ``cvampose train cvae`` and ``train heads``: one dataclass each, one definition per setting.
 
-``cvampose train cvae --config FILE.json`` reads a JSON object whose keys are the long flag names
-(``"latent-dim"`` or ``"latent_dim"`` both work); a flag typed on the command line wins over the file.
-The merged settings are saved as ``RUN/config.json`` (key ``"train"``).
+The defaults are the published method (DESIGN.md points 3, 5, 6; the ``paper`` recipe); the flags, the
+``--config FILE`` parsing (JSON or YAML) and the ``train`` record of ``RUN/config.json`` are generated from
+these fields by :mod:`cvampose.settings`. Recipes (:mod:`cvampose.recipes`) override them per stage.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, fields
-from pathlib import Path
-from typing import Any, Mapping
+from dataclasses import dataclass
 
-from cvampose.errors import CvamInputError
-from cvampose.fileio import read_json
+from cvampose.settings import setting
 
 # Epoch caps per CVAE preset when --epochs is not given. The paper trains until the early-stop rule
-# fires; the cap only bounds the wall time (compact: a few minutes on the demo store on 2 CPU cores).
+# fires (its cap: 1000 epochs); the cap only bounds the wall time of the smaller presets.
 DEFAULT_CVAE_EPOCHS = {"paper": 1000, "compact": 30, "smoke": 3}
-DEFAULT_HEADS_EPOCHS = 200  # minibatches of 1024: ~3,200 steps per head on the demo store (16k crops)
+CVAE_PRESETS = ("paper", "compact", "smoke")
+DEVICES = ("cpu", "cuda")
+LR_SCHEDULES = ("plateau", "cosine")
+VAL_CRITERIA = ("recon", "elbo")
 
 
 @dataclass
 class CvaeTrainSettings:
-    """Everything ``cvampose train cvae`` uses (DESIGN.md point 6 defaults)."""
+    """Everything ``cvampose train cvae`` uses."""
 
-    store: str = ""  # crop store root (STORE/train, STORE/val[, STORE/test])
-    out: str = ""  # run folder
-    preset: str = "compact"  # CVAE preset: compact | paper | smoke
-    epochs: int | None = None  # epoch cap (None: DEFAULT_CVAE_EPOCHS[preset])
-    alpha: float = 0.1  # KL weight of the ELBO
-    latent_dim: int | None = None  # n (None: the preset's)
-    label_embedding: str | None = None  # layerwise | input (None: the preset's, layerwise)
-    device: str | None = None  # cpu | cuda (None: cuda if available)
-    batch_size: int = 128  # global batch (split over processes under torchrun)
-    lr: float = 1e-4
-    workers: int = 0  # DataLoader worker processes
-    bf16: bool = False  # bfloat16 autocast
-    augment: bool = True  # augment training inputs (cvampose.data.augment)
-    resume: bool = False
-    lr_schedule: str = "plateau"  # plateau: ReduceLROnPlateau (published) | cosine: decay to min_lr by the epoch cap
-    patience: int = 50  # ReduceLROnPlateau patience
-    early_stop: int = 50  # early-stop window once lr is at its minimum
-    min_lr: float = 1e-6
-    bootstrap: float = 0.25  # training reconstruction keeps the largest fraction of pixel errors
-    grad_clip: float | None = None  # global gradient-norm clip (None: off, as published)
-    pose_weight: float = 0.0  # weight of the pose heads' loss on mu during CVAE training (0: published two-stage)
-    jitter_shift: float = 0.0  # std of the training box's centre shift, fraction of its side (needs --context crops)
-    jitter_scale: float = 0.0  # std of the log of the training box's side scale (needs --context crops)
-    seed: int = 0
-    threads: int | None = None  # torch CPU threads (None: torch's default)
-    quiet: bool = False
+    store: str = setting("", "crop store root (with train/ and val/, optionally test/)", metavar="STORE")
+    out: str = setting("", "run folder to write", metavar="RUN")
+    preset: str = setting("paper", "CVAE preset (paper: the published network, 128 px; compact: 64 px)",
+                          choices=CVAE_PRESETS)
+    epochs: int | None = setting(None, "epoch cap (none: the preset's, paper 1000, compact 30, smoke 3)")
+    alpha: float = setting(0.1, "KL weight of the ELBO")
+    latent_dim: int | None = setting(None, "latent size n (none: the preset's, 256)")
+    label_embedding: str | None = setting(None, "layerwise (published) or input (original CVAE); none: the "
+                                          "preset's", choices=("layerwise", "input"))
+    device: str | None = setting(None, "compute device (none: cuda if available)", choices=DEVICES)
+    batch_size: int = setting(128, "global batch size (split over the processes under torchrun)")
+    lr: float = setting(1e-4, "learning rate (AdamW)")
+    workers: int = setting(0, "DataLoader worker processes")
+    bf16: bool = setting(False, "bfloat16 autocast")
+    augment: bool = setting(False, "augment the training inputs (cvampose.data.augment; the published code has none)")
+    resume: bool = setting(False, "continue the run in --out after a kill")
+    lr_schedule: str = setting("plateau", "plateau: ReduceLROnPlateau on the val loss (published); cosine: "
+                               "half-cosine decay to --min-lr at the --epochs cap", choices=LR_SCHEDULES)
+    patience: int = setting(50, "ReduceLROnPlateau patience in epochs (factor 0.2)")
+    early_stop: int = setting(50, "stop after this many epochs without improvement once lr is at --min-lr")
+    min_lr: float = setting(1e-6, "minimum learning rate")
+    bootstrap: float = setting(0.25, "training loss keeps this fraction of the largest pixel errors (1.0: plain sum)")
+    val_criterion: str = setting("recon", "validation loss: recon (reconstruction sum, published) or elbo "
+                                 "(recon + alpha * KL)", choices=VAL_CRITERIA)
+    grad_clip: float | None = setting(None, "clip the global gradient norm to NORM (none: off, as published)",
+                                      metavar="NORM")
+    pose_weight: float = setting(0.0, "train small pose heads on mu with the CVAE and add W x their L1 loss "
+                                 "(0: the published two-stage method)", metavar="W")
+    jitter_shift: float = setting(0.0, "move each training box's centre by N(0, S x its side) (needs a store made "
+                                  "with preprocess --context); match S to the detector's box error", metavar="S")
+    jitter_scale: float = setting(0.0, "scale each training box's sides by exp(N(0, S)) (needs --context crops)",
+                                  metavar="S")
+    seed: int = setting(0, "random seed")
+    threads: int | None = setting(None, "torch CPU threads (none: one per core that is free at the start, so "
+                                  "that a busy neighbour process does not stall every layer)")
+    quiet: bool = setting(False, "no progress bars or epoch lines")
 
     def resolved_epochs(self) -> int:
+        """The epoch cap: ``epochs``, or the preset's default cap."""
         return int(self.epochs if self.epochs is not None else DEFAULT_CVAE_EPOCHS.get(self.preset, 30))
+
+    def resolved(self) -> "CvaeTrainSettings":
+        """A copy with the derived defaults filled in (the epoch cap), as ``--print-config`` shows it."""
+        return dataclasses.replace(self, epochs=self.resolved_epochs())
 
 
 @dataclass
 class HeadsTrainSettings:
-    """Everything ``cvampose train heads`` uses. The paper trains the published widths full batch with
-    lr 3e-3, patience 500, early stop 1000 (``--batch-size 0 --rotation-hidden 128,64,32,16
-    --translation-hidden 128,64,32,16,8,4 --epochs 2000``); on the demo's 16k crops and CPU budget,
-    minibatches of 1024 and 4x wider heads reach a much lower validation error (README, "Demo diagnosis")."""
+    """Everything ``cvampose train heads`` uses (the published heads trained full batch by default)."""
 
-    run: str = ""
-    no_labels: bool = False
-    epochs: int = DEFAULT_HEADS_EPOCHS
-    batch_size: int = 1024  # rows per step; 0 = the whole training set in one step (published)
-    rotation_hidden: str = "512,256,128,64"  # hidden widths of the rotation head (published: 128,64,32,16)
-    translation_hidden: str = "512,256,128,64,32,16"  # centre and distance heads (published: 128,64,32,16,8,4)
-    coding: str = "normalized"  # normalized | paper
-    rotation_loss: str = "symmetric"  # symmetric | l1 (published)
-    rotation_frame: str = "allocentric"  # allocentric | camera (published)
-    latent_sampling: str = "posterior"  # posterior (train on z ~ q(z|x)) | mean (published: mu)
-    out_name: str = "heads"
-    device: str | None = None
-    lr: float = 3e-3
-    patience: int | None = None  # ReduceLROnPlateau patience, epochs (None: 500 full batch, 20 with minibatches)
-    early_stop: int | None = None  # early stop once lr is minimal (None: 1000 full batch, 40 with minibatches)
-    min_lr: float = 1e-6
-    seed: int = 0
-    threads: int | None = None  # torch CPU threads (default: torch's)
-    quiet: bool = False
+    run: str = setting("", "run folder written by `cvampose train cvae`", metavar="RUN")
+    no_labels: bool = setting(False, "heads without the label input (ablation)")
+    epochs: int = setting(100000, "epoch cap per head (published: 100000, the stop rule ends training)")
+    batch_size: int = setting(0, "rows per step; 0 = the whole training set in one step (published)")
+    rotation_hidden: str = setting("128,64,32,16", "hidden widths of the rotation head (published 128,64,32,16)",
+                                   metavar="W,W,...")
+    translation_hidden: str = setting("128,64,32,16,8,4", "hidden widths of the centre and distance heads "
+                                      "(published 128,64,32,16,8,4)", metavar="W,W,...")
+    coding: str = setting("paper", "box/target coding: paper (raw pixels and mm, published) or normalized",
+                          choices=("paper", "normalized"))
+    rotation_loss: str = setting("l1", "l1: plain L1 between matrices (published); symmetric: L1 to the closest "
+                                 "symmetric equivalent of the GT", choices=("l1", "symmetric"))
+    rotation_frame: str = setting("camera", "camera: the head predicts R_m2c (published); allocentric: R relative "
+                                  "to the viewing ray through the box centre", choices=("camera", "allocentric"))
+    latent_sampling: str = setting("mean", "mean: train on mu (published); posterior: one draw z = mu + "
+                                   "sigma*eps per crop and epoch", choices=("mean", "posterior"))
+    out_name: str = setting("heads", "sub-folder of RUN for these heads")
+    device: str | None = setting(None, "compute device (none: cuda if available)", choices=DEVICES)
+    lr: float = setting(3e-3, "learning rate (AdamW)")
+    patience: int | None = setting(None, "ReduceLROnPlateau patience in epochs (none: 500 full batch, "
+                                   "20 with minibatches)")
+    early_stop: int | None = setting(None, "early-stop window once lr is minimal (none: 1000 full batch, "
+                                     "40 with minibatches)")
+    min_lr: float = setting(1e-6, "minimum learning rate")
+    seed: int = setting(0, "random seed")
+    threads: int | None = setting(None, "torch CPU threads (none: one per core that is free at the start)")
+    quiet: bool = setting(False, "no progress bars or epoch lines")
 
+    def resolved_patience(self) -> int:
+        """Patience: the setting, or 500 full batch (published) / 20 with minibatches."""
+        return self.patience if self.patience is not None else (500 if self.batch_size == 0 else 20)
 
-def _coerce(name: str, value: Any, example: Any, path: Any) -> Any:
-    """Check/convert a config-file value to the type of the setting (bool/int/float/str)."""
-    if value is None:
-        return None
-    t = type(example)
-    if example is None:
-        return value
-    if t is bool:
-        if isinstance(value, bool):
-            return value
-        raise CvamInputError(path, name, f"must be true or false, got {value!r}")
-    if t is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise CvamInputError(path, name, f"must be an integer, got {value!r}")
-        return value
-    if t is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise CvamInputError(path, name, f"must be a number, got {value!r}")
-        return float(value)
-    if t is str and not isinstance(value, str):
-        raise CvamInputError(path, name, f"must be a string, got {value!r}")
-    return value
+    def resolved_early_stop(self) -> int:
+        """Early-stop window: the setting, or 1000 full batch (published) / 40 with minibatches."""
+        return self.early_stop if self.early_stop is not None else (1000 if self.batch_size == 0 else 40)
 
-
-_TYPE_EXAMPLES = {"epochs": 1, "latent_dim": 1, "label_embedding": "", "device": "", "threads": 1, "patience": 1,
-                  "early_stop": 1}
-
-
-def read_config_file(path: str | Path, cls: type) -> dict[str, Any]:
-    """Settings from a JSON file whose keys are flag names; unknown keys and bad types are CvamInputErrors."""
-    path = Path(path)
-    obj = read_json(path)
-    known = {f.name: f for f in fields(cls)}
-    out: dict[str, Any] = {}
-    for key, value in obj.items():
-        name = str(key).lstrip("-").replace("-", "_")
-        if name not in known or name in ("resume", "config"):
-            raise CvamInputError(path, key, f"unknown setting (known: {', '.join(sorted(known))})")
-        default = known[name].default
-        example = _TYPE_EXAMPLES.get(name, default)
-        out[name] = _coerce(key, value, example, path)
-    return out
-
-
-def merge_settings(cls: type, explicit: Mapping[str, Any], config_file: str | Path | None = None,
-                   base: Mapping[str, Any] | None = None):
-    """``cls`` filled from defaults < ``base`` (e.g. a resumed run's settings) < config file < explicit flags.
-
-    ``explicit`` holds only the flags the user typed (argparse defaults of None are dropped).
-    """
-    values: dict[str, Any] = {}
-    known = {f.name for f in fields(cls)}
-    if base:
-        values.update({k: v for k, v in base.items() if k in known})
-    if config_file is not None:
-        values.update(read_config_file(config_file, cls))
-    values.update({k: v for k, v in explicit.items() if v is not None and k in known})
-    return cls(**values)
-
-
-def settings_dict(settings: Any) -> dict[str, Any]:
-    """Settings as a JSON-able dict."""
-    return dataclasses.asdict(settings)
+    def resolved(self) -> "HeadsTrainSettings":
+        """A copy with the derived defaults filled in, as ``--print-config`` shows it."""
+        return dataclasses.replace(self, patience=self.resolved_patience(), early_stop=self.resolved_early_stop())

@@ -1,0 +1,33 @@
+# What `cvampose demo` uses: the compact preset on 2 CPU cores in about 20 minutes. Every value below was
+# chosen on the validation split of the synthetic dataset (README, "Demo diagnosis"), never on test targets.
+# Bump `version` when a value changes: run folders record the recipe's name and version.
+name: cpu
+version: 1
+description: >
+  The demo's settings for a CPU budget: 64 px padded crops with pixel-aligned (crop) targets, the compact
+  preset for 16 epochs with bf16, lr 1e-3, the plain reconstruction sum, gradient clipping at 1000 and
+  the ELBO as validation loss; 4x wider heads on shuffled minibatches of 1024 for 100 epochs, rotation
+  about the viewing ray with the symmetric loss, trained on posterior draws, normalized coding.
+preprocess:
+  size: 64                 # the compact preset's input
+  border: pad              # keeps the aspect of truncated objects (and is what crop targets align with)
+  interpolation: auto      # bicubic, area for downscales over 2x
+  target_view: crop        # val: same-object nearest-neighbour rotation error 62° vs 71° (centred targets)
+train_cvae:
+  preset: compact
+  epochs: 16               # ~45 s each on 32k crops with bf16: the whole demo stays under 20 minutes
+  lr: 0.001                # lr 1e-4 with the bootstrapped loss is tuned for ~1000 GPU epochs
+  bootstrap: 1.0           # the plain sum reached a lower val loss within the budget
+  val_criterion: elbo      # the demo's figures were measured with recon + 0.1 KL as the val loss
+  bf16: true               # several times faster than fp32 on this CPU (AMX)
+  augment: false           # slowed learning within the budget (val loss 567 vs ~690 after 1,750 steps)
+  grad_clip: 1000.0        # ~3x the typical late norm; one run without it blew up at epoch 19
+train_heads:
+  epochs: 100              # minibatches of 1024 on 32k crops: the val error flattened by epoch ~90
+  batch_size: 1024
+  rotation_hidden: 512,256,128,64
+  translation_hidden: 512,256,128,64,32,16
+  coding: normalized
+  rotation_loss: symmetric
+  rotation_frame: allocentric
+  latent_sampling: posterior

@@ -1,0 +1,14 @@
+# `cvampose demo --quick` and the end-to-end tests: the cpu recipe at toy size (seconds, not results).
+name: quick
+version: 1
+base: cpu
+description: >
+  The cpu recipe on the tiny synthetic dataset in seconds: 16 px crops, the smoke preset for 2 epochs,
+  heads for 200 epochs. For checking that the pipeline runs, not for accuracy.
+preprocess:
+  size: 16                 # the smoke preset's input
+train_cvae:
+  preset: smoke
+  epochs: 2
+train_heads:
+  epochs: 200
