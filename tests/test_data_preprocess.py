@@ -85,7 +85,12 @@ def dataset(tmp_path_factory):
     return make_dataset(tmp_path_factory.mktemp("bop"))
 
 
-CFG = PreprocessConfig(size=16)
+def pad16(**kw) -> PreprocessConfig:
+    """16 px crops padded (the defaults are the published clip + cubic, which these checks do not test)."""
+    return PreprocessConfig(**{"size": 16, "border": "pad", "interpolation": "auto", **kw})
+
+
+CFG = pad16()
 
 
 def test_train_val_counts_skips_and_crops(dataset, tmp_path):
@@ -116,7 +121,7 @@ def test_train_val_counts_skips_and_crops(dataset, tmp_path):
 
 
 def test_split_is_stratified_seeded_and_disjoint(dataset, tmp_path):
-    cfg = PreprocessConfig(size=16, val_fraction=0.3, targets=False)
+    cfg = pad16(val_fraction=0.3, targets=False)
     a = preprocess_gt(dataset, "train_pbr", tmp_path / "a", config=cfg, workers=1, progress=False)
     assert a["val"]["per_object"] == {"1": 3, "2": 3} and a["train"]["per_object"] == {"1": 7, "2": 7}
     b = preprocess_gt(dataset, "train_pbr", tmp_path / "b", config=cfg, workers=2, progress=False)
@@ -130,7 +135,7 @@ def test_split_is_stratified_seeded_and_disjoint(dataset, tmp_path):
 
 
 def test_limit_per_object_and_objects_flag(dataset, tmp_path):
-    cfg = PreprocessConfig(size=16, limit_per_object=4, targets=False)
+    cfg = pad16(limit_per_object=4, targets=False)
     m = preprocess_gt(dataset, "train_pbr", tmp_path / "s", objects=[2], config=cfg, workers=1, progress=False)
     assert m["train"]["objects"] == [2]
     assert m["train"]["per_object"] == {"2": 3} and m["val"]["per_object"] == {"2": 1}
@@ -139,7 +144,7 @@ def test_limit_per_object_and_objects_flag(dataset, tmp_path):
 
 
 def test_rerun_skips_finished_and_restarts_partial(dataset, tmp_path):
-    cfg = PreprocessConfig(size=16, targets=False)
+    cfg = pad16(targets=False)
     out = tmp_path / "s"
     m1 = preprocess_gt(dataset, "train_pbr", out, config=cfg, workers=1, progress=False)
     mtime = (out / "train/manifest.json").stat().st_mtime_ns
@@ -171,7 +176,7 @@ def test_test_split_detections_misses_and_skips(dataset, tmp_path, capsys):
         (2, 2, 9, 0.9, (5, 5, 10, 10)),  # unknown object
         (5, 0, 1, 0.9, (5, 5, 10, 10)),  # image of another scene
     ])
-    m = preprocess_test(dataset, "test", dets, tmp_path / "store", config=PreprocessConfig(size=16, score_min=0.1),
+    m = preprocess_test(dataset, "test", dets, tmp_path / "store", config=pad16(score_min=0.1),
                         workers=1, progress=False)
     assert "warning" in capsys.readouterr().err
     st = CropStore(tmp_path / "store/test")
@@ -213,14 +218,14 @@ def test_cli(dataset, tmp_path):
     assert main(["preprocess", str(tmp_path / "nope"), "--out", str(tmp_path / "s")]) == 2
 
 
-@pytest.mark.parametrize("view", ["allocentric", "camera", "crop"])
+@pytest.mark.parametrize("view", ["published", "allocentric", "camera", "crop"])
 def test_target_view_renders_the_configured_clean_target(dataset, tmp_path, view):
     from cvampose.bop.dataset import BopDataset
     from cvampose.models.view_ray import to_allocentric
     from cvampose.render import RenderModel
     from cvampose.render.object_view import render_crop_view, render_object_view
 
-    cfg = PreprocessConfig(size=16, target_view=view)
+    cfg = pad16(target_view=view)
     mans = preprocess_gt(dataset, "train_pbr", tmp_path / "store", config=cfg, workers=1, progress=False)
     assert mans["train"]["target_view"] == view
     st = CropStore(tmp_path / "store/train")
@@ -230,12 +235,14 @@ def test_target_view_renders_the_configured_clean_target(dataset, tmp_path, view
                            st.meta["t"][i].astype(np.float64), st.meta["K"][i].astype(np.float64), st.meta["bbox"][i])
         if view == "crop":
             expect = render_crop_view(m, R, t, Ki, bb, 16)
+        elif view == "published":
+            expect = render_object_view(m, R, 16, t_m2c=t, interpolation="cubic")
         else:
             R_view = to_allocentric(R[None], Ki, np.asarray(bb, np.float64)[None])[0] if view == "allocentric" else R
             expect = render_object_view(m, R_view, 16)
         np.testing.assert_array_equal(st.targets[i], expect)
     with pytest.raises(CvamInputError, match="target-view"):
-        PreprocessConfig(size=16, target_view="side").validate()
+        pad16(target_view="side").validate()
 
 
 def test_context_training_crops_cut_back_to_the_plain_crops(dataset, tmp_path):
@@ -261,3 +268,15 @@ def test_context_training_crops_cut_back_to_the_plain_crops(dataset, tmp_path):
         plain = crop_and_resize(_image(im), tr.meta["bbox"][i], 16).astype(np.float32)
         # bilinear resampling of a 24 px context at the 16 px window: close to the direct (bicubic) crop
         assert np.abs(batch["image"][i].permute(1, 2, 0).numpy() * 255 - plain).mean() < 25
+
+
+def test_crop_targets_with_clipped_crops_are_refused(dataset, tmp_path, capsys):
+    from cvampose.cli import main
+
+    with pytest.raises(CvamInputError, match="--border clip would misalign"):
+        pad16(border="clip", target_view="crop").validate()
+    pad16(border="clip", target_view="crop", targets=False).validate()  # no targets: nothing to misalign
+    assert main(["preprocess", str(dataset), "--out", str(tmp_path / "s"), "--size", "16", "--quiet",
+                 "--border", "clip", "--target-view", "crop"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "--target-view" in err and not (tmp_path / "s" / "train").exists()

@@ -128,3 +128,23 @@ def test_crop_view_is_the_crop_of_the_full_frame_render():
         want = crop_and_resize(np.repeat(full[:, :, None], 3, 2), bbox, 64)[:, :, 0] > 127
         got = render_crop_view(rm, R, np.array(t), K, bbox, 64, supersample=1).max(axis=2) > 0
         assert want.sum() > 500 and (want & got).sum() / (want | got).sum() > 0.95
+
+
+def test_published_target_keeps_the_full_pose():
+    """``scripts_data/recon.py``: the model at its GT (R, t) through a camera at the origin, tight square.
+    On the optical axis that is the centred view at the same distance; near the image corner the object is
+    seen along its oblique viewing ray, which the centred view is not."""
+    rm = box(60, 40, 30)
+    R = Rotation.from_euler("xyz", [30, -20, 50], degrees=True).as_matrix()
+    on_axis = render_object_view(rm, R, 48, t_m2c=np.array([0.0, 0.0, 500.0]))
+    assert np.array_equal(on_axis, render_object_view(rm, R, 48, distance=500.0))
+    t_corner = np.array([260.0, 190.0, 500.0])  # ~31° off the axis, a corner of a Linemod-like camera
+    corner = render_object_view(rm, R, 48, t_m2c=t_corner)
+    centred = render_object_view(rm, R, 48, distance=float(np.linalg.norm(t_corner)))
+    assert np.abs(corner.astype(int) - centred.astype(int)).mean() > 5  # grey levels
+    mask = corner.max(axis=2) > 0
+    assert mask.sum() > 0.3 * 48 * 48
+    rows, cols = mask.any(axis=1), mask.any(axis=0)  # tight square: both borders of the longer side touched
+    assert (rows[0] and rows[-1]) or (cols[0] and cols[-1])
+    with pytest.raises(CvamInputError, match="in front of the camera"):
+        render_object_view(rm, R, 48, t_m2c=np.array([0.0, 0.0, 10.0]))

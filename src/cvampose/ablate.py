@@ -55,7 +55,8 @@ class AblationPlan:
 
 def plan_ablation(name: str, demo_dir: Path, epochs: int | None, settings: DemoSettings) -> AblationPlan:
     """The stages of ablation ``name``: the demo's data stages, then per variant train/predict/evaluate."""
-    epochs = settings.cvae_epochs if epochs is None else epochs
+    demo_epochs = settings.cvae_epochs()
+    epochs = demo_epochs if epochs is None else epochs
     plan = AblationPlan()
     base_stages = demo_stages(demo_dir, settings)
     plan.stages += [s for s in base_stages if s.name in ("synth", "preprocess-train", "preprocess-test")]
@@ -64,7 +65,7 @@ def plan_ablation(name: str, demo_dir: Path, epochs: int | None, settings: DemoS
     root = demo_dir / "ablations" / name
     for variant in ABLATIONS[name]:
         slug = variant.label.replace(" ", "-").replace("=", "").lower()
-        reuse_demo = variant.is_default and epochs == settings.cvae_epochs
+        reuse_demo = variant.is_default and epochs == demo_epochs
         if reuse_demo and variant.heads_name == "heads":
             # exactly the demo's configuration: its own stages (skipped when the demo has run)
             plan.stages += [s for s in base_stages if s.name in ("train-cvae", "train-heads", "predict-cvam",
@@ -79,13 +80,12 @@ def plan_ablation(name: str, demo_dir: Path, epochs: int | None, settings: DemoS
             cvae_slug = "cvae-" + ("-".join(f.strip("-") for f in variant.cvae_flags) or "default")
             run = root / cvae_slug
             plan.stages.append(Stage(f"{name}/{cvae_slug}/train-cvae",
-                                     ["train", "cvae", "--store", str(store), "--out", str(run), "--preset",
-                                      settings.cvae_preset, "--epochs", str(epochs), *settings.cvae_flags(),
-                                      *variant.cvae_flags],
+                                     ["train", "cvae", "--store", str(store), "--out", str(run), "--recipe",
+                                      settings.recipe, "--epochs", str(epochs), *variant.cvae_flags],
                                      (run / "cvae" / "model.safetensors", run / "latents" / "train.safetensors")))
         heads_dir = run / variant.heads_name
         plan.stages.append(Stage(f"{name}/{slug}/train-heads",
-                                 ["train", "heads", "--run", str(run), "--epochs", str(settings.heads_epochs),
+                                 ["train", "heads", "--run", str(run), "--recipe", settings.recipe,
                                   *variant.heads_flags], (heads_dir / "model.safetensors",)))
         csv = root / "results" / f"{slug}_{DATASET_NAME}-test.csv"
         plan.stages.append(Stage(f"{name}/{slug}/predict",
@@ -119,9 +119,9 @@ def run_ablation(name: str, demo_dir: str | Path, epochs: int | None = None, qui
     runner = StageRunner(demo_dir / "stages.json")  # shared with the demo: its finished stages are skipped
     seconds = runner.run_all(plan.stages)
     evals = {label: {k: json.loads(p.read_text())[k] for k in METRIC_KEYS} for label, p in plan.evals.items()}
-    used_epochs = settings.cvae_epochs if epochs is None else epochs
+    used_epochs = settings.cvae_epochs() if epochs is None else epochs
     table = ablation_table(name, evals)
-    header = (f"# Ablation: {name}\n\nDemo data, compact preset, {used_epochs} CVAE epochs per variant"
+    header = (f"# Ablation: {name}\n\nDemo data, recipe {settings.recipe}, {used_epochs} CVAE epochs per variant"
               f" (the paper trains to convergence), BOP19 protocol.\n\n")
     write_text(demo_dir / "ablations" / f"{name}.md", header + table + "\n")
     result = {"ablation": name, "cvae_epochs": used_epochs, "variants": evals, "stage_seconds": seconds}

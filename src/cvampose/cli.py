@@ -2,17 +2,20 @@
 
 Every command module defines ``add_parser(subparsers)`` (registering its parser with ``func=run``) and
 ``run(args) -> int``; heavy imports (torch, trimesh) happen inside ``run`` so that ``--help`` is instant.
-A :class:`~cvampose.errors.CvamInputError` becomes one line on stderr and exit code 2.
+A :class:`~cvampose.errors.CvamInputError` becomes one line on stderr and exit code 2, a
+:class:`~cvampose.errors.TrainingDiverged` one line and exit code 3. The library reports through
+:mod:`logging` (logger ``cvampose``); the CLI shows those messages on stderr.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 import sys
 
 from cvampose import __version__
-from cvampose.errors import CvamInputError
+from cvampose.errors import CvamInputError, TrainingDiverged
 
 # Order is the order of the pipeline, as shown by `cvampose --help`.
 COMMANDS = (
@@ -26,6 +29,7 @@ COMMANDS = (
     "report",
     "demo",
     "ablate",
+    "recipes",
 )
 
 
@@ -39,15 +43,18 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"cvampose {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in COMMANDS:
-        module_name = f"cvampose.commands.{name}"
-        try:
-            module = importlib.import_module(module_name)
-        except ModuleNotFoundError as exc:
-            if exc.name == module_name:
-                continue  # command not built yet
-            raise
-        module.add_parser(sub)
+        importlib.import_module(f"cvampose.commands.{name}").add_parser(sub)
     return parser
+
+
+def _show_log_messages() -> None:
+    """The library's :mod:`logging` messages (warnings and up) on stderr, one line each, for the CLI."""
+    logger = logging.getLogger("cvampose")
+    if not logger.handlers:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("%(message)s"))
+        logger.addHandler(handler)
+        logger.setLevel(logging.INFO)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -57,11 +64,15 @@ def main(argv: list[str] | None = None) -> int:
     prefer_passive_wait()  # before anything loads torch's OpenMP runtime
     parser = build_parser()
     args = parser.parse_args(argv)
+    _show_log_messages()
     try:
         return int(args.func(args) or 0)
     except CvamInputError as exc:
         print(f"cvampose {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except TrainingDiverged as exc:
+        print(f"cvampose {args.command}: error: {exc}", file=sys.stderr)
+        return 3
     except KeyboardInterrupt:
         print(f"cvampose {args.command}: interrupted", file=sys.stderr)
         return 130

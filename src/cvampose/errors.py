@@ -17,3 +17,14 @@ class CvamInputError(Exception):
         self.problem = problem
         parts = [p for p in (self.path, field, problem) if p]
         super().__init__(": ".join(parts))
+
+
+class TrainingDiverged(RuntimeError):
+    """A training's loss became non-finite: no input was malformed, the run needs other settings.
+
+    The CLI prints it as one line and exits with code 3."""
+
+    def __init__(self, epoch: int, what: str = "train"):
+        self.epoch = epoch
+        super().__init__(f"{what}: training diverged (non-finite loss at epoch {epoch}); lower --lr or set "
+                         "--grad-clip")

@@ -130,10 +130,10 @@ def coerce_values(cls: type, values: Mapping[str, Any], path: str | Path | None)
 
 def read_settings_file(path: str | Path) -> dict[str, Any]:
     """The top-level mapping of a JSON file, or of a YAML file (suffix ``.yaml``/``.yml``)."""
-    from cvampose.fileio import read_json
-
     path = Path(path)
     if path.suffix.lower() not in (".yaml", ".yml"):
+        from cvampose.fileio import read_json  # (numpy: not on the path of `--help`)
+
         obj = read_json(path)
     else:
         obj = _read_yaml(path)
@@ -194,11 +194,11 @@ def _defaults_text(info: SettingInfo, shown: Mapping[str, Mapping[str, Any]]) ->
     from cvampose.recipes import DEFAULT_RECIPE
 
     default = shown.get(DEFAULT_RECIPE, {}).get(info.name, info.default)
-    parts = [f"default: {format_value(default)}"]
+    parts = [f"default: {format_value(default)}"] if default != "" else []
     for name, values in shown.items():
         if name != DEFAULT_RECIPE and values.get(info.name, default) != default:
             parts.append(f"recipe {name}: {format_value(values[info.name])}")
-    return " (" + "; ".join(parts) + ")"
+    return " (" + "; ".join(parts) + ")" if parts else ""
 
 
 def format_value(value: Any) -> str:

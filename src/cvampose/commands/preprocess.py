@@ -25,33 +25,19 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         ),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("dataset", metavar="DATASET", help="BOP dataset folder (with camera.json, models/, SPLIT/)")
+    from cvampose.data.config import PreprocessConfig
+    from cvampose.settings import add_stage_arguments
+
+    p.add_argument("dataset", metavar="DATASET", nargs="?",
+                   help="BOP dataset folder (with camera.json, models/, SPLIT/)")
     p.add_argument("--split", default="train_pbr", help="split folder to crop (default: train_pbr)")
-    p.add_argument("--out", required=True, metavar="STORE", help="store folder (gets train/, val/ or test/)")
+    p.add_argument("--out", metavar="STORE", help="store folder (gets train/, val/ or test/)")
     p.add_argument("--objects", default=None, help="comma-separated obj ids (label order = sorted); default: all")
-    p.add_argument("--size", type=int, default=128, help="crop side in px (default: 128)")
-    p.add_argument("--border", choices=("pad", "clip"), default="pad",
-                   help="pad: zeros outside the image, keeps the aspect (default); clip: as the published code")
-    p.add_argument("--interpolation", choices=("auto", "cubic", "area", "linear"), default="auto",
-                   help="resize filter; auto = bicubic, area for downscales over 2x (default: auto)")
-    p.add_argument("--visib-min", type=float, default=0.1, help="minimum visib_fract of GT instances (default 0.1)")
-    p.add_argument("--val-fraction", type=float, default=0.1, help="validation fraction per object (default 0.1)")
-    p.add_argument("--limit-per-object", type=int, default=None, metavar="N",
-                   help="keep at most N instances per object (seeded random subset)")
     p.add_argument("--detections", default=None, metavar="FILE", help="BOP'22 detection JSON: build STORE/test")
-    p.add_argument("--score-min", type=float, default=0.0, help="skip detections scoring below this (default 0)")
-    p.add_argument("--target-supersample", type=int, default=2, metavar="F",
-                   help="cast clean targets at F x SIZE px, then resize (default 2; 1 is ~3x faster, aliased)")
-    p.add_argument("--target-view", choices=["allocentric", "camera", "crop"], default="allocentric",
-                   help="clean target: allocentric (default; centred, at the rotation the crop shows), camera "
-                   "(centred, at R_m2c as the published code) or crop (pixel-aligned with the input crop)")
-    p.add_argument("--context", type=float, default=1.0, metavar="F",
-                   help="store training crops as the square of F x the box side (e.g. 1.5), so that `train cvae "
-                   "--jitter-shift/--jitter-scale` can cut them with jittered boxes (default 1: plain crops)")
-    p.add_argument("--no-targets", action="store_true", help="do not render clean targets (quick looks only)")
     p.add_argument("--workers", type=int, default=None, metavar="N", help="processes (default: all cores)")
     p.add_argument("--overwrite", action="store_true", help="rebuild even if a finished store has these settings")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_stage_arguments(p, PreprocessConfig, "preprocess")
     p.set_defaults(func=run)
 
 
@@ -67,21 +53,20 @@ def _parse_objects(text: str | None) -> list[int] | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cvampose.data.preprocess import PreprocessConfig, preprocess_gt, preprocess_test
+    """Crop the split (train/val from GT, or test from --detections), or print the settings."""
+    from cvampose.data.config import PreprocessConfig
+    from cvampose.errors import CvamInputError
+    from cvampose.settings import print_config, stage_settings
 
-    config = PreprocessConfig(
-        size=args.size,
-        border=args.border,
-        interpolation=args.interpolation,
-        visib_min=args.visib_min,
-        val_fraction=args.val_fraction,
-        limit_per_object=args.limit_per_object,
-        score_min=args.score_min,
-        targets=not args.no_targets,
-        target_supersample=args.target_supersample,
-        target_view=args.target_view,
-        context=args.context,
-    )
+    config = stage_settings(args, PreprocessConfig, "preprocess")
+    if args.print_config:
+        print_config(config, "preprocess", args.recipe)
+        return 0
+    for name, flag in (("dataset", "DATASET"), ("out", "--out")):
+        if getattr(args, name) is None:
+            raise CvamInputError(None, flag, "is required")
+    from cvampose.data.preprocess import preprocess_gt, preprocess_test
+
     objects = _parse_objects(args.objects)
     common = dict(objects=objects, config=config, workers=args.workers, progress=not args.quiet,
                   overwrite=args.overwrite)

@@ -6,6 +6,7 @@ Kept free of numpy/cv2 imports so that the command-line parsers build instantly.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 from cvampose.errors import CvamInputError
@@ -42,6 +43,10 @@ class PreprocessConfig:
     context: float = setting(1.0, "store training crops as the square of F x the box side (e.g. 1.5), so that "
                              "`train cvae --jitter-shift/--jitter-scale` can cut them with jittered boxes (1: "
                              "plain crops; val and test crops are always plain)", metavar="F")
+
+    def resolved(self) -> "PreprocessConfig":
+        """A copy (no setting here has a derived default), as ``--print-config`` shows it."""
+        return dataclasses.replace(self)
 
     def validate(self) -> None:
         """Raise CvamInputError for values that make no sense or do not go together."""

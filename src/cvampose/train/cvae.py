@@ -1,15 +1,15 @@
 """``cvampose train cvae``: the label-embedded CVAE on a crop store, paper schedule (DESIGN.md 3, 6).
 
-lr 1e-4, batch 128, AdamW, ReduceLROnPlateau (patience 50, factor 0.2, min lr 1e-6), early stop 50;
-training loss bootstrapped (largest 1/4 of per-pixel squared errors), validation loss the plain sum;
-alpha 0.1. Works on CPU, CUDA (bf16 autocast, pinned memory, workers, non-blocking copies) and under
+By default (the ``paper`` recipe): lr 1e-4, batch 128, AdamW, ReduceLROnPlateau (patience 50, factor 0.2,
+min lr 1e-6), early stop 50; training loss bootstrapped (largest 1/4 of per-pixel squared errors),
+validation loss the reconstruction sum; alpha 0.1. Works on CPU, CUDA (bf16 autocast, pinned memory, workers, non-blocking copies) and under
 ``torchrun`` (DDP; see :mod:`cvampose.train.distributed`). After training, the best model's latents of
 every store split are written to ``RUN/latents/``.
 """
 
 from __future__ import annotations
 
-import sys
+import logging
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -18,9 +18,12 @@ import torch
 
 from cvampose.errors import CvamInputError
 from cvampose.fileio import write_json
-from cvampose.train.config import CvaeTrainSettings, settings_dict
+from cvampose.settings import settings_dict
+from cvampose.train.config import VAL_CRITERIA, CvaeTrainSettings
 from cvampose.train.distributed import DistContext, barrier, init_distributed, shutdown, wrap_ddp
 from cvampose.train.fit import SCHEDULES, FitConfig, epoch_generator, fit, seed_everything
+
+log = logging.getLogger(__name__)
 
 
 def resolve_device(name: str | None, ctx: DistContext | None = None) -> torch.device:
@@ -144,107 +147,139 @@ def _cvae_loss(alpha: float, bootstrap: float | None, pose: dict[str, Any] | Non
     return pose_loss
 
 
-def train_cvae(settings: CvaeTrainSettings, progress: bool = True) -> dict[str, Any]:
-    """Train (or resume) a CVAE run as ``settings`` say; returns a summary dict (also ``RUN/cvae/summary.json``).
-
-    Under torchrun every rank calls this; only rank 0 writes files. The trained (best) model is returned
-    under ``"model"`` (not JSON-saved).
-    """
-    from cvampose.data.loader import CropDataset
-    from cvampose.models.cvae import Cvae
-    from cvampose.models.presets import CvaeConfig
-
-    device_type = "cuda" if (settings.device == "cuda" or (settings.device is None and torch.cuda.is_available())) else "cpu"
-    if settings.threads is not None:
-        if settings.threads < 1:
-            raise CvamInputError(None, "threads", f"must be >= 1, got {settings.threads}")
-        torch.set_num_threads(settings.threads)
+def check_settings(settings: CvaeTrainSettings) -> None:
+    """CvamInputError for settings no run can use (before any file is touched)."""
+    if settings.threads is not None and settings.threads < 1:
+        raise CvamInputError(None, "threads", f"must be >= 1, got {settings.threads}")
     if settings.grad_clip is not None and not (isinstance(settings.grad_clip, (int, float)) and settings.grad_clip > 0):
         raise CvamInputError(None, "grad-clip", f"must be a positive number, got {settings.grad_clip!r}")
     if not (isinstance(settings.pose_weight, (int, float)) and 0 <= settings.pose_weight < float("inf")):
         raise CvamInputError(None, "pose-weight", f"must be a finite number >= 0, got {settings.pose_weight!r}")
     if settings.lr_schedule not in SCHEDULES:
         raise CvamInputError(None, "lr-schedule", f"must be one of {', '.join(SCHEDULES)}, got {settings.lr_schedule!r}")
+    if settings.val_criterion not in VAL_CRITERIA:
+        raise CvamInputError(None, "val-criterion", f"must be one of {', '.join(VAL_CRITERIA)}, "
+                             f"got {settings.val_criterion!r}")
+    if settings.batch_size < 1 or settings.lr <= 0 or settings.resolved_epochs() < 1 or settings.workers < 0:
+        raise CvamInputError(None, "batch-size/lr/epochs/workers", "must be positive (workers >= 0)")
+
+
+def _check_crop_size(settings: CvaeTrainSettings, train_store, cfg) -> None:
+    if train_store.size != cfg.input_size:
+        raise CvamInputError(
+            Path(settings.store) / "train" / "manifest.json", "size",
+            f"crops are {train_store.size} px but preset {settings.preset!r} takes {cfg.input_size} px; "
+            f"rerun `cvampose preprocess --size {cfg.input_size}` or choose another --preset")
+
+
+def _prepare_run_folder(settings: CvaeTrainSettings, run: Path, cfg, is_main: bool) -> None:
+    """On --resume, check the saved network is the requested one; else clear an earlier training."""
+    from cvampose.models.presets import CvaeConfig
+
+    if settings.resume and (run / "config.json").is_file():
+        from cvampose.fileio import read_json
+
+        saved = read_json(run / "config.json")
+        try:
+            saved_cfg = CvaeConfig.from_dict(saved["cvae"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise CvamInputError(run / "config.json", "cvae", f"not a readable CVAE config ({exc})") from None
+        if saved_cfg != cfg:
+            raise CvamInputError(run / "config.json", "cvae",
+                                 "the saved network differs from the requested one; resume with the same preset/flags")
+    elif is_main and (run / "cvae" / "state.safetensors").is_file() and not settings.resume:
+        log.warning("cvampose train cvae: %s holds an earlier training; starting afresh (use --resume to continue)",
+                    run)
+        for name in ("state.safetensors", "state.json", "last.safetensors", "model.safetensors", "metrics.csv"):
+            (run / "cvae" / name).unlink(missing_ok=True)
+
+
+def _run_config(settings: CvaeTrainSettings, train_store, cfg, world_size: int, recipe: dict | None) -> dict:
+    """What ``RUN/config.json`` records: the store, the network and every training setting."""
+    return {
+        "store": str(Path(settings.store).resolve()),
+        "objects": list(train_store.objects),
+        "crop_size": int(train_store.size),
+        "border": train_store.manifest.get("border", "pad"),
+        "cvae": cfg.to_dict(),
+        "recipe": recipe,
+        "train": settings_dict(settings) | {"epochs": settings.resolved_epochs(), "world_size": world_size},
+    }
+
+
+def _batch_fns(settings: CvaeTrainSettings, train_store, val_store, augment, pose, ctx: DistContext, pin: bool):
+    """(train_batches(epoch), val_batches(epoch)) for :func:`cvampose.train.fit.fit`."""
+    from cvampose.data.loader import CropDataset
+
+    per_rank_batch = max(1, settings.batch_size // ctx.world_size)
+    val_ds = CropDataset(val_store, augment=None)
+    val_idx = list(range(ctx.rank, len(val_ds), ctx.world_size))
+    jitter = _box_jitter(settings)
+
+    def train_batches(epoch: int):
+        ds = CropDataset(train_store, augment=augment, seed=settings.seed * 100_003 + epoch, jitter=jitter)
+        if ctx.enabled:
+            sampler = torch.utils.data.DistributedSampler(ds, num_replicas=ctx.world_size, rank=ctx.rank,
+                                                          shuffle=True, seed=settings.seed, drop_last=False)
+            sampler.set_epoch(epoch)
+        else:
+            sampler = torch.utils.data.RandomSampler(ds, generator=epoch_generator(settings.seed, epoch))
+        return _with_pose_targets(_crop_loader(ds, sampler, per_rank_batch, settings.workers, pin), pose)
+
+    def val_batches(epoch: int):
+        return _with_pose_targets(_crop_loader(val_ds, val_idx, max(per_rank_batch, 64), settings.workers, pin), pose)
+
+    return train_batches, val_batches
+
+
+def _fit_config(settings: CvaeTrainSettings) -> FitConfig:
+    return FitConfig(lr=settings.lr, max_epochs=settings.resolved_epochs(), patience=settings.patience,
+                     early_stop=settings.early_stop, min_lr=settings.min_lr, seed=settings.seed,
+                     bf16=settings.bf16, grad_clip=settings.grad_clip, schedule=settings.lr_schedule)
+
+
+def train_cvae(settings: CvaeTrainSettings, progress: bool = True, recipe: dict | None = None) -> dict[str, Any]:
+    """Train (or resume) a CVAE run as ``settings`` say; returns a summary dict (also ``RUN/cvae/summary.json``).
+
+    Under torchrun every rank calls this; only rank 0 writes files. The trained (best) model is returned
+    under ``"model"`` (not JSON-saved). ``recipe`` (name and version) is recorded in ``RUN/config.json``.
+    The validation loss is the reconstruction sum (``val_criterion="recon"``, published) or the ELBO.
+    """
+    from cvampose.models.cvae import Cvae
+
+    check_settings(settings)
+    device_type = "cuda" if (settings.device == "cuda" or (settings.device is None and torch.cuda.is_available())) else "cpu"
+    if settings.threads is not None:
+        torch.set_num_threads(settings.threads)
     ctx = init_distributed(device_type)
     try:
         device = resolve_device(device_type, ctx)
         run = Path(settings.out)
         train_store, val_store = open_store(settings.store)
-        objects = list(train_store.objects)
-        cfg = cvae_config_for(settings, len(objects))
-        if train_store.size != cfg.input_size:
-            raise CvamInputError(
-                Path(settings.store) / "train" / "manifest.json", "size",
-                f"crops are {train_store.size} px but preset {settings.preset!r} takes {cfg.input_size} px; "
-                f"rerun `cvampose preprocess --size {cfg.input_size}` or choose another --preset")
-        if settings.batch_size < 1 or settings.lr <= 0 or settings.resolved_epochs() < 1 or settings.workers < 0:
-            raise CvamInputError(None, "batch-size/lr/epochs/workers", "must be positive (workers >= 0)")
-        state_file = run / "cvae" / "state.safetensors"
-        if settings.resume and (run / "config.json").is_file():
-            from cvampose.fileio import read_json
-
-            saved = read_json(run / "config.json")
-            try:
-                saved_cfg = CvaeConfig.from_dict(saved["cvae"])
-            except (KeyError, TypeError, ValueError) as exc:
-                raise CvamInputError(run / "config.json", "cvae", f"not a readable CVAE config ({exc})") from None
-            if saved_cfg != cfg:
-                raise CvamInputError(run / "config.json", "cvae",
-                                     "the saved network differs from the requested one; resume with the same preset/flags")
-        elif ctx.is_main and state_file.is_file() and not settings.resume:
-            print(f"cvampose train cvae: {run} holds an earlier training; starting afresh (use --resume to continue)",
-                  file=sys.stderr)
-            for name in ("state.safetensors", "state.json", "last.safetensors", "model.safetensors", "metrics.csv"):
-                (run / "cvae" / name).unlink(missing_ok=True)
-        run_config = {
-            "store": str(Path(settings.store).resolve()),
-            "objects": objects,
-            "crop_size": int(train_store.size),
-            "border": train_store.manifest.get("border", "pad"),
-            "cvae": cfg.to_dict(),
-            "train": settings_dict(settings) | {"epochs": settings.resolved_epochs(),
-                                                "world_size": ctx.world_size},
-        }
+        cfg = cvae_config_for(settings, len(train_store.objects))
+        _check_crop_size(settings, train_store, cfg)
+        _prepare_run_folder(settings, run, cfg, ctx.is_main)
+        run_config = _run_config(settings, train_store, cfg, ctx.world_size, recipe)
         augment = make_augment(settings.augment, train_store.manifest.get("target_view"))
         if augment is not None:
             run_config["augment"] = asdict(augment.config)
 
         seed_everything(settings.seed)
         model = Cvae(cfg).to(device)
-        pose = _pose_setup(settings, train_store, model, len(objects)) if settings.pose_weight > 0 else None
+        pose = _pose_setup(settings, train_store, model, len(train_store.objects)) if settings.pose_weight > 0 else None
         if pose is not None:
             model = pose["model"].to(device)
             run_config["pose_heads"] = pose["record"]
         if ctx.is_main:
             write_json(run / "config.json", run_config)
         net = wrap_ddp(model, ctx)
-        per_rank_batch = max(1, settings.batch_size // ctx.world_size)
-        pin = device.type == "cuda"
-        val_ds = CropDataset(val_store, augment=None)
-        val_idx = list(range(ctx.rank, len(val_ds), ctx.world_size))
-
-        jitter = _box_jitter(settings)
-
-        def train_batches(epoch: int):
-            ds = CropDataset(train_store, augment=augment, seed=settings.seed * 100_003 + epoch, jitter=jitter)
-            if ctx.enabled:
-                sampler = torch.utils.data.DistributedSampler(ds, num_replicas=ctx.world_size, rank=ctx.rank,
-                                                              shuffle=True, seed=settings.seed, drop_last=False)
-                sampler.set_epoch(epoch)
-            else:
-                sampler = torch.utils.data.RandomSampler(ds, generator=epoch_generator(settings.seed, epoch))
-            return _with_pose_targets(_crop_loader(ds, sampler, per_rank_batch, settings.workers, pin), pose)
-
-        def val_batches(epoch: int):
-            return _with_pose_targets(_crop_loader(val_ds, val_idx, max(per_rank_batch, 64), settings.workers, pin), pose)
-
-        alpha, boot = float(settings.alpha), float(settings.bootstrap)
-        train_loss = _cvae_loss(alpha, boot, pose, settings.pose_weight)
-        val_loss = _cvae_loss(alpha, None, pose, settings.pose_weight)
-
-        fit_cfg = FitConfig(lr=settings.lr, max_epochs=settings.resolved_epochs(), patience=settings.patience,
-                            early_stop=settings.early_stop, min_lr=settings.min_lr, seed=settings.seed,
-                            bf16=settings.bf16, grad_clip=settings.grad_clip, schedule=settings.lr_schedule)
+        train_batches, val_batches = _batch_fns(settings, train_store, val_store, augment, pose, ctx,
+                                                pin=device.type == "cuda")
+        alpha = float(settings.alpha)
+        train_loss = _cvae_loss(alpha, float(settings.bootstrap), pose, settings.pose_weight)
+        val_alpha = alpha if settings.val_criterion == "elbo" else 0.0
+        val_loss = _cvae_loss(val_alpha, None, pose, settings.pose_weight)
+        fit_cfg = _fit_config(settings)
         show = progress and not settings.quiet
         result = fit(model, train_batches, val_batches, train_loss, val_loss, fit_cfg, run / "cvae",
                      device=device, net=net, dist=ctx, resume=settings.resume, progress=show, desc="cvae",

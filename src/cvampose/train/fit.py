@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from cvampose.errors import CvamInputError
+from cvampose.errors import CvamInputError, TrainingDiverged
 from cvampose.fileio import write_json, write_text
 from cvampose.train.checkpoint import load_tensors, save_module, save_tensors
 from cvampose.train.distributed import DistContext, all_reduce_sums, broadcast_buffers
@@ -262,6 +262,128 @@ def _run_batches(
     return sums, count
 
 
+@dataclass
+class _Progress:
+    """Where a :func:`fit` run stands: its history, best epoch, first epoch to run and stop reason."""
+
+    history: list[dict[str, float]] = field(default_factory=list)
+    best_val: float = math.inf
+    best_epoch: int = 0
+    start_epoch: int = 1
+    stop_reason: str = ""
+
+
+@dataclass
+class _Loop:
+    """Everything one epoch of :func:`fit` needs."""
+
+    model: nn.Module
+    net: nn.Module
+    train_batches: Callable[[int], Iterable]
+    val_batches: Callable[[int], Iterable]
+    train_loss: LossFn
+    val_loss: LossFn
+    optimizer: torch.optim.Optimizer
+    scheduler: Any
+    config: FitConfig
+    device: torch.device
+    dist: DistContext
+    bar: bool
+    desc: str
+    train_size: int | None
+
+
+def _optimizer_and_scheduler(model: nn.Module, parameters: Iterable[nn.Parameter] | None, config: FitConfig):
+    """AdamW over the trainable parameters and ReduceLROnPlateau on the val loss (DESIGN.md point 6)."""
+    if config.schedule not in SCHEDULES:
+        raise ValueError(f"schedule: must be one of {', '.join(SCHEDULES)}, got {config.schedule!r}")
+    params = [p for p in (parameters if parameters is not None else model.parameters()) if p.requires_grad]
+    optimizer = torch.optim.AdamW(
+        params, lr=config.lr, betas=tuple(config.betas), eps=config.eps, weight_decay=config.weight_decay
+    )
+    scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
+        optimizer, mode="min", factor=config.factor, patience=config.patience, min_lr=config.min_lr
+    )
+    return optimizer, scheduler
+
+
+def _resume_from(state_path: Path, model: nn.Module, optimizer, scheduler, config: FitConfig) -> _Progress:
+    """Model, optimiser, scheduler and RNG state of the last finished epoch; where to go on."""
+    tensors, metadata = load_tensors(state_path, "cpu")
+    st = json.loads(metadata["state"])
+    model_sd = {k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")}
+    model.load_state_dict(model_sd, strict=True)
+    optimizer.load_state_dict(_optimizer_state_from(tensors, st["optimizer"]))
+    scheduler.load_state_dict(st["scheduler"])
+    _restore_rng(tensors, st["rng"])
+    progress = _Progress(history=st["history"], best_val=float(st["best_val"]), best_epoch=int(st["best_epoch"]),
+                         start_epoch=int(st["epoch"]) + 1, stop_reason=st["stop_reason"])
+    if st["fit_config"]["max_epochs"] != config.max_epochs and progress.stop_reason == "max_epochs":
+        progress.stop_reason = ""  # the cap was raised: carry on
+    return progress
+
+
+def _one_epoch(loop: _Loop, epoch: int) -> dict[str, float]:
+    """Train and validate one epoch; its metrics row (train_*, val_*, lr, seconds, crops_per_s)."""
+    from tqdm.auto import tqdm
+
+    config, dist = loop.config, loop.dist
+    seed_everything(config.seed, epoch, dist.rank)
+    if config.schedule == "cosine":
+        for group in loop.optimizer.param_groups:
+            group["lr"] = cosine_lr(epoch, config)
+    t0 = time.perf_counter()
+    loop.model.train()
+    bar = (tqdm(total=loop.train_size, desc=f"{loop.desc} {epoch}/{config.max_epochs}", unit="crop", leave=False)
+           if loop.bar else None)
+    tr_sums, tr_n = _run_batches(loop.net, loop.train_batches(epoch), loop.train_loss, loop.device, train=True,
+                                 optimizer=loop.optimizer, bf16=config.bf16, bar=bar, grad_clip=config.grad_clip)
+    if bar is not None:
+        bar.close()
+    train_seconds = time.perf_counter() - t0
+    broadcast_buffers(dist, loop.model)
+    loop.model.eval()
+    va_sums, va_n = _run_batches(loop.model, loop.val_batches(epoch), loop.val_loss, loop.device, train=False,
+                                 optimizer=None, bf16=config.bf16, bar=None)
+    tr_keys, va_keys = sorted(tr_sums), sorted(va_sums)
+    red = all_reduce_sums(dist, [tr_sums[k] for k in tr_keys] + [tr_n] + [va_sums[k] for k in va_keys] + [va_n])
+    tr_n_all, va_n_all = red[len(tr_keys)], red[-1]
+    if va_n_all <= 0:
+        raise CvamInputError(None, "val", "the validation set is empty")
+    row: dict[str, float] = {"epoch": epoch}
+    row.update({f"train_{k}": red[i] / max(tr_n_all, 1) for i, k in enumerate(tr_keys)})
+    row.update({f"val_{k}": red[len(tr_keys) + 1 + i] / va_n_all for i, k in enumerate(va_keys)})
+    if not math.isfinite(row["val_loss"]) or not math.isfinite(row.get("train_loss", 0.0)):
+        raise TrainingDiverged(epoch, loop.desc)
+    if config.schedule != "cosine":
+        loop.scheduler.step(row["val_loss"])
+    lr = float(loop.optimizer.param_groups[0]["lr"])
+    row.update({"lr": lr, "seconds": time.perf_counter() - t0, "crops_per_s": tr_n_all / max(train_seconds, 1e-9)})
+    return row
+
+
+def _stop_rule(row: dict[str, float], progress: _Progress, config: FitConfig) -> str:
+    """``early_stop`` once lr is minimal and the val loss has not improved for ``early_stop`` epochs,
+    ``max_epochs`` at the cap, else ``""``."""
+    epoch = int(row["epoch"])
+    if row["lr"] <= config.min_lr * (1 + 1e-6) and epoch - progress.best_epoch >= config.early_stop:
+        return "early_stop"
+    return "max_epochs" if epoch >= config.max_epochs else ""
+
+
+def _say_epoch(row: dict[str, float], progress: _Progress, ebar, show_line: bool, desc: str) -> None:
+    """The epoch bar's postfix, or one line per epoch."""
+    if ebar is not None:
+        ebar.update(1)
+        ebar.set_postfix(val=f"{row['val_loss']:.4g}", best=f"{progress.best_val:.4g}", lr=f"{row['lr']:.1e}",
+                         refresh=False)
+    elif show_line:
+        from tqdm.auto import tqdm
+
+        terms = " ".join(f"{k}={v:.4g}" for k, v in row.items() if k.endswith("loss"))
+        tqdm.write(f"{desc} epoch {int(row['epoch'])}: {terms} lr={row['lr']:.2g} ({row['seconds']:.1f} s)")
+
+
 def fit(
     model: nn.Module,
     train_batches: Callable[[int], Iterable],
@@ -289,130 +411,64 @@ def fit(
     to ``device`` here); ``train_loss(net, batch)`` runs on ``net`` (``model`` or its DDP wrapper),
     ``val_loss(model, batch)`` on ``model`` in eval mode. ``parameters`` restricts what is optimised
     (default: all trainable). Writes ``OUT/{model,last,state}.safetensors``, ``state.json``,
-    ``metrics.csv``. On return ``model`` holds the **best** weights.
+    ``metrics.csv``. On return ``model`` holds the **best** weights. A non-finite loss raises
+    :class:`~cvampose.errors.TrainingDiverged`.
 
     ``save_every`` > 1 writes checkpoints/CSV only every that many epochs (and at the end) — for the
     full-batch heads, whose epochs take milliseconds. ``epoch_bar`` shows one bar over epochs instead of
     a bar per epoch plus a line per epoch.
     """
-    dist = dist or DistContext()
-    device = torch.device(device)
-    out_dir = Path(out_dir)
-    main = dist.is_main
-    net = net if net is not None else model
-    params = [p for p in (parameters if parameters is not None else model.parameters()) if p.requires_grad]
-    optimizer = torch.optim.AdamW(
-        params, lr=config.lr, betas=tuple(config.betas), eps=config.eps, weight_decay=config.weight_decay
-    )
-    if config.schedule not in SCHEDULES:
-        raise ValueError(f"schedule: must be one of {', '.join(SCHEDULES)}, got {config.schedule!r}")
-    cosine = config.schedule == "cosine"
-    scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
-        optimizer, mode="min", factor=config.factor, patience=config.patience, min_lr=config.min_lr
-    )
-    history: list[dict[str, float]] = []
-    best_val, best_epoch, start_epoch, stop_reason = math.inf, 0, 1, ""
-    state_path = out_dir / "state.safetensors"
-
-    if resume and state_path.is_file():
-        tensors, metadata = load_tensors(state_path, "cpu")
-        st = json.loads(metadata["state"])
-        model_sd = {k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")}
-        model.load_state_dict(model_sd, strict=True)
-        optimizer.load_state_dict(_optimizer_state_from(tensors, st["optimizer"]))
-        scheduler.load_state_dict(st["scheduler"])
-        _restore_rng(tensors, st["rng"])
-        history = st["history"]
-        best_val, best_epoch = float(st["best_val"]), int(st["best_epoch"])
-        start_epoch = int(st["epoch"]) + 1
-        stop_reason = st.get("stop_reason", "")
-        if st.get("fit_config", {}).get("max_epochs") != config.max_epochs and stop_reason == "max_epochs":
-            stop_reason = ""  # the cap was raised: carry on
-    elif main:
-        out_dir.mkdir(parents=True, exist_ok=True)
-
-    logger = _Logger(out_dir, main, tensorboard)
-    logger.tb_rows = len(history)
     from tqdm.auto import tqdm
 
-    epochs = range(start_epoch, config.max_epochs + 1) if not stop_reason else range(0)
+    dist = dist or DistContext()
+    out_dir, main = Path(out_dir), dist.is_main
+    optimizer, scheduler = _optimizer_and_scheduler(model, parameters, config)
+    loop = _Loop(model, net if net is not None else model, train_batches, val_batches, train_loss, val_loss,
+                 optimizer, scheduler, config, torch.device(device), dist, progress and main and not epoch_bar,
+                 desc, train_size)
+    state_path = out_dir / "state.safetensors"
+    if resume and state_path.is_file():
+        st = _resume_from(state_path, model, optimizer, scheduler, config)
+    else:
+        st = _Progress()
+        if main:
+            out_dir.mkdir(parents=True, exist_ok=True)
+    logger = _Logger(out_dir, main, tensorboard)
+    logger.tb_rows = len(st.history)
+    epochs = range(st.start_epoch, config.max_epochs + 1) if not st.stop_reason else range(0)
     best_sd: dict[str, torch.Tensor] | None = None  # best weights not yet written
     ebar = None
     if epoch_bar and progress and main:
-        ebar = tqdm(total=config.max_epochs, initial=start_epoch - 1, desc=desc, unit="epoch", leave=False)
+        ebar = tqdm(total=config.max_epochs, initial=st.start_epoch - 1, desc=desc, unit="epoch", leave=False)
     try:
         for epoch in epochs:
-            seed_everything(config.seed, epoch, dist.rank)
-            if cosine:
-                for group in optimizer.param_groups:
-                    group["lr"] = cosine_lr(epoch, config)
-            t0 = time.perf_counter()
-            model.train()
-            bar = (
-                tqdm(total=train_size, desc=f"{desc} {epoch}/{config.max_epochs}", unit="crop", leave=False)
-                if progress and main and not epoch_bar
-                else None
-            )
-            tr_sums, tr_n = _run_batches(
-                net, train_batches(epoch), train_loss, device, train=True, optimizer=optimizer, bf16=config.bf16, bar=bar,
-                grad_clip=config.grad_clip,
-            )
-            if bar is not None:
-                bar.close()
-            train_seconds = time.perf_counter() - t0
-            broadcast_buffers(dist, model)
-            model.eval()
-            va_sums, va_n = _run_batches(
-                model, val_batches(epoch), val_loss, device, train=False, optimizer=None, bf16=config.bf16, bar=None
-            )
-            tr_keys, va_keys = sorted(tr_sums), sorted(va_sums)
-            red = all_reduce_sums(dist, [tr_sums[k] for k in tr_keys] + [tr_n] + [va_sums[k] for k in va_keys] + [va_n])
-            tr_n_all, va_n_all = red[len(tr_keys)], red[-1]
-            if va_n_all <= 0:
-                raise CvamInputError(None, "val", "the validation set is empty")
-            row: dict[str, float] = {"epoch": epoch}
-            row.update({f"train_{k}": red[i] / max(tr_n_all, 1) for i, k in enumerate(tr_keys)})
-            row.update({f"val_{k}": red[len(tr_keys) + 1 + i] / va_n_all for i, k in enumerate(va_keys)})
-            val = row["val_loss"]
-            if not math.isfinite(val) or not math.isfinite(row.get("train_loss", 0.0)):
-                raise CvamInputError(None, "lr", f"training diverged (non-finite loss at epoch {epoch}); lower --lr")
-            if not cosine:
-                scheduler.step(val)
-            lr = float(optimizer.param_groups[0]["lr"])
-            seconds = time.perf_counter() - t0
-            row.update({"lr": lr, "seconds": seconds, "crops_per_s": tr_n_all / max(train_seconds, 1e-9)})
-            history.append(row)
-            if val < best_val:
-                best_val, best_epoch = val, epoch
+            row = _one_epoch(loop, epoch)
+            st.history.append(row)
+            if row["val_loss"] < st.best_val:
+                st.best_val, st.best_epoch = row["val_loss"], epoch
                 if main:
                     best_sd = {k: v.detach().clone() for k, v in model.state_dict().items()}
-            if lr <= config.min_lr * (1 + 1e-6) and epoch - best_epoch >= config.early_stop:
-                stop_reason = "early_stop"
-            elif epoch >= config.max_epochs:
-                stop_reason = "max_epochs"
-            if main and (stop_reason or epoch % max(1, save_every) == 0):
+            st.stop_reason = _stop_rule(row, st, config)
+            if main and (st.stop_reason or epoch % max(1, save_every) == 0):
                 if best_sd is not None:
                     save_tensors(out_dir / "model.safetensors", best_sd,
-                                 {"epoch": str(best_epoch), "val_loss": repr(best_val)})
+                                 {"epoch": str(st.best_epoch), "val_loss": repr(st.best_val)})
                     best_sd = None
-                _save_state(out_dir, model, optimizer, scheduler, history, epoch, best_val, best_epoch, stop_reason, config)
-                logger.write(history)
-            if ebar is not None:
-                ebar.update(1)
-                ebar.set_postfix(val=f"{val:.4g}", best=f"{best_val:.4g}", lr=f"{lr:.1e}", refresh=False)
-            elif progress and main:
-                terms = " ".join(f"{k}={v:.4g}" for k, v in row.items() if k.endswith("loss"))
-                tqdm.write(f"{desc} epoch {epoch}: {terms} lr={lr:.2g} ({seconds:.1f} s)")
-            if stop_reason == "early_stop":
+                _save_state(out_dir, model, optimizer, scheduler, st.history, epoch, st.best_val, st.best_epoch,
+                            st.stop_reason, config)
+                logger.write(st.history)
+            _say_epoch(row, st, ebar, progress and main, desc)
+            if st.stop_reason == "early_stop":
                 break
     finally:
         logger.close()
         if ebar is not None:
             ebar.close()
+    return _finish(model, out_dir, dist, st)
 
-    if not stop_reason:
-        stop_reason = "max_epochs"
-    # Hand back the best weights (every rank reads the same file after rank 0 wrote it).
+
+def _finish(model: nn.Module, out_dir: Path, dist: DistContext, st: _Progress) -> FitResult:
+    """Load the best weights into ``model`` (every rank reads the file rank 0 wrote) and sum up."""
     if dist.enabled:
         from cvampose.train.distributed import barrier
 
@@ -422,7 +478,8 @@ def fit(
         from cvampose.train.checkpoint import load_module_weights
 
         load_module_weights(best_file, model)
-    return FitResult(epochs=len(history), best_epoch=best_epoch, best_val=best_val, stop_reason=stop_reason, history=history)
+    return FitResult(epochs=len(st.history), best_epoch=st.best_epoch, best_val=st.best_val,
+                     stop_reason=st.stop_reason or "max_epochs", history=st.history)
 
 
 def _save_state(out_dir, model, optimizer, scheduler, history, epoch, best_val, best_epoch, stop_reason, config) -> None:
