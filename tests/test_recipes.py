@@ -48,7 +48,7 @@ PUBLISHED_HEADS = {
     "rotation_frame": ("camera", "scripts_method/mlp_r.py: targets train_r = R_m2c"),
     "latent_sampling": ("mean", "scripts_method/mlp_r.py: inputs X['mean'] (mu)"),
     "coding": ("paper", "scripts_method/mlp_c.py, mlp_tz.py: raw bbox pixels, centre in px, T_z in mm"),
-    "no_labels": (False, "paper: label-embedded MLPs"),
+    "labels": (True, "paper: label-embedded MLPs"),
     "seed": (0, "scripts_method/mlp_r.py: torch.manual_seed(0)"),
 }
 PUBLISHED_PREPROCESS = {
@@ -79,7 +79,8 @@ def test_paper_recipe_prints_the_published_settings(capsys, command, published):
 
 
 # What the demo ran before recipes (its explicit flags resolved by the old code, captured at the change);
-# val_criterion is the new name of the validation loss it used (recon + 0.1 KL).
+# val_criterion is the new name of the validation loss it used (recon + 0.1 KL); labels=True was
+# no_labels=False (a bool flag named --no-X cannot be the positive form of a --X/--no-X pair).
 DEMO_BEFORE = {
     "preprocess-train": {"size": 64, "border": "pad", "interpolation": "auto", "visib_min": 0.1, "val_fraction": 0.1,
                          "seed": 0, "limit_per_object": None, "score_min": 0.0, "targets": True,
@@ -89,7 +90,7 @@ DEMO_BEFORE = {
                    "workers": 0, "bf16": True, "augment": False, "resume": False, "lr_schedule": "plateau",
                    "patience": 50, "early_stop": 50, "min_lr": 1e-06, "bootstrap": 1.0, "grad_clip": 1000.0,
                    "pose_weight": 0.0, "seed": 0, "threads": None, "quiet": False, "val_criterion": "elbo"},
-    "train-heads": {"run": "/D/run", "no_labels": False, "epochs": 100, "batch_size": 1024,
+    "train-heads": {"run": "/D/run", "labels": True, "epochs": 100, "batch_size": 1024,
                     "rotation_hidden": "512,256,128,64", "translation_hidden": "512,256,128,64,32,16",
                     "coding": "normalized", "rotation_loss": "symmetric", "rotation_frame": "allocentric",
                     "latent_sampling": "posterior", "out_name": "heads", "device": None, "lr": 0.003,

@@ -55,7 +55,7 @@ def _rows(path):
 
 def test_heads_learn_rotation_and_save_loadable_heads(tmp_path):
     run = _toy_run(tmp_path)
-    assert cli.main(["train", "heads", "--run", str(run), "--epochs", "300", "--quiet"]) == 0
+    assert cli.main(["train", "heads", "--run", str(run), "--recipe", "cpu", "--epochs", "300", "--quiet"]) == 0
     rows = [r for r in _rows(run / "heads" / "metrics.csv") if r["head"] == "rotation"]
     first, best = float(rows[0]["val_deg"]), min(float(r["val_deg"]) for r in rows)
     assert first > 60 and best < first / 4, (first, best)  # rotation error drops from ~chance
@@ -83,13 +83,13 @@ def test_heads_learn_rotation_and_save_loadable_heads(tmp_path):
 
 def test_no_labels_variant_in_its_own_folder(tmp_path):
     run = _toy_run(tmp_path, n_train=16, n_val=8)
-    rc = cli.main(["train", "heads", "--run", str(run), "--no-labels", "--epochs", "3", "--out-name",
+    rc = cli.main(["train", "heads", "--run", str(run), "--recipe", "cpu", "--no-labels", "--epochs", "3", "--out-name",
                    "heads-nolabels", "--coding", "paper", "--quiet"])
     assert rc == 0
     heads, coding = load_heads(run, device="cpu", name="heads-nolabels")
     assert heads.config.use_labels is False and coding.mode == "paper"
     assert not (run / "heads").exists()
-    assert cli.main(["train", "heads", "--run", str(run), "--out-name", "../x", "--quiet"]) == 2
+    assert cli.main(["train", "heads", "--run", str(run), "--recipe", "cpu", "--out-name", "../x", "--quiet"]) == 2
 
 
 def test_symmetric_rotation_l1_is_zero_on_any_symmetric_equivalent():
@@ -154,7 +154,7 @@ def test_symmetric_rotation_loss_learns_a_symmetric_object_plain_l1_does_not(tmp
     run = _flip_run(tmp_path)
     best = {}
     for loss in ("symmetric", "l1"):
-        rc = cli.main(["train", "heads", "--run", str(run), "--epochs", "300", "--rotation-loss", loss, "--rotation-frame", "camera",
+        rc = cli.main(["train", "heads", "--run", str(run), "--recipe", "cpu", "--epochs", "300", "--rotation-loss", loss, "--rotation-frame", "camera",
                        "--out-name", f"h-{loss}", "--quiet"])
         assert rc == 0
         cfg = json.loads((run / f"h-{loss}" / "config.json").read_text())
@@ -195,7 +195,7 @@ def test_minibatches_cover_every_row_once_per_epoch_reproducibly():
 
 def test_published_heads_full_batch_and_bad_widths(tmp_path, capsys):
     run = _toy_run(tmp_path, n_train=16, n_val=8)
-    rc = cli.main(["train", "heads", "--run", str(run), "--epochs", "3", "--batch-size", "0", "--rotation-hidden",
+    rc = cli.main(["train", "heads", "--run", str(run), "--recipe", "cpu", "--epochs", "3", "--batch-size", "0", "--rotation-hidden",
                    "128,64,32,16", "--translation-hidden", "128,64,32,16,8,4", "--quiet"])
     assert rc == 0
     cfg = json.loads((run / "heads" / "config.json").read_text())
@@ -204,5 +204,5 @@ def test_published_heads_full_batch_and_bad_widths(tmp_path, capsys):
     heads, _ = load_heads(run, device="cpu")
     assert heads.rotation.layers[0].out_features == 128 and len(heads.distance.layers) == 6
     capsys.readouterr()
-    assert cli.main(["train", "heads", "--run", str(run), "--rotation-hidden", "512,x", "--quiet"]) == 2
+    assert cli.main(["train", "heads", "--run", str(run), "--recipe", "cpu", "--rotation-hidden", "512,x", "--quiet"]) == 2
     assert "rotation-hidden" in capsys.readouterr().err

@@ -69,6 +69,8 @@ def setting_infos(cls: type) -> tuple[SettingInfo, ...]:
     for f in fields(cls):
         base, optional = _base_type(hints[f.name])
         meta = f.metadata
+        if base is bool and f.name.startswith("no_"):
+            raise TypeError(f"{cls.__name__}.{f.name}: name the positive form; the flag --no-X comes with it")
         if "help" not in meta:
             raise TypeError(f"{cls.__name__}.{f.name} is not declared with cvampose.settings.setting()")
         infos.append(SettingInfo(f.name, base, optional, f.default, meta["help"], meta["choices"],

@@ -76,7 +76,7 @@ class HeadsTrainSettings:
     """Everything ``cvampose train heads`` uses (the published heads trained full batch by default)."""
 
     run: str = setting("", "run folder written by `cvampose train cvae`", metavar="RUN")
-    no_labels: bool = setting(False, "heads without the label input (ablation)")
+    labels: bool = setting(True, "the one-hot label at the input of every head layer (--no-labels: the ablation)")
     epochs: int = setting(100000, "epoch cap per head (published: 100000, the stop rule ends training)")
     batch_size: int = setting(0, "rows per step; 0 = the whole training set in one step (published)")
     rotation_hidden: str = setting("128,64,32,16", "hidden widths of the rotation head (published 128,64,32,16)",

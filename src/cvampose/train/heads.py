@@ -1,21 +1,20 @@
 """``cvampose train heads``: the rotation, centre and distance MLPs on a run's latents (DESIGN.md 5, 6).
 
-Inputs are the CVAE codes (``RUN/latents/{train,val}.safetensors``; validated and predicted from ``mu``,
-trained by default on one posterior draw z = mu + sigma·eps per row and epoch, :func:`posterior_sample`;
-``--latent-sampling mean`` trains on ``mu`` as published), the one-hot label and the crop boxes coded by
+Inputs are the CVAE codes (``RUN/latents/{train,val}.safetensors``; validated and predicted from ``mu``;
+trained on ``mu`` as published, or with ``latent_sampling="posterior"`` on one draw z = mu + sigma·eps per
+row and epoch, :func:`posterior_sample`), the one-hot label and the crop boxes coded by
 :class:`cvampose.models.coding.HeadCoding` (fitted on the training rows). Each head is trained on its own
-with lr 3e-3, ReduceLROnPlateau and an epoch cap, validated on the val latents. The paper trains its small
-heads full batch (``--batch-size 0``, patience 500, early stop 1000); by default the heads here are 4x wider
-and take shuffled minibatches of 1024 (patience 20, early stop 40), which on the demo data reached a lower
-validation error in a quarter of the time (README, "Demo diagnosis"). Losses:
+with lr 3e-3, ReduceLROnPlateau and an epoch cap, validated on the val latents. The defaults (recipe
+``paper``) are the published heads trained full batch (patience 500, early stop 1000); the ``cpu`` recipe
+takes 4x wider heads on shuffled minibatches of 1024 (patience 20, early stop 40), which on the demo data
+reached a lower validation error in a quarter of the time (README, "Demo diagnosis"). Losses:
 
 - rotation: L1 between ``rot6d_to_rotmat(head(mu, y))`` and the GT rotation matrix (mean over entries),
-  by default to the closest symmetric equivalent of the GT (``--rotation-loss l1``: the published plain L1);
+  as published (``l1``) or to the closest symmetric equivalent of the GT (``symmetric``);
 - centre, distance: L1 on the HeadCoding targets.
 
-The rotation target is by default allocentric (relative to the viewing ray through the crop's box centre,
-``--rotation-frame camera``: R_m2c as published), because the crop's pixels determine that rotation and not
-the camera-frame one (:mod:`cvampose.models.view_ray`).
+The rotation target is R_m2c as published (``camera``) or allocentric (relative to the viewing ray through
+the crop's box centre), which is what the crop's pixels determine (:mod:`cvampose.models.view_ray`).
 
 Writes ``RUN/<out-name>/model.safetensors`` (the three best heads), ``config.json`` (HeadsConfig +
 HeadCoding + settings + per-head results), ``metrics.csv`` (one row per head and epoch, column ``head``)
@@ -24,6 +23,7 @@ and per-head folders ``rotation/``, ``centre/``, ``distance/`` with their own ch
 
 from __future__ import annotations
 
+import logging
 import re
 import time
 from pathlib import Path
@@ -33,14 +33,15 @@ import numpy as np
 import torch
 
 from cvampose.errors import CvamInputError
-from cvampose.fileio import write_json
-from cvampose.fileio import read_json
+from cvampose.fileio import read_json, write_json
+from cvampose.settings import settings_dict
 from cvampose.train.checkpoint import save_module
-from cvampose.train.config import HeadsTrainSettings, settings_dict
+from cvampose.train.config import HeadsTrainSettings
 from cvampose.train.fit import FitConfig, fit, seed_everything, write_metrics_csv
 from cvampose.train.latents import load_latents
 
 HEAD_NAMES = ("rotation", "centre", "distance")
+log = logging.getLogger(__name__)
 
 
 def rotation_symmetries(store_root: Path, objects: list[int], step_deg: float = 10.0) -> tuple[list[torch.Tensor], str]:
@@ -170,78 +171,68 @@ def _losses(coding, syms: list[torch.Tensor], symmetric_loss: bool):
     return {"rotation": rotation, "centre": centre, "distance": distance}
 
 
-def train_heads(settings: HeadsTrainSettings, progress: bool = True) -> dict[str, Any]:
-    """Train the three heads of a run as ``settings`` say; returns a summary (also in ``config.json``)."""
-    from cvampose.models.coding import ROTATION_FRAMES, HeadCoding
-    from cvampose.models.heads import HeadsConfig, PoseHeads
-    from cvampose.train.cvae import resolve_device
+def check_settings(settings: HeadsTrainSettings) -> None:
+    """CvamInputError for settings no heads training can use (before any file is read)."""
+    from cvampose.models.coding import ROTATION_FRAMES
 
-    t_start = time.perf_counter()
-    run = Path(settings.run)
-    if not run.is_dir():
-        raise CvamInputError(run, None, "no such run folder (train the CVAE first)")
     if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", settings.out_name) or settings.out_name in ("cvae", "latents"):
         raise CvamInputError(None, "out-name", f"must be a plain folder name other than cvae/latents, got {settings.out_name!r}")
     if settings.latent_sampling not in ("posterior", "mean"):
         raise CvamInputError(None, "latent-sampling", f"must be posterior or mean, got {settings.latent_sampling!r}")
     if settings.rotation_loss not in ("symmetric", "l1"):
         raise CvamInputError(None, "rotation-loss", f"must be symmetric or l1, got {settings.rotation_loss!r}")
+    if settings.rotation_frame not in ROTATION_FRAMES:
+        raise CvamInputError(None, "rotation-frame", f"must be one of {', '.join(ROTATION_FRAMES)}, got {settings.rotation_frame!r}")
     if settings.epochs < 1 or settings.lr <= 0:
         raise CvamInputError(None, "epochs/lr", "must be positive")
     if settings.batch_size < 0:
         raise CvamInputError(None, "batch-size", f"must be >= 0 (0 = full batch), got {settings.batch_size}")
-    rotation_hidden = parse_widths(settings.rotation_hidden, "rotation-hidden")
-    translation_hidden = parse_widths(settings.translation_hidden, "translation-hidden")
-    full_batch = settings.batch_size == 0
-    patience = settings.patience if settings.patience is not None else (500 if full_batch else 20)
-    early_stop = settings.early_stop if settings.early_stop is not None else (1000 if full_batch else 40)
+    if settings.threads is not None and settings.threads < 1:
+        raise CvamInputError(None, "threads", f"must be >= 1, got {settings.threads}")
+
+
+def _read_run(run: Path) -> tuple[dict, list[int], int]:
+    """(run config, objects, latent size) of a CVAE run folder."""
+    if not run.is_dir():
+        raise CvamInputError(run, None, "no such run folder (train the CVAE first)")
     cfg_path = run / "config.json"
     cfg = read_json(cfg_path)
     for key in ("objects", "cvae"):
         if key not in cfg:
             raise CvamInputError(cfg_path, key, "missing key in run config")
-    objects = list(cfg["objects"])
     try:
         latent_dim = int(cfg["cvae"]["latent_dim"])
     except (KeyError, TypeError, ValueError):
         raise CvamInputError(cfg_path, "cvae.latent_dim", "missing or not an integer") from None
-    store_root = _run_store_root(run, cfg)
-    device = resolve_device(settings.device)
+    return cfg, list(cfg["objects"]), latent_dim
 
-    if settings.rotation_frame not in ROTATION_FRAMES:
-        raise CvamInputError(None, "rotation-frame", f"must be one of {', '.join(ROTATION_FRAMES)}, got {settings.rotation_frame!r}")
+
+def _coded_splits(run: Path, store_root: Path, settings: HeadsTrainSettings, num_labels: int, latent_dim: int,
+                  device) -> tuple[Any, dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+    """(coding fitted on the training rows, train batch, val batch), both coded with it."""
+    from cvampose.models.coding import HeadCoding
+
     coding = HeadCoding(mode=settings.coding, rotation=settings.rotation_frame)
-    # Fit the coding's standardisation on the training rows, then code both splits with it.
-    _, (bb, KK, cc, tt) = _split_tensors(run, store_root, "train", HeadCoding(mode=settings.coding), len(objects), "cpu")
+    _, (bb, KK, cc, tt) = _split_tensors(run, store_root, "train", HeadCoding(mode=settings.coding), num_labels, "cpu")
     coding.fit(bb, KK, cc, tt)
-    train_b, _ = _split_tensors(run, store_root, "train", coding, len(objects), device)
-    val_b, _ = _split_tensors(run, store_root, "val", coding, len(objects), device)
+    train_b, _ = _split_tensors(run, store_root, "train", coding, num_labels, device)
+    val_b, _ = _split_tensors(run, store_root, "val", coding, num_labels, device)
     if train_b["mu"].shape[1] != latent_dim:
         raise CvamInputError(run / "latents" / "train.safetensors", "mu",
                              f"latent size {train_b['mu'].shape[1]} differs from the CVAE's {latent_dim}")
+    return coding, train_b, val_b
 
-    seed_everything(settings.seed)
-    hcfg = HeadsConfig(latent_dim=latent_dim, num_labels=len(objects), use_labels=not settings.no_labels,
-                       rotation_hidden=rotation_hidden, translation_hidden=translation_hidden)
-    heads = PoseHeads(hcfg).to(device)
-    out = run / settings.out_name
-    show = progress and not settings.quiet
-    syms, sym_note = rotation_symmetries(store_root, objects)
-    symmetric = settings.rotation_loss == "symmetric"
-    if not symmetric:
-        sym_note = "plain L1 rotation loss (as published); angles up to symmetry: " + sym_note
-    if show:
-        print(f"heads: {sym_note}")
-    losses = _losses(coding, syms, symmetric)
-    fit_cfg = FitConfig(lr=settings.lr, max_epochs=settings.epochs, patience=patience,
-                        early_stop=early_stop, min_lr=settings.min_lr, seed=settings.seed)
+
+def _fit_heads(heads, settings: HeadsTrainSettings, train_b, val_b, losses, out: Path, device,
+               show: bool) -> tuple[dict[str, dict[str, Any]], list[dict[str, Any]]]:
+    """Fit each head in turn; (per-head results, metrics rows)."""
+    fit_cfg = FitConfig(lr=settings.lr, max_epochs=settings.epochs, patience=settings.resolved_patience(),
+                        early_stop=settings.resolved_early_stop(), min_lr=settings.min_lr, seed=settings.seed)
     results: dict[str, dict[str, Any]] = {}
     rows: list[dict[str, Any]] = []
     # Flushing denormals keeps Adam's sqrt of near-zero second moments from crawling. On an idle 2-core CPU
     # two threads run a full-batch step 1.85x faster than one; on a crowded one, --threads 1 is faster.
     threads, denormal = torch.get_num_threads(), torch.set_flush_denormal(True)
-    if settings.threads is not None and settings.threads < 1:
-        raise CvamInputError(None, "threads", f"must be >= 1, got {settings.threads}")
     if device.type == "cpu" and settings.threads:
         torch.set_num_threads(settings.threads)
 
@@ -252,12 +243,10 @@ def train_heads(settings: HeadsTrainSettings, progress: bool = True) -> dict[str
 
     try:
         for name in HEAD_NAMES:
-            module = getattr(heads, name)
             t0 = time.perf_counter()
-            res = fit(module, train_batches, lambda e: [val_b], losses[name], losses[name], fit_cfg,
+            res = fit(getattr(heads, name), train_batches, lambda e: [val_b], losses[name], losses[name], fit_cfg,
                       out / name, device=device, progress=show, desc=f"heads {name}",
-                      save_every=250 if full_batch else 10,
-                      epoch_bar=True, tensorboard=False)
+                      save_every=250 if settings.batch_size == 0 else 10, epoch_bar=True, tensorboard=False)
             best_row = next(r for r in res.history if r["epoch"] == res.best_epoch)
             results[name] = {"epochs": res.epochs, "best_epoch": res.best_epoch, "best_val": res.best_val,
                              "stop_reason": res.stop_reason, "seconds": time.perf_counter() - t0,
@@ -267,6 +256,37 @@ def train_heads(settings: HeadsTrainSettings, progress: bool = True) -> dict[str
         torch.set_num_threads(threads)
         if denormal:
             torch.set_flush_denormal(False)
+    return results, rows
+
+
+def train_heads(settings: HeadsTrainSettings, progress: bool = True) -> dict[str, Any]:
+    """Train the three heads of a run as ``settings`` say; returns a summary (also in ``config.json``)."""
+    from cvampose.models.heads import HeadsConfig, PoseHeads
+    from cvampose.train.cvae import resolve_device
+
+    t_start = time.perf_counter()
+    check_settings(settings)
+    rotation_hidden = parse_widths(settings.rotation_hidden, "rotation-hidden")
+    translation_hidden = parse_widths(settings.translation_hidden, "translation-hidden")
+    run = Path(settings.run)
+    cfg, objects, latent_dim = _read_run(run)
+    store_root = _run_store_root(run, cfg)
+    device = resolve_device(settings.device)
+    coding, train_b, val_b = _coded_splits(run, store_root, settings, len(objects), latent_dim, device)
+
+    seed_everything(settings.seed)
+    hcfg = HeadsConfig(latent_dim=latent_dim, num_labels=len(objects), use_labels=settings.labels,
+                       rotation_hidden=rotation_hidden, translation_hidden=translation_hidden)
+    heads = PoseHeads(hcfg).to(device)
+    out = run / settings.out_name
+    show = progress and not settings.quiet
+    syms, sym_note = rotation_symmetries(store_root, objects)
+    symmetric = settings.rotation_loss == "symmetric"
+    if not symmetric:
+        sym_note = "plain L1 rotation loss (as published); angles up to symmetry: " + sym_note
+    if show:
+        log.info("heads: %s", sym_note)
+    results, rows = _fit_heads(heads, settings, train_b, val_b, _losses(coding, syms, symmetric), out, device, show)
     save_module(out / "model.safetensors", heads)
     write_metrics_csv(out / "metrics.csv", rows)
     seconds = time.perf_counter() - t_start
