@@ -124,7 +124,7 @@ def test_split_is_stratified_seeded_and_disjoint(dataset, tmp_path):
     cfg = pad16(val_fraction=0.3, targets=False)
     a = preprocess_gt(dataset, "train_pbr", tmp_path / "a", config=cfg, workers=1, progress=False)
     assert a["val"]["per_object"] == {"1": 3, "2": 3} and a["train"]["per_object"] == {"1": 7, "2": 7}
-    b = preprocess_gt(dataset, "train_pbr", tmp_path / "b", config=cfg, workers=2, progress=False)
+    preprocess_gt(dataset, "train_pbr", tmp_path / "b", config=cfg, workers=2, progress=False)
     key = lambda s: set(zip(s.meta["im_id"].tolist(), s.meta["gt_idx"].tolist()))  # noqa: E731
     ta, va = CropStore(tmp_path / "a/train"), CropStore(tmp_path / "a/val")
     tb, vb = CropStore(tmp_path / "b/train"), CropStore(tmp_path / "b/val")

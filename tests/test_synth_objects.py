@@ -7,7 +7,7 @@ from scipy.spatial.distance import pdist
 
 from cvampose.synth import backgrounds
 from cvampose.synth.objects import LMO_OBJ_IDS, distractor_models, procedural_objects
-from cvampose.synth.scene import LayoutParams, random_rotation, sample_layout, sensor_effects, noise_bank
+from cvampose.synth.scene import LayoutParams, noise_bank, random_rotation, sample_layout, sensor_effects
 
 OBJECTS = {o.model.obj_id: o for o in procedural_objects()}
 

@@ -12,10 +12,9 @@ from scipy.spatial.transform import Rotation
 from cvampose import cli
 from cvampose.data.store import empty_meta, write_split
 from cvampose.fileio import write_json
-from cvampose.models.rotation import rot6d_to_rotmat
+from cvampose.models.rotation import rot6d_to_rotmat, rotation_angle_deg
 from cvampose.models.view_ray import to_allocentric
 from cvampose.train.checkpoint import load_heads, save_tensors
-from cvampose.models.rotation import rotation_angle_deg
 from test_train_store import K_TOY, one_thread  # noqa: F401
 
 LATENT = 16

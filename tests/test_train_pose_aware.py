@@ -45,8 +45,8 @@ def test_weight_zero_is_the_plain_cvae_training_bit_for_bit(tmp_path):
     """W = 0 must train exactly what a plain ELBO loop over the same batches trains (the published method)."""
     from cvampose.data.loader import CropDataset
     from cvampose.models import elbo_loss
-    from cvampose.models.presets import preset_config
     from cvampose.models.cvae import Cvae
+    from cvampose.models.presets import preset_config
     from cvampose.train.cvae import _crop_loader
     from cvampose.train.fit import FitConfig, epoch_generator, fit, seed_everything
 

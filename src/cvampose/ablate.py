@@ -9,12 +9,11 @@ records live in the demo's ``stages.json``, so whatever the demo finished is not
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from cvampose.demo import DATASET_NAME, METRIC_KEYS, DemoSettings, demo_stages
-from cvampose.fileio import write_json, write_text
+from cvampose.fileio import read_json, write_json, write_text
 from cvampose.pipeline import Stage, StageRunner
 
 
@@ -118,7 +117,7 @@ def run_ablation(name: str, demo_dir: str | Path, epochs: int | None = None, qui
     plan = plan_ablation(name, demo_dir, epochs, settings)
     runner = StageRunner(demo_dir / "stages.json")  # shared with the demo: its finished stages are skipped
     seconds = runner.run_all(plan.stages)
-    evals = {label: {k: json.loads(p.read_text())[k] for k in METRIC_KEYS} for label, p in plan.evals.items()}
+    evals = {label: {k: read_json(p)[k] for k in METRIC_KEYS} for label, p in plan.evals.items()}
     used_epochs = settings.cvae_epochs() if epochs is None else epochs
     table = ablation_table(name, evals)
     header = (f"# Ablation: {name}\n\nDemo data, recipe {settings.recipe}, {used_epochs} CVAE epochs per variant"

@@ -7,13 +7,12 @@ user would type, and a rerun skips the stages already finished.
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from cvampose.fileio import write_json
+from cvampose.fileio import read_json, write_json
 from cvampose.pipeline import Stage, StageRunner
 
 DATASET_NAME = "synlmo"  # the folder name, hence the DATASET part of the BOP results file names
@@ -89,7 +88,7 @@ def run_demo(out: str | Path, settings: DemoSettings) -> dict:
     stage_seconds = runner.run_all(demo_stages(out, settings))
     run = out / "run"
     summary = {
-        m: {k: json.loads((run / "eval" / f"{m}.json").read_text())[k] for k in METRIC_KEYS} for m in ("cvam", "lut")
+        m: {k: read_json(run / "eval" / f"{m}.json")[k] for k in METRIC_KEYS} for m in ("cvam", "lut")
     }
     summary.update(
         stage_seconds=stage_seconds,

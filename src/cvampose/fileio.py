@@ -53,17 +53,24 @@ def save_npy(path: str | os.PathLike, array: np.ndarray) -> None:
         np.save(tmp, array, allow_pickle=False)
 
 
-def read_json(path: str | os.PathLike) -> dict[str, Any]:
-    """Read a JSON object (a run's config, a settings file); missing file or bad JSON is a CvamInputError."""
+def read_json(path: str | os.PathLike, kind: type | None = dict) -> Any:
+    """The one JSON reader: parse a file; a missing file, a syntax error (with its position) or, with
+    ``kind`` (default dict; None: anything), a top level of another type is a CvamInputError."""
     path = Path(path)
-    if not path.is_file():
-        raise CvamInputError(path, None, "file not found")
     try:
-        obj = json.loads(path.read_text(encoding="utf-8"))
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise CvamInputError(path, None, "file not found") from None
+    except IsADirectoryError:
+        raise CvamInputError(path, None, "is a folder, expected a JSON file") from None
+    except UnicodeDecodeError as exc:
+        raise CvamInputError(path, None, f"not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    try:
+        obj = json.loads(text)
     except json.JSONDecodeError as exc:
-        raise CvamInputError(path, None, f"invalid JSON ({exc.msg} at line {exc.lineno})") from None
-    if not isinstance(obj, dict):
-        raise CvamInputError(path, None, "expected a JSON object")
+        raise CvamInputError(path, f"line {exc.lineno} column {exc.colno}", f"invalid JSON: {exc.msg}") from None
+    if kind is not None and not isinstance(obj, kind):
+        raise CvamInputError(path, None, f"expected a JSON {'object' if kind is dict else kind.__name__}")
     return obj
 
 

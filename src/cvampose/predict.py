@@ -9,7 +9,6 @@ All detections of one image go through the networks as one batch under ``torch.i
 
 from __future__ import annotations
 
-import json
 import math
 import time
 import warnings
@@ -20,23 +19,16 @@ import numpy as np
 import torch
 
 from cvampose.errors import CvamInputError
+from cvampose.fileio import read_json
 
 __all__ = ["Predictor", "run_config_value", "pinhole_translation"]
 
 
-def run_config_value(cfg: dict, keys: Sequence[str], path: Any = None, default: Any = ...) -> Any:
-    """The first of ``keys`` found in a run config (top level or one nested dict deep); else ``default``."""
-    for k in keys:
-        if k in cfg:
-            return cfg[k]
-    for v in cfg.values():
-        if isinstance(v, dict):
-            for k in keys:
-                if k in v:
-                    return v[k]
-    if default is ...:
-        raise CvamInputError(path, keys[0], "missing key in run config")
-    return default
+def run_config_value(cfg: dict, key: str, path: Any = None) -> Any:
+    """``cfg[key]`` of a run config (``RUN/config.json``, as ``train cvae`` writes it); else CvamInputError."""
+    if key not in cfg:
+        raise CvamInputError(path, key, "missing key in run config")
+    return cfg[key]
 
 
 def pinhole_translation(centre: np.ndarray, tz: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -105,13 +97,10 @@ class Predictor:
         cfg_path = run_dir / "config.json"
         if not cfg_path.is_file():
             raise CvamInputError(cfg_path, None, "missing: not a run folder (train the CVAE first)")
-        try:
-            cfg = json.loads(cfg_path.read_text())
-        except json.JSONDecodeError as exc:
-            raise CvamInputError(cfg_path, None, f"not valid JSON ({exc.msg}, line {exc.lineno})") from None
-        objects = run_config_value(cfg, ("objects", "obj_ids"), cfg_path)
-        crop_size = run_config_value(cfg, ("crop_size", "size", "input_size"), cfg_path)
-        border = run_config_value(cfg, ("border",), cfg_path, default="pad")
+        cfg = read_json(cfg_path)
+        objects = run_config_value(cfg, "objects", cfg_path)
+        crop_size = run_config_value(cfg, "crop_size", cfg_path)
+        border = run_config_value(cfg, "border", cfg_path)
         dev = _default_device(device)
         cvae = load_cvae(run_dir, device=dev)
         head_module, coding, lut = None, None, None
@@ -282,20 +271,12 @@ class Predictor:
 
 def _load_heads(run_dir: Path, heads: str, device: torch.device):
     """(PoseHeads, coding) from ``RUN/<heads>/`` via :func:`cvampose.train.checkpoint.load_heads`."""
-    import inspect
-
     from cvampose.train import checkpoint
 
     heads_dir = run_dir / heads
     if not (heads_dir / "model.safetensors").is_file():
         raise CvamInputError(heads_dir / "model.safetensors", None, "missing: train the heads first")
-    params = inspect.signature(checkpoint.load_heads).parameters
-    for name in ("heads", "name", "subdir", "heads_name"):
-        if name in params:
-            return checkpoint.load_heads(run_dir, device=device, **{name: heads})
-    if heads != "heads":
-        return checkpoint.load_heads(heads_dir, device=device)
-    return checkpoint.load_heads(run_dir, device=device)
+    return checkpoint.load_heads(run_dir, device=device, name=heads)
 
 
 def _run_heads(heads, coding, mu: torch.Tensor, y: torch.Tensor, bbox: np.ndarray, K: np.ndarray):

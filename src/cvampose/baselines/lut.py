@@ -19,7 +19,6 @@ projected centre:
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,6 +26,7 @@ import numpy as np
 import torch
 
 from cvampose.errors import CvamInputError
+from cvampose.fileio import read_json
 
 __all__ = ["LutBaseline", "nearest_same_object", "lut_translation"]
 
@@ -188,8 +188,8 @@ def _train_store_dir(run_dir: Path) -> Path:
     cfg_path = run_dir / "config.json"
     if not cfg_path.is_file():
         raise CvamInputError(cfg_path, None, "missing: not a run folder")
-    cfg = json.loads(cfg_path.read_text())
-    store = run_config_value(cfg, ("store", "store_dir", "store_path"), cfg_path)
+    cfg = read_json(cfg_path)
+    store = run_config_value(cfg, "store", cfg_path)
     store = Path(store)
     if not store.is_absolute():
         cand = (run_dir / store).resolve()

@@ -11,7 +11,16 @@ import os
 from pathlib import Path
 
 from cvampose.bop import files, layout
-from cvampose.bop.records import Camera, GtInfo, GtPose, ImageAnnotations, ObjectInfo, ObjectModel, SceneCamera, TestTarget
+from cvampose.bop.records import (
+    Camera,
+    GtInfo,
+    GtPose,
+    ImageAnnotations,
+    ObjectInfo,
+    ObjectModel,
+    SceneCamera,
+    TestTarget,
+)
 from cvampose.errors import CvamInputError
 
 PathLike = str | os.PathLike

@@ -8,9 +8,10 @@ import os
 from typing import Iterable, Sequence
 
 from cvampose import fileio
-from cvampose.bop.files import _floats, _kind, as_float, as_int, as_vector, field_name, format_list, read_json, require
+from cvampose.bop.files import _floats, _kind, as_float, as_int, as_vector, field_name, format_list, require
 from cvampose.bop.records import Detection
 from cvampose.errors import CvamInputError
+from cvampose.fileio import read_json
 
 PathLike = str | os.PathLike
 
@@ -21,7 +22,7 @@ def read_detections(path: PathLike, known_obj_ids: Iterable[int] | None = None) 
     With ``known_obj_ids``, a ``category_id`` outside it is a CvamInputError naming the entry index.
     A box with negative width or height, a NaN score or a missing key is also an error.
     """
-    obj = read_json(path)
+    obj = read_json(path, kind=None)
     if not isinstance(obj, list):
         raise CvamInputError(path, None, f"expected a JSON list of detections, got {_kind(obj)}")
     known = None if known_obj_ids is None else {int(i) for i in known_obj_ids}

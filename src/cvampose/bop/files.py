@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import math
 import os
-from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
@@ -20,29 +19,13 @@ import numpy as np
 from cvampose import fileio
 from cvampose.bop.records import Camera, GtInfo, GtPose, ObjectInfo, SceneCamera, TestTarget
 from cvampose.errors import CvamInputError
+from cvampose.fileio import read_json
 
 PathLike = str | os.PathLike
 
 # --------------------------------------------------------------------------------------------------
 # Reading helpers (shared with detections.py and dataset.py)
 # --------------------------------------------------------------------------------------------------
-
-
-def read_json(path: PathLike) -> Any:
-    """Parse a JSON file; a missing file or a syntax error is a CvamInputError naming the position."""
-    path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise CvamInputError(path, None, "file not found") from None
-    except IsADirectoryError:
-        raise CvamInputError(path, None, "is a folder, expected a JSON file") from None
-    except UnicodeDecodeError as exc:
-        raise CvamInputError(path, None, f"not UTF-8 text ({exc.reason} at byte {exc.start})") from None
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise CvamInputError(path, f"line {exc.lineno} column {exc.colno}", f"invalid JSON: {exc.msg}") from None
 
 
 def field_name(*keys: str | int) -> str:
@@ -192,7 +175,7 @@ def _ints(a: Any, n: int, name: str, path: PathLike) -> list[int]:
 
 def read_camera(path: PathLike) -> Camera:
     """``camera.json`` (fx, fy, cx, cy, width, height, depth_scale) as a :class:`Camera`."""
-    obj = read_json(path)
+    obj = read_json(path, kind=None)
     if not isinstance(obj, dict):
         raise CvamInputError(path, None, f"expected a JSON object, got {_kind(obj)}")
     fx, fy, cx, cy = (as_float(require(obj, k, path), path, k) for k in ("fx", "fy", "cx", "cy"))
@@ -243,7 +226,7 @@ def read_scene_camera(path: PathLike) -> dict[int, SceneCamera]:
             t = as_vector(require(e, "cam_t_w2c", path, where), 3, path, field_name(*where, "cam_t_w2c"))
         return SceneCamera(K=K, depth_scale=depth_scale, R_w2c=R, t_w2c=t)
 
-    return _id_dict(read_json(path), path, parse)
+    return _id_dict(read_json(path, kind=None), path, parse)
 
 
 def write_scene_camera(path: PathLike, cameras: Mapping[int, SceneCamera]) -> None:
@@ -277,7 +260,7 @@ def read_scene_gt(path: PathLike) -> dict[int, list[GtPose]]:
         t = as_vector(require(e, "cam_t_m2c", path, where), 3, path, field_name(*where, "cam_t_m2c"))
         return GtPose(obj_id=obj_id, R_m2c=R.reshape(3, 3), t_m2c=t)
 
-    return _id_lists(read_json(path), path, parse)
+    return _id_lists(read_json(path, kind=None), path, parse)
 
 
 def write_scene_gt(path: PathLike, gts: Mapping[int, Sequence[GtPose]]) -> None:
@@ -322,7 +305,7 @@ def read_scene_gt_info(path: PathLike) -> dict[int, list[GtInfo]]:
             visib_fract=vf,
         )
 
-    return _id_lists(read_json(path), path, parse)
+    return _id_lists(read_json(path, kind=None), path, parse)
 
 
 def write_scene_gt_info(path: PathLike, infos: Mapping[int, Sequence[GtInfo]]) -> None:
@@ -389,7 +372,7 @@ def read_models_info(path: PathLike) -> dict[int, ObjectInfo]:
             symmetries_continuous=tuple(sym_c),
         )
 
-    return _id_dict(read_json(path), path, parse)
+    return _id_dict(read_json(path, kind=None), path, parse)
 
 
 def write_models_info(path: PathLike, infos: Mapping[int, ObjectInfo]) -> None:
@@ -426,7 +409,7 @@ def write_models_info(path: PathLike, infos: Mapping[int, ObjectInfo]) -> None:
 
 def read_test_targets(path: PathLike) -> list[TestTarget]:
     """``test_targets_bop19.json`` (a list of {scene_id, im_id, obj_id, inst_count}) in file order."""
-    obj = read_json(path)
+    obj = read_json(path, kind=None)
     if not isinstance(obj, list):
         raise CvamInputError(path, None, f"expected a JSON list of targets, got {_kind(obj)}")
     out = []

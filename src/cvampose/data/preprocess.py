@@ -489,8 +489,8 @@ def _execute(plan: _Plan, dataset, out: Path, config: PreprocessConfig, workers:
     from tqdm import tqdm
 
     if with_targets:  # import once here so forked workers inherit it (not once per worker)
-        import cvampose.render.object_view  # noqa: F401
         import cvampose.bop.models  # noqa: F401
+        import cvampose.render.object_view  # noqa: F401
     import cvampose.bop.images  # noqa: F401
 
     writers = {s: StoreWriter(out / s, len(plan.rows[s]["obj_id"]), config.size, with_targets,

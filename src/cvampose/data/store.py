@@ -13,7 +13,6 @@ the next run of the same split restarts it from scratch (no resume).
 from __future__ import annotations
 
 import datetime as _dt
-import json
 import os
 import shutil
 from pathlib import Path
@@ -22,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from cvampose.errors import CvamInputError
-from cvampose.fileio import atomic_path, write_json
+from cvampose.fileio import atomic_path, read_json, write_json
 
 FORMAT_VERSION = 1
 
@@ -66,10 +65,7 @@ def read_manifest(split_dir: str | os.PathLike) -> dict | None:
     path = Path(split_dir) / MANIFEST
     if not path.is_file():
         return None
-    try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise CvamInputError(path, None, f"unreadable manifest ({exc})") from None
+    return read_json(path)
 
 
 class CropStore:

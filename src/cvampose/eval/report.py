@@ -17,7 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from cvampose.fileio import write_json, write_text
+from cvampose.errors import CvamInputError
+from cvampose.fileio import read_json, write_json, write_text
 
 __all__ = ["build_report", "METHODS"]
 
@@ -32,15 +33,13 @@ def _fmt(x: Any, digits: int = 3) -> str:
 
 
 def _read_json(path: Path) -> tuple[dict | None, str | None]:
+    """(object, None), or (None, what is wrong) for a missing or malformed file (the report notes it)."""
     if not path.is_file():
         return None, "missing"
     try:
-        obj = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        return None, f"not valid JSON ({exc.msg}, line {exc.lineno})"
-    if not isinstance(obj, dict):
-        return None, "not a JSON object"
-    return obj, None
+        return read_json(path), None
+    except CvamInputError as exc:
+        return None, exc.problem
 
 
 class _Page:

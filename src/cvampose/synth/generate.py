@@ -348,7 +348,7 @@ def render_image(split: str, scene_id: int, im_id: int) -> dict:
     from cvampose.render.gt_info import gt_info_from_masks
     from cvampose.render.raycast import render
     from cvampose.synth.backgrounds import random_background
-    from cvampose.synth.scene import LayoutParams, random_shading, sensor_effects, sample_layout
+    from cvampose.synth.scene import LayoutParams, random_shading, sample_layout, sensor_effects
 
     w = _WORKER
     cfg: SynthConfig = w["config"]
@@ -466,7 +466,7 @@ def _write_scene(root: Path, split: str, scene_id: int, results: dict[int, dict]
 
 
 def _check_existing(root: Path, fingerprint: dict) -> None:
-    from cvampose.bop.files import read_json
+    from cvampose.fileio import read_json
 
     path = root / CONFIG_NAME
     if not path.is_file():
@@ -474,7 +474,7 @@ def _check_existing(root: Path, fingerprint: dict) -> None:
             raise CvamInputError(root, None, f"the folder is not empty and has no {CONFIG_NAME}: not made by "
                                  "cvampose synth, so nothing is written there (choose a new or empty OUT_DIR)")
         return
-    old = read_json(path)
+    old = read_json(path, kind=None)
     if old != fingerprint:
         diff = sorted(k for k in fingerprint["config"] if old.get("config", {}).get(k) != fingerprint["config"][k])
         what = f"settings {', '.join(diff)}" if diff else "objects"

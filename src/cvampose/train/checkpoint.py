@@ -122,9 +122,7 @@ def coding_from_dict(d: dict[str, Any]):
     """Rebuild a HeadCoding saved by :func:`coding_to_dict`."""
     from cvampose.models import HeadCoding
 
-    if hasattr(HeadCoding, "from_dict"):
-        return HeadCoding.from_dict(d)
-    return HeadCoding(**d)
+    return HeadCoding.from_dict(d)
 
 
 def load_heads(run_dir: str | os.PathLike, device: str | torch.device | None = None, name: str = "heads"):
