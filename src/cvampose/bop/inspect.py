@@ -11,6 +11,7 @@ from __future__ import annotations
 import glob
 import os
 from collections import Counter
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -73,10 +74,31 @@ def inspect_dataset(
     """
     ds = BopDataset(root, split)  # missing camera.json / models_info / split: CvamInputError
     problems = _Problems()
-    known = set(ds.obj_ids)
-    cam = ds.camera
+    report = _header(ds, split)
+    tally = _Tally()
+    if not ds.scene_ids:
+        problems.add(layout.split_dir(ds.root, split), None, "no scene folders (six-digit names) in the split")
+    scenes = ds.scene_ids
+    if progress:
+        from tqdm import tqdm
 
-    report: dict[str, Any] = {
+        scenes = tqdm(scenes, desc=f"inspect {split}", unit="scene", leave=False)
+    for scene_id in scenes:
+        _inspect_scene(ds, split, scene_id, problems, tally, rgb_sample)
+    report.update(tally.summary(ds.scene_ids))
+    is_test = split.startswith("test")
+    report["targets"] = _inspect_targets(ds, problems, tally.images, tally.gt_count, check=is_test)
+    report["detections"] = _inspect_detections(ds, problems, tally.images, detections, is_test)
+    report["n_problems"] = problems.count
+    report["problems"] = problems.items
+    report["ok"] = problems.count == 0
+    return report
+
+
+def _header(ds: BopDataset, split: str) -> dict[str, Any]:
+    """The camera, models and objects part of the report."""
+    cam = ds.camera
+    return {
         "dataset": str(ds.root),
         "split": split,
         "camera": {
@@ -101,100 +123,101 @@ def inspect_dataset(
         },
     }
 
-    # -- scenes ------------------------------------------------------------------------------------
-    images: set[tuple[int, int]] = set()
-    images_per_scene: dict[str, int] = {}
-    inst = Counter()
-    gt_count: dict[tuple[int, int, int], int] = {}  # (scene, im, obj) -> number of GT instances
-    visib: list[float] = []
-    n_with_gt = n_with_info = n_rgb_checked = 0
-    if not ds.scene_ids:
-        problems.add(layout.split_dir(ds.root, split), None, "no scene folders (six-digit names) in the split")
 
-    scenes = ds.scene_ids
-    if progress:
-        from tqdm import tqdm
+@dataclass
+class _Tally:
+    """What the scenes of a split add up to."""
 
-        scenes = tqdm(scenes, desc=f"inspect {split}", unit="scene", leave=False)
-    for scene_id in scenes:
-        cam_path = layout.scene_camera_path(ds.root, split, scene_id)
-        if not cam_path.is_file():
-            problems.add(cam_path, None, "file not found (every scene needs one)")
-            continue
-        try:
-            im_ids = ds.image_ids(scene_id)
-        except CvamInputError as exc:
-            problems.add_error(exc)
-            continue
-        images_per_scene[str(scene_id)] = len(im_ids)
-        images.update((scene_id, i) for i in im_ids)
-        im_set = set(im_ids)
+    images: set[tuple[int, int]] = field(default_factory=set)
+    images_per_scene: dict[str, int] = field(default_factory=dict)
+    inst: Counter = field(default_factory=Counter)
+    gt_count: dict[tuple[int, int, int], int] = field(default_factory=dict)  # (scene, im, obj) -> GT instances
+    visib: list[float] = field(default_factory=list)
+    n_with_gt: int = 0
+    n_with_info: int = 0
+    n_rgb_checked: int = 0
 
-        gt = info = None
-        try:
-            gt = ds.scene_gt(scene_id)
-        except CvamInputError as exc:
-            problems.add_error(exc)
-        try:
-            info = ds.scene_gt_info(scene_id)
-        except CvamInputError as exc:
-            problems.add_error(exc)
-
-        gt_path = layout.scene_gt_path(ds.root, split, scene_id)
-        info_path = layout.scene_gt_info_path(ds.root, split, scene_id)
-        if gt is not None:
-            n_with_gt += 1
-            _check_keys(problems, gt_path, set(gt), im_set)
-            for im_id, poses in gt.items():
-                for k, g in enumerate(poses):
-                    if g.obj_id not in known:
-                        problems.add(gt_path, f'["{im_id}"][{k}].obj_id', f"obj_id {g.obj_id} not in models_info")
-                    inst[g.obj_id] += 1
-                    key = (scene_id, im_id, g.obj_id)
-                    gt_count[key] = gt_count.get(key, 0) + 1
-        if info is not None:
-            n_with_info += 1
-            _check_keys(problems, info_path, set(info), im_set)
-            if not gt_path.is_file():
-                problems.add(info_path, None, "present but scene_gt.json is missing")
-            for im_id, infos in info.items():
-                visib.extend(x.visib_fract for x in infos)
-                if gt is not None and im_id in gt and len(gt[im_id]) != len(infos):
-                    problems.add(info_path, f'["{im_id}"]', f"{len(infos)} entries but scene_gt.json has {len(gt[im_id])}")
-
-        for im_id in _sample(im_ids, rgb_sample):
-            n_rgb_checked += 1
-            if layout.find_rgb_path(ds.root, split, scene_id, im_id) is None:
-                p = layout.rgb_path(ds.root, split, scene_id, im_id, "")
-                problems.add(p, None, "rgb image not found (neither .png nor .jpg)")
-
-    counts, edges = np.histogram(np.asarray(visib, dtype=np.float64), bins=10, range=(0.0, 1.0))
-    report.update(
-        {
-            "scenes": ds.scene_ids,
-            "n_scenes": len(ds.scene_ids),
-            "images_per_scene": images_per_scene,
-            "n_images": len(images),
-            "n_instances": int(sum(inst.values())),
-            "instances_per_object": {str(k): int(v) for k, v in sorted(inst.items())},
-            "scenes_with_gt": n_with_gt,
-            "scenes_with_gt_info": n_with_info,
+    def summary(self, scene_ids: list[int]) -> dict[str, Any]:
+        """The per-split counts of the report."""
+        counts, edges = np.histogram(np.asarray(self.visib, dtype=np.float64), bins=10, range=(0.0, 1.0))
+        return {
+            "scenes": scene_ids,
+            "n_scenes": len(scene_ids),
+            "images_per_scene": self.images_per_scene,
+            "n_images": len(self.images),
+            "n_instances": int(sum(self.inst.values())),
+            "instances_per_object": {str(k): int(v) for k, v in sorted(self.inst.items())},
+            "scenes_with_gt": self.n_with_gt,
+            "scenes_with_gt_info": self.n_with_info,
             "visib_hist": {
                 "edges": [round(float(e), 10) for e in edges],
                 "counts": [int(c) for c in counts],
-                "n": len(visib),
+                "n": len(self.visib),
             },
-            "rgb_checked": n_rgb_checked,
+            "rgb_checked": self.n_rgb_checked,
         }
-    )
 
-    is_test = split.startswith("test")
-    report["targets"] = _inspect_targets(ds, problems, images, gt_count, check=is_test)
-    report["detections"] = _inspect_detections(ds, problems, images, detections, is_test)
-    report["n_problems"] = problems.count
-    report["problems"] = problems.items
-    report["ok"] = problems.count == 0
-    return report
+
+def _inspect_scene(ds: BopDataset, split: str, scene_id: int, problems: _Problems, tally: _Tally,
+                   rgb_sample: int) -> None:
+    """Check one scene's camera, GT and GT-info files and a sample of its images; add to ``tally``."""
+    cam_path = layout.scene_camera_path(ds.root, split, scene_id)
+    if not cam_path.is_file():
+        problems.add(cam_path, None, "file not found (every scene needs one)")
+        return
+    try:
+        im_ids = ds.image_ids(scene_id)
+    except CvamInputError as exc:
+        problems.add_error(exc)
+        return
+    tally.images_per_scene[str(scene_id)] = len(im_ids)
+    tally.images.update((scene_id, i) for i in im_ids)
+    gt = info = None
+    try:
+        gt = ds.scene_gt(scene_id)
+    except CvamInputError as exc:
+        problems.add_error(exc)
+    try:
+        info = ds.scene_gt_info(scene_id)
+    except CvamInputError as exc:
+        problems.add_error(exc)
+    if gt is not None:
+        _tally_gt(ds, split, scene_id, gt, set(im_ids), problems, tally)
+    if info is not None:
+        _tally_gt_info(ds, split, scene_id, gt, info, set(im_ids), problems, tally)
+    for im_id in _sample(im_ids, rgb_sample):
+        tally.n_rgb_checked += 1
+        if layout.find_rgb_path(ds.root, split, scene_id, im_id) is None:
+            p = layout.rgb_path(ds.root, split, scene_id, im_id, "")
+            problems.add(p, None, "rgb image not found (neither .png nor .jpg)")
+
+
+def _tally_gt(ds: BopDataset, split: str, scene_id: int, gt: dict, im_set: set[int], problems: _Problems,
+              tally: _Tally) -> None:
+    gt_path = layout.scene_gt_path(ds.root, split, scene_id)
+    known = set(ds.obj_ids)
+    tally.n_with_gt += 1
+    _check_keys(problems, gt_path, set(gt), im_set)
+    for im_id, poses in gt.items():
+        for k, g in enumerate(poses):
+            if g.obj_id not in known:
+                problems.add(gt_path, f'["{im_id}"][{k}].obj_id', f"obj_id {g.obj_id} not in models_info")
+            tally.inst[g.obj_id] += 1
+            key = (scene_id, im_id, g.obj_id)
+            tally.gt_count[key] = tally.gt_count.get(key, 0) + 1
+
+
+def _tally_gt_info(ds: BopDataset, split: str, scene_id: int, gt: dict | None, info: dict, im_set: set[int],
+                   problems: _Problems, tally: _Tally) -> None:
+    info_path = layout.scene_gt_info_path(ds.root, split, scene_id)
+    tally.n_with_info += 1
+    _check_keys(problems, info_path, set(info), im_set)
+    if not layout.scene_gt_path(ds.root, split, scene_id).is_file():
+        problems.add(info_path, None, "present but scene_gt.json is missing")
+    for im_id, infos in info.items():
+        tally.visib.extend(x.visib_fract for x in infos)
+        if gt is not None and im_id in gt and len(gt[im_id]) != len(infos):
+            problems.add(info_path, f'["{im_id}"]', f"{len(infos)} entries but scene_gt.json has {len(gt[im_id])}")
 
 
 def _check_keys(problems: _Problems, path: Path, keys: set[int], im_set: set[int]) -> None:
