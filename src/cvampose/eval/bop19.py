@@ -312,80 +312,14 @@ def evaluate_bop19(
     workers = max(1, min(int(workers), len(jobs) or 1))
     results = _run_jobs(dataset, jobs, workers, progress, vsd_delta, max_sym_disc_step)
 
-    width = int(dataset.camera.width)
-    thresholds = _thresholds()
-    diameters = {int(k): float(v.diameter) for k, v in dataset.models_info.items()}
-    obj_tp: dict[int, np.ndarray] = {}
-    obj_n: dict[int, int] = {}
-    records: list[dict] = []
-    rec_ctx = _ErrorContext(dataset, vsd_delta, max_sym_disc_step)
+    tally = _Tally(dataset, protocol, vsd_delta, max_sym_disc_step)
     for job, res in zip(jobs, results):
         inst_counts = {g.obj_id: g.inst_count for g in job.groups}
         valid = valid_gt_mask(res["gt_obj_ids"], res["gt_visib"], inst_counts)
-        K = res["K"]
         for group, gerr in zip(job.groups, res["groups"]):
-            gt_idx = gerr["gt_idx"]
-            if not gt_idx:
-                continue
-            g_valid = valid[gt_idx]
-            n_valid = int(g_valid.sum())
-            if n_valid == 0:
-                continue
-            has_est = len(group.est_index) > 0
-            counted = protocol == "bop" or has_est
-            tp = obj_tp.setdefault(group.obj_id, np.zeros(len(thresholds)))
-            if counted:
-                obj_n[group.obj_id] = obj_n.get(group.obj_id, 0) + n_valid
-            assigned = np.full(len(gt_idx), -1)
-            if has_est:
-                errs = _settings_errors(gerr, diameters[group.obj_id], width)
-                gt_est = greedy_match(errs, thresholds, group.score, g_valid)
-                if counted:
-                    tp += (gt_est[:, g_valid] >= 0).sum(axis=1)
-                assigned = assign_unthresholded(gerr["mspd"], group.score, g_valid)
-            for j, g in enumerate(gt_idx):
-                if not g_valid[j]:
-                    continue
-                e = int(assigned[j])
-                t_gt = res["gt_t"][g]
-                rec = {
-                    "scene_id": job.scene_id, "im_id": job.im_id, "obj_id": group.obj_id, "gt_idx": int(g),
-                    "visib_fract": float(res["gt_visib"][g]), "counted": bool(counted),
-                    "est_index": None, "score": None, "vsd": None, "mssd": None, "mspd": None,
-                    "t_gt": [float(x) for x in t_gt], "t_est": None,
-                    "centre_gt": _project(K, t_gt), "centre_est": None,
-                }
-                if e >= 0:
-                    t_e = group.t[e]
-                    mssd_val = float(gerr["mssd"][e, j])
-                    if not math.isfinite(mssd_val) and np.all(np.isfinite(t_e)) and np.all(np.isfinite(group.R[e])):
-                        # The toolkit's shortcut said "inf"; the record keeps the real (>= diameter) distance.
-                        pts, R_syms, t_syms, _ = rec_ctx.object(group.obj_id)
-                        mssd_val = pe.mssd(group.R[e], t_e, res["gt_R"][g], t_gt, pts, R_syms, t_syms)
-                    rec.update(
-                        est_index=int(group.est_index[e]), score=float(group.score[e]),
-                        vsd=[float(x) for x in gerr["vsd"][e, j]], mssd=_none_if_not_finite(mssd_val),
-                        mspd=_none_if_not_finite(float(gerr["mspd"][e, j])),
-                        t_est=[float(x) for x in t_e], centre_est=_project(K, t_e),
-                    )
-                records.append(rec)
-
-    n_targets = int(sum(obj_n.values()))
-    per_object = {}
-    for obj_id in sorted(obj_n):
-        if obj_n[obj_id] > 0:
-            per_object[obj_id] = _ar_from_recalls(obj_tp[obj_id] / obj_n[obj_id])
-            per_object[obj_id]["n_targets"] = obj_n[obj_id]
-    if protocol == "bop":
-        total_tp = sum(obj_tp.values()) if obj_tp else np.zeros(len(thresholds))
-        recalls = total_tp / n_targets if n_targets else np.zeros(len(thresholds))
-        scores = _ar_from_recalls(np.asarray(recalls, dtype=np.float64))
-    else:
-        objs = [o for o in obj_n if obj_n[o] > 0]
-        recalls = (
-            np.mean([obj_tp[o] / obj_n[o] for o in objs], axis=0) if objs else np.zeros(len(thresholds))
-        )
-        scores = _ar_from_recalls(recalls)
+            if gerr["gt_idx"]:
+                tally.add_group(job, res, group, gerr, valid[gerr["gt_idx"]])
+    recalls, scores, per_object, n_targets = tally.scores()
     return {
         **scores,
         "per_object": per_object,
@@ -401,10 +335,92 @@ def evaluate_bop19(
         "settings": {
             "vsd_delta": vsd_delta, "vsd_taus": list(pe.VSD_TAUS), "vsd_thresholds": list(pe.VSD_THRESHOLDS),
             "mssd_thresholds": list(pe.MSSD_THRESHOLDS), "mspd_thresholds_px_at_640": list(pe.MSPD_THRESHOLDS),
-            "image_width": width, "max_sym_disc_step": max_sym_disc_step,
+            "image_width": tally.width, "max_sym_disc_step": max_sym_disc_step,
         },
-        "targets": records,
+        "targets": tally.records,
     }
+
+
+class _Tally:
+    """True positives per object and setting, target counts and per-target records of one evaluation."""
+
+    def __init__(self, dataset, protocol: str, vsd_delta: float, max_sym_disc_step: float):
+        self.protocol = protocol
+        self.width = int(dataset.camera.width)
+        self.thresholds = _thresholds()
+        self.diameters = {int(k): float(v.diameter) for k, v in dataset.models_info.items()}
+        self.obj_tp: dict[int, np.ndarray] = {}
+        self.obj_n: dict[int, int] = {}
+        self.records: list[dict] = []
+        self.rec_ctx = _ErrorContext(dataset, vsd_delta, max_sym_disc_step)
+
+    def add_group(self, job, res: dict, group, gerr: dict, g_valid: np.ndarray) -> None:
+        """Match one object's estimates in one image to its valid GT instances (BOP19 greedy matching)."""
+        n_valid = int(g_valid.sum())
+        if n_valid == 0:
+            return
+        gt_idx = gerr["gt_idx"]
+        has_est = len(group.est_index) > 0
+        counted = self.protocol == "bop" or has_est
+        tp = self.obj_tp.setdefault(group.obj_id, np.zeros(len(self.thresholds)))
+        if counted:
+            self.obj_n[group.obj_id] = self.obj_n.get(group.obj_id, 0) + n_valid
+        assigned = np.full(len(gt_idx), -1)
+        if has_est:
+            errs = _settings_errors(gerr, self.diameters[group.obj_id], self.width)
+            gt_est = greedy_match(errs, self.thresholds, group.score, g_valid)
+            if counted:
+                tp += (gt_est[:, g_valid] >= 0).sum(axis=1)
+            assigned = assign_unthresholded(gerr["mspd"], group.score, g_valid)
+        for j, g in enumerate(gt_idx):
+            if g_valid[j]:
+                self.records.append(self._record(job, res, group, gerr, j, int(g), int(assigned[j]), counted))
+
+    def _record(self, job, res: dict, group, gerr: dict, j: int, g: int, e: int, counted: bool) -> dict:
+        """One target instance with the estimate assigned to it (``e`` >= 0) and its errors."""
+        K, t_gt = res["K"], res["gt_t"][g]
+        rec = {
+            "scene_id": job.scene_id, "im_id": job.im_id, "obj_id": group.obj_id, "gt_idx": g,
+            "visib_fract": float(res["gt_visib"][g]), "counted": bool(counted),
+            "est_index": None, "score": None, "vsd": None, "mssd": None, "mspd": None,
+            "t_gt": [float(x) for x in t_gt], "t_est": None,
+            "centre_gt": _project(K, t_gt), "centre_est": None,
+        }
+        if e < 0:
+            return rec
+        t_e = group.t[e]
+        mssd_val = float(gerr["mssd"][e, j])
+        if not math.isfinite(mssd_val) and np.all(np.isfinite(t_e)) and np.all(np.isfinite(group.R[e])):
+            # The toolkit's shortcut said "inf"; the record keeps the real (>= diameter) distance.
+            pts, R_syms, t_syms, _ = self.rec_ctx.object(group.obj_id)
+            mssd_val = pe.mssd(group.R[e], t_e, res["gt_R"][g], t_gt, pts, R_syms, t_syms)
+        rec.update(
+            est_index=int(group.est_index[e]), score=float(group.score[e]),
+            vsd=[float(x) for x in gerr["vsd"][e, j]], mssd=_none_if_not_finite(mssd_val),
+            mspd=_none_if_not_finite(float(gerr["mspd"][e, j])),
+            t_est=[float(x) for x in t_e], centre_est=_project(K, t_e),
+        )
+        return rec
+
+    def scores(self) -> tuple[np.ndarray, dict, dict, int]:
+        """(recalls per setting, AR scores, per-object scores, number of counted targets)."""
+        obj_tp, obj_n = self.obj_tp, self.obj_n
+        n_targets = int(sum(obj_n.values()))
+        per_object = {}
+        for obj_id in sorted(obj_n):
+            if obj_n[obj_id] > 0:
+                per_object[obj_id] = _ar_from_recalls(obj_tp[obj_id] / obj_n[obj_id])
+                per_object[obj_id]["n_targets"] = obj_n[obj_id]
+        zeros = np.zeros(len(self.thresholds))
+        if self.protocol == "bop":
+            total_tp = sum(obj_tp.values()) if obj_tp else zeros
+            recalls = total_tp / n_targets if n_targets else zeros
+            scores = _ar_from_recalls(np.asarray(recalls, dtype=np.float64))
+        else:
+            objs = [o for o in obj_n if obj_n[o] > 0]
+            recalls = np.mean([obj_tp[o] / obj_n[o] for o in objs], axis=0) if objs else zeros
+            scores = _ar_from_recalls(recalls)
+        return recalls, scores, per_object, n_targets
 
 
 def _run_jobs(dataset, jobs: list[_ImageJob], workers: int, progress: bool, vsd_delta: float, step: float) -> list[dict]:
