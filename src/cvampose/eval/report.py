@@ -121,8 +121,6 @@ def build_report(
     progress: bool = True,
 ) -> Path:
     """Write ``OUT/report.md`` (default OUT = ``RUN/report``), its PNGs and ``OUT/summary.json``; returns the page."""
-    from cvampose.errors import CvamInputError
-
     run = Path(run_dir)
     if not run.is_dir():
         raise CvamInputError(run, None, "run folder not found")
@@ -136,7 +134,6 @@ def build_report(
     if cfg is None:
         page.add("## Run")
         page.miss(f"`{run / 'config.json'}` ({err})")
-
     ds_root = _dataset_root(run, cfg, dataset)
     ds = None
     if ds_root is not None:
@@ -145,93 +142,9 @@ def build_report(
         ds = _section(page, f"dataset `{ds_root}`", BopDataset, ds_root, split)
     summary["dataset"] = str(ds_root) if ds_root else None
 
-    # --- evaluations ----------------------------------------------------------------------------------
-    evals: dict[str, dict] = {}
-    page.add("## Accuracy (BOP19 average recall)", "")
-    for m in METHODS:
-        ev, err = _read_json(run / "eval" / f"{m}.json")
-        if ev is None:
-            page.miss(f"{METHODS[m]} evaluation `{run / 'eval' / f'{m}.json'}` ({err}; run `cvampose evaluate "
-                      f"DATASET RESULTS.csv --out {run / 'eval' / f'{m}.json'}`)")
-        elif not all(k in ev for k in METRICS):
-            page.miss(f"{METHODS[m]} evaluation `{run / 'eval' / f'{m}.json'}` (lacks {', '.join(METRICS)})")
-        else:
-            evals[m] = ev
-    if evals:
-        page.add(*_ar_table(evals), "")
-        summary["ar"] = {m: {k: evals[m].get(k) for k in (*METRICS, "n_targets", "n_estimates")}
-                         | {"per_object": evals[m].get("per_object", {})} for m in evals}
-        page.add("### Protocol", "")
-        for m, ev in evals.items():
-            proto = ev.get("protocol", "bop")
-            text = ("BOP toolkit (`eval_bop19_pose.py`): targets from `test_targets_bop19.json`, misses count as "
-                    "wrong, recall pooled over all targets" if proto == "bop" else
-                    "the paper's published script: targets without any estimate dropped, recall averaged per "
-                    "object, then over objects")
-            page.add(f"- {METHODS[m]}: `{proto}` — {text}; {ev.get('n_targets', '?')} targets, "
-                     f"{ev.get('n_estimates', '?')} estimates evaluated.")
-        summary["protocol"] = {m: ev.get("protocol", "bop") for m, ev in evals.items()}
-        page.add("", "AR = mean of AR_VSD (δ 15 mm, τ 0.05–0.5 d), AR_MSSD (0.05–0.5 d) and AR_MSPD "
-                 "(5–50 px × w/640); symmetries from models_info (step 0.01).", "")
-
-    # --- per-target records, MAE table, box plots -----------------------------------------------------
-    records: dict[str, list[dict]] = {}
-    csvs: dict[str, Path] = {}
-    estimates: dict[str, list] = {}
-    for m in METHODS:
-        csv = _find_csv(run, m, ds_root.resolve().name if ds_root else None)
-        if csv is None:
-            continue
-        csvs[m] = csv
-        from cvampose.bop.results import read_results_csv
-
-        est = _section(page, f"results `{csv}`", read_results_csv, csv)
-        if est is None:
-            continue
-        estimates[m] = est
-        recs = None
-        if m in evals:
-            from cvampose.eval.analyses import records_from_eval
-
-            recs = _section(page, f"{METHODS[m]} per-target records", records_from_eval, evals[m], ds, est)
-        if recs is None and ds is not None:
-            from cvampose.eval.analyses import per_target_records
-
-            recs = _section(page, f"{METHODS[m]} per-target matching", per_target_records, ds, est, progress)
-        if recs is not None:
-            records[m] = recs
-    summary["results_csv"] = {m: str(p) for m, p in csvs.items()}
-
-    page.add("## Regression vs look-up table (paper's supplementary table)", "")
-    if records:
-        from cvampose.eval.analyses import mae_tables
-
-        maes = {m: mae_tables(r) for m, r in records.items()}
-        summary["mae"] = maes
-        page.add("| method | rotation AR_MSPD | centre MAE (px, ‖Δc‖₂) | centre MAE x / y (px) | distance MAE (mm, \\|ΔT_z\\|) | matched / targets |",
-                 "|---|---|---|---|---|---|")
-        for m, t in maes.items():
-            o = t["overall"]
-            ar = evals.get(m, {}).get("AR_MSPD")
-            page.add(f"| {METHODS[m]} | {_fmt(ar)} | {_fmt(o['centre_px'], 2)} | {_fmt(o['centre_x_px'], 2)} / "
-                     f"{_fmt(o['centre_y_px'], 2)} | {_fmt(o['distance_mm'], 1)} | {o['n_matched']} / {o['n_targets']} |")
-        page.add("", "MAE over targets with an attached estimate (greedy by score, lowest MSPD, no threshold); "
-                 "centre = projection of t through K.", "")
-        objs = sorted({o for t in maes.values() for o in t["per_object"]})
-        page.add("| object | " + " | ".join(f"{METHODS[m]} centre px | {METHODS[m]} distance mm" for m in maes) + " |",
-                 "|" + "---|" * (1 + 2 * len(maes)))
-        for o in objs:
-            cells = []
-            for m, t in maes.items():
-                d = t["per_object"].get(o, {})
-                cells += [_fmt(d.get("centre_px"), 2), _fmt(d.get("distance_mm"), 1)]
-            page.add(f"| {o} | " + " | ".join(cells) + " |")
-        page.add("")
-        _section(page, "box plots", _box_plots, page, records, out, summary)
-    else:
-        page.miss("per-target errors (need the results CSVs in `RUN/results/` and the evaluations or the dataset)")
-
-    # --- pictures -------------------------------------------------------------------------------------
+    evals = _accuracy_section(page, run, summary)
+    records, estimates = _read_records(page, run, ds_root, ds, evals, summary, progress)
+    _mae_section(page, records, evals, out, summary)
     page.add("## Reconstructions (input | CVAE output | clean target)", "")
     if cfg is None:
         page.miss("reconstructions (no run config)")
@@ -243,7 +156,6 @@ def build_report(
     else:
         _section(page, "pose overlays", _overlays, page, ds, estimates, out, n_overlays, summary)
 
-    # --- settings -------------------------------------------------------------------------------------
     page.add("## Run settings", "")
     if cfg is not None:
         page.add("```json", json.dumps(cfg, indent=2, default=str), "```", "")
@@ -254,6 +166,100 @@ def build_report(
     write_text(md, "\n".join(page.lines) + "\n")
     write_json(out / "summary.json", summary)
     return md
+
+
+def _accuracy_section(page: _Page, run: Path, summary: dict) -> dict[str, dict]:
+    """The AR table and the protocol notes; returns the readable evaluations per method."""
+    evals: dict[str, dict] = {}
+    page.add("## Accuracy (BOP19 average recall)", "")
+    for m in METHODS:
+        ev, err = _read_json(run / "eval" / f"{m}.json")
+        if ev is None:
+            page.miss(f"{METHODS[m]} evaluation `{run / 'eval' / f'{m}.json'}` ({err}; run `cvampose evaluate "
+                      f"DATASET RESULTS.csv --out {run / 'eval' / f'{m}.json'}`)")
+        elif not all(k in ev for k in METRICS):
+            page.miss(f"{METHODS[m]} evaluation `{run / 'eval' / f'{m}.json'}` (lacks {', '.join(METRICS)})")
+        else:
+            evals[m] = ev
+    if not evals:
+        return evals
+    page.add(*_ar_table(evals), "")
+    summary["ar"] = {m: {k: evals[m].get(k) for k in (*METRICS, "n_targets", "n_estimates")}
+                     | {"per_object": evals[m].get("per_object", {})} for m in evals}
+    page.add("### Protocol", "")
+    for m, ev in evals.items():
+        proto = ev.get("protocol", "bop")
+        text = ("BOP toolkit (`eval_bop19_pose.py`): targets from `test_targets_bop19.json`, misses count as "
+                "wrong, recall pooled over all targets" if proto == "bop" else
+                "the paper's published script: targets without any estimate dropped, recall averaged per "
+                "object, then over objects")
+        page.add(f"- {METHODS[m]}: `{proto}` — {text}; {ev.get('n_targets', '?')} targets, "
+                 f"{ev.get('n_estimates', '?')} estimates evaluated.")
+    summary["protocol"] = {m: ev.get("protocol", "bop") for m, ev in evals.items()}
+    page.add("", "AR = mean of AR_VSD (δ 15 mm, τ 0.05–0.5 d), AR_MSSD (0.05–0.5 d) and AR_MSPD "
+             "(5–50 px × w/640); symmetries from models_info (step 0.01).", "")
+    return evals
+
+
+def _read_records(page: _Page, run: Path, ds_root, ds, evals: dict, summary: dict,
+                  progress: bool) -> tuple[dict[str, list[dict]], dict[str, list]]:
+    """(per-target records, estimates) per method, from the results CSVs and the evaluations (or the dataset)."""
+    from cvampose.bop.results import read_results_csv
+    from cvampose.eval.analyses import per_target_records, records_from_eval
+
+    records: dict[str, list[dict]] = {}
+    csvs: dict[str, Path] = {}
+    estimates: dict[str, list] = {}
+    for m in METHODS:
+        csv = _find_csv(run, m, ds_root.resolve().name if ds_root else None)
+        if csv is None:
+            continue
+        csvs[m] = csv
+        est = _section(page, f"results `{csv}`", read_results_csv, csv)
+        if est is None:
+            continue
+        estimates[m] = est
+        recs = None
+        if m in evals:
+            recs = _section(page, f"{METHODS[m]} per-target records", records_from_eval, evals[m], ds, est)
+        if recs is None and ds is not None:
+            recs = _section(page, f"{METHODS[m]} per-target matching", per_target_records, ds, est, progress)
+        if recs is not None:
+            records[m] = recs
+    summary["results_csv"] = {m: str(p) for m, p in csvs.items()}
+    return records, estimates
+
+
+def _mae_section(page: _Page, records: dict[str, list[dict]], evals: dict, out: Path, summary: dict) -> None:
+    """The regression-vs-LUT table (the paper's supplementary table), per object, and the box plots."""
+    page.add("## Regression vs look-up table (paper's supplementary table)", "")
+    if not records:
+        page.miss("per-target errors (need the results CSVs in `RUN/results/` and the evaluations or the dataset)")
+        return
+    from cvampose.eval.analyses import mae_tables
+
+    maes = {m: mae_tables(r) for m, r in records.items()}
+    summary["mae"] = maes
+    page.add("| method | rotation AR_MSPD | centre MAE (px, ‖Δc‖₂) | centre MAE x / y (px) | distance MAE (mm, \\|ΔT_z\\|) | matched / targets |",
+             "|---|---|---|---|---|---|")
+    for m, t in maes.items():
+        o = t["overall"]
+        ar = evals.get(m, {}).get("AR_MSPD")
+        page.add(f"| {METHODS[m]} | {_fmt(ar)} | {_fmt(o['centre_px'], 2)} | {_fmt(o['centre_x_px'], 2)} / "
+                 f"{_fmt(o['centre_y_px'], 2)} | {_fmt(o['distance_mm'], 1)} | {o['n_matched']} / {o['n_targets']} |")
+    page.add("", "MAE over targets with an attached estimate (greedy by score, lowest MSPD, no threshold); "
+             "centre = projection of t through K.", "")
+    objs = sorted({o for t in maes.values() for o in t["per_object"]})
+    page.add("| object | " + " | ".join(f"{METHODS[m]} centre px | {METHODS[m]} distance mm" for m in maes) + " |",
+             "|" + "---|" * (1 + 2 * len(maes)))
+    for o in objs:
+        cells = []
+        for m, t in maes.items():
+            d = t["per_object"].get(o, {})
+            cells += [_fmt(d.get("centre_px"), 2), _fmt(d.get("distance_mm"), 1)]
+        page.add(f"| {o} | " + " | ".join(cells) + " |")
+    page.add("")
+    _section(page, "box plots", _box_plots, page, records, out, summary)
 
 
 def _box_plots(page: _Page, records: dict[str, list[dict]], out: Path, summary: dict) -> None:
