@@ -165,7 +165,7 @@ def _write_dets(path, dets):
     return path
 
 
-def test_test_split_detections_misses_and_skips(dataset, tmp_path, capsys):
+def test_test_split_detections_misses_and_skips(dataset, tmp_path, caplog):
     dets = _write_dets(tmp_path / "dets.json", [
         (2, 0, 1, 0.9, (4, 5, 20, 12)),  # target (2,0,1): best, overlaps GT 0
         (2, 0, 1, 0.5, (40, 30, 8, 8)),  # beyond inst_count 1
@@ -178,7 +178,8 @@ def test_test_split_detections_misses_and_skips(dataset, tmp_path, capsys):
     ])
     m = preprocess_test(dataset, "test", dets, tmp_path / "store", config=pad16(score_min=0.1),
                         workers=1, progress=False)
-    assert "warning" in capsys.readouterr().err
+    # a library user gets the warning through logging (the CLI shows it on stderr)
+    assert any(r.levelname == "WARNING" and "not in test" in r.getMessage() for r in caplog.records)
     st = CropStore(tmp_path / "store/test")
     assert st.targets is None and m["count"] == 2 == len(st)
     assert m["misses"] == 3 and m["targets"] == 5 and m["target_instances"] == 6

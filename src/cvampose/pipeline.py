@@ -7,14 +7,16 @@ finished stages and redoes the one that was interrupted (every stage is itself r
 
 from __future__ import annotations
 
-import json
-import sys
+import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from cvampose.fileio import write_json
+from cvampose.errors import CvamInputError
+from cvampose.fileio import read_json, write_json
+
+_log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -31,12 +33,12 @@ class StageRunner:
 
     def __init__(self, state_path: Path, log: Callable[[str], None] | None = None):
         self.state_path = Path(state_path)
-        self.log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
+        self.log = log or _log.info
         self.state: dict = {"stages": {}}
         if self.state_path.exists():
             try:
-                self.state = json.loads(self.state_path.read_text())
-            except json.JSONDecodeError:
+                self.state = read_json(self.state_path)
+            except CvamInputError:
                 self.state = {"stages": {}}  # a torn state file only costs a rerun of stages
 
     def is_done(self, stage: Stage) -> bool:

@@ -12,6 +12,7 @@ A rerun with identical settings over a complete store is skipped (``overwrite=Tr
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
 import sys
 from collections import Counter, defaultdict
@@ -29,6 +30,7 @@ from cvampose.errors import CvamInputError
 from cvampose.fileio import write_json
 
 TRAIN, VAL, TEST = "train", "val", "test"
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -235,12 +237,10 @@ def _plan_gt(dataset, objects: list[int], config: PreprocessConfig) -> _Plan:
     return plan
 
 
-def _plan_test(dataset, objects, config, dets, det_path: Path, progress: bool):
-    plan = _Plan(splits=[TEST])
-    label_of = {o: i for i, o in enumerate(objects)}
+def _detections_by_target(dataset, dets, det_path: Path, plan: _Plan) -> dict[tuple[int, int, int], list]:
+    """(scene, im, obj) -> [(det_idx, detection)] of the detections on this split's images."""
     known = set(int(o) for o in dataset.obj_ids)
     images = set(dataset.images())
-    cam = dataset.camera
     if not dets:
         raise CvamInputError(det_path, None, "contains no detections")
     by_key: dict[tuple[int, int, int], list[tuple[int, Any]]] = defaultdict(list)
@@ -258,8 +258,17 @@ def _plan_test(dataset, objects, config, dets, det_path: Path, progress: bool):
                                              "(a detection file of another dataset or split?)")
     if foreign:
         plan.skipped["image_not_in_split"] = foreign
-        print(f"cvampose preprocess: warning: {foreign} of {len(dets)} detections in {det_path} refer to images "
-              f"not in {dataset.split} (skipped)", file=sys.stderr)
+        log.warning("cvampose preprocess: warning: %d of %d detections in %s refer to images not in %s (skipped)",
+                    foreign, len(dets), det_path, dataset.split)
+    return by_key
+
+
+def _plan_test(dataset, objects, config, dets, det_path: Path, progress: bool):
+    plan = _Plan(splits=[TEST])
+    label_of = {o: i for i, o in enumerate(objects)}
+    images = set(dataset.images())
+    cam = dataset.camera
+    by_key = _detections_by_target(dataset, dets, det_path, plan)
     targets = dataset.test_targets()
     used_keys = set()
     misses: list[dict] = []
@@ -588,5 +597,6 @@ def _sha1(path: Path) -> str:
 
 
 def _say(progress: bool, msg: str) -> None:
+    """A progress message (logging, INFO) when progress is shown."""
     if progress:
-        print(msg, file=sys.stderr)
+        log.info(msg)

@@ -9,9 +9,8 @@ else the test store manifest's source). Each missing piece is stated on the page
 from __future__ import annotations
 
 import json
+import logging
 import math
-import sys
-import traceback
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +20,7 @@ from cvampose.errors import CvamInputError
 from cvampose.fileio import read_json, write_json, write_text
 
 __all__ = ["build_report", "METHODS"]
+log = logging.getLogger(__name__)
 
 METHODS = {"cvam": "CVAM-Pose", "lut": "LUT"}
 METRICS = ("AR_VSD", "AR_MSSD", "AR_MSPD", "AR")
@@ -61,8 +61,7 @@ def _section(page: _Page, name: str, fn, *args) -> Any:
     try:
         return fn(*args)
     except Exception as exc:  # noqa: BLE001 - the report must still be written
-        print(f"cvampose report: warning: {name} failed: {exc}", file=sys.stderr)
-        traceback.print_exc(limit=3, file=sys.stderr)
+        log.warning("cvampose report: warning: %s failed: %s", name, exc, exc_info=True)
         page.miss(f"{name} ({type(exc).__name__}: {exc})")
         return None
 

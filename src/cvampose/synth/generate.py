@@ -23,7 +23,7 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -539,25 +539,7 @@ def generate_dataset(
             _write_scene(root, split, scene_id, pending.pop(key))
 
     if tasks:
-        if workers == 1:
-            import cv2
-
-            threads = cv2.getNumThreads()
-            try:
-                _init_worker(str(root), config, objects.models)
-                for task in tasks:
-                    collect(*_render_task(task))
-            finally:
-                cv2.setNumThreads(threads)
-                _WORKER.clear()
-        else:
-            import multiprocessing as mp
-
-            ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
-            chunk = max(1, min(8, len(tasks) // (workers * 4)))
-            with ctx.Pool(workers, initializer=_init_worker_safe, initargs=(str(root), config, objects.models)) as pool:
-                for out in pool.imap_unordered(_render_task, tasks, chunksize=chunk):
-                    collect(*out)
+        _render_tasks(tasks, root, config, objects, workers, collect)
     bar.close()
 
     if config.test_images > 0:
@@ -568,6 +550,30 @@ def generate_dataset(
     counts["generated_images"] = len(tasks)
     counts["workers"] = workers
     return counts
+
+
+def _render_tasks(tasks: list, root: Path, config: SynthConfig, objects, workers: int,
+                  collect: Callable[..., None]) -> None:
+    """Render every (split, scene, image) task, in this process or a fork pool, handing each to ``collect``."""
+    if workers == 1:
+        import cv2
+
+        threads = cv2.getNumThreads()
+        try:
+            _init_worker(str(root), config, objects.models)
+            for task in tasks:
+                collect(*_render_task(task))
+        finally:
+            cv2.setNumThreads(threads)
+            _WORKER.clear()
+        return
+    import multiprocessing as mp
+
+    ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
+    chunk = max(1, min(8, len(tasks) // (workers * 4)))
+    with ctx.Pool(workers, initializer=_init_worker_safe, initargs=(str(root), config, objects.models)) as pool:
+        for out in pool.imap_unordered(_render_task, tasks, chunksize=chunk):
+            collect(*out)
 
 
 def _cpu_seconds() -> float:

@@ -437,9 +437,8 @@ def fit(
     logger.tb_rows = len(st.history)
     epochs = range(st.start_epoch, config.max_epochs + 1) if not st.stop_reason else range(0)
     best_sd: dict[str, torch.Tensor] | None = None  # best weights not yet written
-    ebar = None
-    if epoch_bar and progress and main:
-        ebar = tqdm(total=config.max_epochs, initial=st.start_epoch - 1, desc=desc, unit="epoch", leave=False)
+    ebar = (tqdm(total=config.max_epochs, initial=st.start_epoch - 1, desc=desc, unit="epoch", leave=False)
+            if epoch_bar and progress and main else None)
     try:
         for epoch in epochs:
             row = _one_epoch(loop, epoch)
