@@ -80,6 +80,30 @@ def test_forward_backward(preset):
     assert sum(float(g.abs().sum()) for g in grads) > 0
 
 
+def test_forward_backward_on_each_device_and_dtype(device, dtype):
+    """The smoke preset trains on every device in fp32 and under bf16 autocast (as --bf16 does), with
+    outputs close to the fp32 CPU ones."""
+    torch.manual_seed(0)
+    m = build_cvae("smoke", 3).eval()
+    s = m.config.input_size
+    x, y = torch.rand(4, 3, s, s), _onehot([0, 1, 2, 1], 3)
+    with torch.no_grad():
+        ref = m(x, y)
+    m = m.to(device)
+    with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=dtype == torch.bfloat16):
+        recon, mu, logvar = m(x.to(device), y.to(device))
+    tol = 1e-4 if dtype == torch.float32 else 0.1
+    for got, want in zip((recon, mu, logvar), ref):
+        assert got.device.type == device.type and torch.isfinite(got).all()
+        assert (got.float().cpu() - want).abs().max() < tol
+    m.train()
+    with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=dtype == torch.bfloat16):
+        recon, mu, logvar = m(x.to(device), y.to(device))
+        loss = recon.float().square().mean() + mu.float().square().mean()
+    loss.backward()
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in m.parameters())
+
+
 def test_compact_has_four_downsamplings_and_latent_256():
     c = build_cvae("compact", 8).config
     assert c.input_size == 64 and c.latent_dim == 256

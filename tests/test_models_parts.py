@@ -42,6 +42,33 @@ def test_rot6d_round_trip_and_validity(dtype):
     assert (torch.linalg.det(Rr) - 1).abs().max() < tol
 
 
+def test_rot6d_on_each_device_and_dtype(device, dtype):
+    """Gram-Schmidt keeps the device and dtype and gives rotations to the dtype's precision."""
+    g = torch.Generator().manual_seed(3)
+    r6 = torch.randn(64, 6, generator=g)
+    R = rot6d_to_rotmat(r6.to(device, dtype))
+    assert R.device.type == device.type and R.dtype == dtype and R.shape == (64, 3, 3)
+    tol = 1e-5 if dtype == torch.float32 else 3e-2  # bfloat16 keeps 8 bits of mantissa
+    R64 = R.double()
+    assert (R64.transpose(-1, -2) @ R64 - torch.eye(3, dtype=torch.float64, device=device)).abs().max() < 2 * tol
+    assert (R64.cpu() - rot6d_to_rotmat(r6.double())).abs().max() < 2 * tol
+    assert (rotmat_to_rot6d(R) - torch.cat([R[..., 0], R[..., 1]], -1)).abs().max() == 0
+
+
+def test_heads_on_each_device_and_dtype(device, dtype):
+    torch.manual_seed(0)
+    heads = PoseHeads(HeadsConfig(latent_dim=16, num_labels=3))
+    mu, feat = torch.randn(5, 16), torch.randn(5, 4)
+    y = torch.nn.functional.one_hot(torch.tensor([0, 1, 2, 1, 0]), 3).float()
+    ref = heads.predict(mu, feat, y)
+    heads = heads.to(device, dtype)
+    out = heads.predict(mu.to(device, dtype), feat.to(device, dtype), y.to(device, dtype))
+    tol = 1e-5 if dtype == torch.float32 else 5e-2
+    for k in ref:
+        assert out[k].dtype == dtype and out[k].device.type == device.type
+        assert torch.allclose(out[k].float().cpu(), ref[k], atol=tol, rtol=tol), k
+
+
 def test_rot6d_gram_schmidt_by_hand_and_numpy():
     # a1 along x (scaled), a2 with an x component to remove: result is the identity
     r6 = torch.tensor([[2.0, 0, 0, 5.0, 3.0, 0]])

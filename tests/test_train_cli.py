@@ -7,13 +7,16 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 import torch
 from safetensors.torch import load_file
 
 from cvampose import cli
 from cvampose.data.loader import CropDataset
 from cvampose.train.checkpoint import load_cvae
-from test_train_store import make_store, one_thread  # noqa: F401
+from test_train_store import make_store
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # conftest.py
 
 
 def test_config_file_and_explicit_flags(tmp_path, capsys):

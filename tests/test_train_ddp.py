@@ -5,12 +5,15 @@ from __future__ import annotations
 import os
 import socket
 
+import pytest
 import torch
 import torch.multiprocessing as mp
 from safetensors.torch import load_file
 
 from cvampose.models import build_cvae
-from test_train_store import make_store, one_thread  # noqa: F401
+from test_train_store import make_store
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # conftest.py
 
 
 def _free_port() -> int:

@@ -16,7 +16,9 @@ from cvampose.train import fit as fitmod
 from cvampose.train.config import CvaeTrainSettings
 from cvampose.train.cvae import train_cvae
 from cvampose.train.fit import FitConfig, fit
-from test_train_store import make_store, one_thread  # noqa: F401
+from test_train_store import make_store
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # conftest.py
 
 SRC = Path(__file__).resolve().parents[1] / "src" / "cvampose" / "train"
 

@@ -6,6 +6,7 @@ import csv
 import json
 
 import numpy as np
+import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
@@ -15,7 +16,9 @@ from cvampose.fileio import write_json
 from cvampose.models.rotation import rot6d_to_rotmat, rotation_angle_deg
 from cvampose.models.view_ray import to_allocentric
 from cvampose.train.checkpoint import load_heads, save_tensors
-from test_train_store import K_TOY, one_thread  # noqa: F401
+from test_train_store import K_TOY
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # conftest.py
 
 LATENT = 16
 

@@ -7,12 +7,15 @@ import csv
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 from safetensors.torch import load_file
 
 from cvampose.train.config import CvaeTrainSettings
 from cvampose.train.cvae import train_cvae
-from test_train_store import make_store, one_thread  # noqa: F401
+from test_train_store import make_store
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # conftest.py
 
 
 def _settings(store, out, **kw) -> CvaeTrainSettings:

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from cvampose.data.store import CropStore, empty_meta, write_split
 
@@ -43,15 +44,4 @@ def test_toy_store_opens_with_expected_shapes(tmp_path):
     assert CropStore(root / "test").targets is None
     assert train.objects == [1, 2]
 
-
-import pytest  # noqa: E402
-import torch  # noqa: E402
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny networks on a shared 2-core CPU: one torch thread avoids OpenMP spinning (much faster)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")  # conftest.py
