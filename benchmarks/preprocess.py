@@ -123,7 +123,9 @@ def main(argv: list[str] | None = None) -> int:
         out["generate_s"] = round(gen_s, 1)
     runs = (("with_targets", True, 2), ("with_targets_supersample1", True, 1), ("without_targets", False, 2))
     for name, targets, ss in runs:
-        cfg = PreprocessConfig(size=args.size, targets=targets, target_supersample=ss)
+        # the settings the README's figures were measured with (padded crops, centred allocentric targets)
+        cfg = PreprocessConfig(size=args.size, border="pad", interpolation="auto", target_view="allocentric",
+                               targets=targets, target_supersample=ss)
         store = work / f"store_{name}"
         c0 = _cpu_seconds()
         t0 = time.perf_counter()

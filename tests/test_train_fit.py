@@ -182,3 +182,41 @@ def test_cosine_schedule_runs_lr_from_start_to_min_and_ignores_plateaus(tmp_path
     with pytest.raises(ValueError, match="schedule"):
         fit(model, lambda e: [batch], lambda e: [batch], lambda m, b: {"loss": m.w.sum()},
             lambda m, b: {"loss": m.w.sum()}, FitConfig(schedule="step"), tmp_path / "bad", progress=False)
+
+
+@pytest.mark.parametrize("criterion", ["recon", "elbo"])
+def test_validation_criterion_is_the_published_recon_sum_or_the_elbo(tmp_path, criterion):
+    store = make_store(tmp_path / "store")
+    train_cvae(_settings(store, tmp_path / "run", epochs=1, val_criterion=criterion), progress=False)
+    row = _rows(tmp_path / "run" / "cvae" / "metrics.csv")[0]
+    val, recon, kl = float(row["val_loss"]), float(row["val_recon"]), float(row["val_kl"])
+    assert kl > 0
+    expected = recon if criterion == "recon" else recon + 0.1 * kl
+    assert val == pytest.approx(expected, rel=1e-6)
+    saved = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert saved["train"]["val_criterion"] == criterion
+
+
+def test_a_non_finite_loss_is_training_diverged(tmp_path, capsys, monkeypatch):
+    from cvampose import cli
+    from cvampose.errors import TrainingDiverged
+
+    model = nn.Linear(2, 1)
+    batches = lambda e: [{"x": torch.ones(4, 2)}]  # noqa: E731
+
+    def loss(m, b):
+        out = m(b["x"]).mean()
+        return {"loss": out * float("nan")}
+
+    with pytest.raises(TrainingDiverged, match="epoch 1"):
+        fit(model, batches, batches, loss, loss, FitConfig(max_epochs=3), tmp_path / "fit", progress=False,
+            tensorboard=False)
+
+    def diverge(settings, recipe=None):
+        raise TrainingDiverged(7, "cvae")
+
+    monkeypatch.setattr("cvampose.train.cvae.train_cvae", diverge)
+    store = make_store(tmp_path / "store")
+    assert cli.main(["train", "cvae", "--store", str(store), "--out", str(tmp_path / "r"), "--threads", "1"]) == 3
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "diverged" in err and "epoch 7" in err
