@@ -31,6 +31,8 @@ PUBLISHED_CVAE = {
     "grad_clip": (None, "scripts_method/cvae.py: no gradient clipping"),
     "bf16": (False, "scripts_method/cvae.py: fp32 training"),
     "pose_weight": (0.0, "paper: the CVAE and the MLPs are trained in two separate stages"),
+    "jitter_shift": (0.0, "scripts_method/engine.py DenseDataset: the crops as stored, no box jitter"),
+    "jitter_scale": (0.0, "scripts_method/engine.py DenseDataset: the crops as stored, no box jitter"),
     "seed": (0, "scripts_method/cvae.py: torch.manual_seed(0)"),
     "label_embedding": (None, "none = the preset's, layerwise (paper: labels at every stage)"),
     "latent_dim": (None, "none = the preset's, 256 (paper)"),
@@ -59,6 +61,7 @@ PUBLISHED_PREPROCESS = {
     "visib_min": (0.1, "DESIGN.md 7: instances with visib_fract >= 0.1"),
     "val_fraction": (0.1, "scripts_method/cvae.py: random_split 90 % / 10 %"),
     "targets": (True, "DESIGN.md 4: clean reconstruction targets"),
+    "context": (1.0, "DESIGN.md 1: the crop is the box's square, no context"),
 }
 
 
@@ -80,16 +83,18 @@ def test_paper_recipe_prints_the_published_settings(capsys, command, published):
 
 # What the demo ran before recipes (its explicit flags resolved by the old code, captured at the change);
 # val_criterion is the new name of the validation loss it used (recon + 0.1 KL); labels=True was
-# no_labels=False (a bool flag named --no-X cannot be the positive form of a --X/--no-X pair).
+# no_labels=False (a bool flag named --no-X cannot be the positive form of a --X/--no-X pair); bf16 "native"
+# stands for what the demo decided per machine (cvampose.hardware.native_bf16 on the training device).
 DEMO_BEFORE = {
     "preprocess-train": {"size": 64, "border": "pad", "interpolation": "auto", "visib_min": 0.1, "val_fraction": 0.1,
                          "seed": 0, "limit_per_object": None, "score_min": 0.0, "targets": True,
-                         "target_view": "crop", "target_supersample": 2},
+                         "target_view": "crop", "target_supersample": 2, "context": 1.0},
     "train-cvae": {"store": "/D/store", "out": "/D/run", "preset": "compact", "epochs": 16, "alpha": 0.1,
                    "latent_dim": None, "label_embedding": None, "device": None, "batch_size": 128, "lr": 0.001,
-                   "workers": 0, "bf16": True, "augment": False, "resume": False, "lr_schedule": "plateau",
+                   "workers": 0, "bf16": "native", "augment": False, "resume": False, "lr_schedule": "plateau",
                    "patience": 50, "early_stop": 50, "min_lr": 1e-06, "bootstrap": 1.0, "grad_clip": 1000.0,
-                   "pose_weight": 0.0, "seed": 0, "threads": None, "quiet": False, "val_criterion": "elbo"},
+                   "pose_weight": 100.0, "jitter_shift": 0.0, "jitter_scale": 0.0, "seed": 0, "threads": None,
+                   "quiet": False, "val_criterion": "elbo"},
     "train-heads": {"run": "/D/run", "labels": True, "epochs": 100, "batch_size": 1024,
                     "rotation_hidden": "512,256,128,64", "translation_hidden": "512,256,128,64,32,16",
                     "coding": "normalized", "rotation_loss": "symmetric", "rotation_frame": "allocentric",
@@ -112,7 +117,7 @@ def _stage_settings(stage) -> dict:
     args = cli.build_parser().parse_args(stage.argv)
     if stage.name == "train-cvae":
         s = resolve_cvae(args)
-        return asdict(s) | {"epochs": s.resolved_epochs()}
+        return asdict(s) | {"epochs": s.resolved_epochs(), "bf16": s.resolved_bf16()}  # as RUN/config.json
     if stage.name == "train-heads":
         return asdict(resolve_heads(args))
     return asdict(stage_settings(args, PreprocessConfig, "preprocess"))
@@ -123,8 +128,14 @@ def test_the_cpu_recipe_is_what_the_demo_ran(quick):
     from cvampose.demo import DemoSettings, demo_stages
 
     stages = {s.name: s for s in demo_stages(Path("/D"), DemoSettings.quick() if quick else DemoSettings())}
+    import torch
+
+    from cvampose.hardware import native_bf16
+
+    native = native_bf16("cuda" if torch.cuda.is_available() else "cpu")
     for name, before in DEMO_BEFORE.items():
         expected = before | (QUICK_BEFORE[name] if quick else {})
+        expected = {k: (native if v == "native" else v) for k, v in expected.items()}
         assert _stage_settings(stages[name]) == expected, name
         assert stages[name].argv[-2:] == ["--recipe", "quick" if quick else "cpu"]  # nothing more
     # test crops have no targets: their settings are the train ones (target options do not apply)

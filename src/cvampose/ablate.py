@@ -37,8 +37,9 @@ ABLATIONS: dict[str, list[Variant]] = {
     ],
     "alpha": [Variant(f"alpha={a}", cvae_flags=("--alpha", a), is_default=(a == "0.1")) for a in ("0", "0.1", "0.5", "1")],
     "pose-weight": [Variant("W=0 (two-stage, published)", cvae_flags=("--pose-weight", "0")),
-                    Variant(f"W={DemoSettings().pose_weight:g} (demo)", is_default=True),
-                    Variant(f"W={4 * DemoSettings().pose_weight:g}", cvae_flags=("--pose-weight", f"{4 * DemoSettings().pose_weight:g}"))],
+                    Variant(f"W={DemoSettings().pose_weight():g} (demo)", is_default=True),
+                    Variant(f"W={4 * DemoSettings().pose_weight():g}",
+                            cvae_flags=("--pose-weight", f"{4 * DemoSettings().pose_weight():g}"))],
     "latent-dim": [Variant(f"n={n}", cvae_flags=("--latent-dim", n), is_default=(n == "256"))
                    for n in ("32", "64", "128", "256", "512", "1024")],
 }

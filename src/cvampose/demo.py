@@ -41,6 +41,12 @@ class DemoSettings:
 
         return load_recipe(self.recipe).resolved("train_cvae").resolved_epochs()
 
+    def pose_weight(self) -> float:
+        """The pose-aware loss weight of the recipe."""
+        from cvampose.recipes import load_recipe
+
+        return load_recipe(self.recipe).resolved("train_cvae").pose_weight
+
 
 def demo_stages(out: Path, settings: DemoSettings) -> list[Stage]:
     """The demo's stages, in order, with the files each one must leave behind."""

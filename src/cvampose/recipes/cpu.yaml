@@ -5,8 +5,8 @@ name: cpu
 version: 1
 description: >
   The demo's settings for a CPU budget: 64 px padded crops with pixel-aligned (crop) targets, the compact
-  preset for 16 epochs with bf16, lr 1e-3, the plain reconstruction sum, gradient clipping at 1000 and
-  the ELBO as validation loss; 4x wider heads on shuffled minibatches of 1024 for 100 epochs, rotation
+  preset for 16 epochs (bf16 where native), lr 1e-3, the plain reconstruction sum, gradient clipping at
+  1000, pose-aware training (pose weight 100) and the ELBO as validation loss; 4x wider heads on shuffled minibatches of 1024 for 100 epochs, rotation
   about the viewing ray with the symmetric loss, trained on posterior draws, normalized coding.
 preprocess:
   size: 64                 # the compact preset's input
@@ -19,9 +19,10 @@ train_cvae:
   lr: 0.001                # lr 1e-4 with the bootstrapped loss is tuned for ~1000 GPU epochs
   bootstrap: 1.0           # the plain sum reached a lower val loss within the budget
   val_criterion: elbo      # the demo's figures were measured with recon + 0.1 KL as the val loss
-  bf16: true               # several times faster than fp32 on this CPU (AMX)
+  bf16: null               # where native (AMX/AVX512_BF16, bf16 GPUs): several times faster; emulated: slower
   augment: false           # slowed learning within the budget (val loss 567 vs ~690 after 1,750 steps)
   grad_clip: 1000.0        # ~3x the typical late norm; one run without it blew up at epoch 19
+  pose_weight: 100.0       # pose-aware code: small pose heads on mu trained with the CVAE (README)
 train_heads:
   epochs: 100              # minibatches of 1024 on 32k crops: the val error flattened by epoch ~90
   batch_size: 1024

@@ -21,6 +21,12 @@ LR_SCHEDULES = ("plateau", "cosine")
 VAL_CRITERIA = ("recon", "elbo")
 
 
+def _cuda_available() -> bool:
+    import torch
+
+    return torch.cuda.is_available()
+
+
 @dataclass
 class CvaeTrainSettings:
     """Everything ``cvampose train cvae`` uses."""
@@ -38,7 +44,8 @@ class CvaeTrainSettings:
     batch_size: int = setting(128, "global batch size (split over the processes under torchrun)")
     lr: float = setting(1e-4, "learning rate (AdamW)")
     workers: int = setting(0, "DataLoader worker processes")
-    bf16: bool = setting(False, "bfloat16 autocast")
+    bf16: bool | None = setting(False, "bfloat16 autocast (none: where the device has it natively, AMX or "
+                                "AVX512_BF16 CPUs and bf16 GPUs; emulated bf16 is slower than fp32)")
     augment: bool = setting(False, "augment the training inputs (cvampose.data.augment; the published code has none)")
     resume: bool = setting(False, "continue the run in --out after a kill")
     lr_schedule: str = setting("plateau", "plateau: ReduceLROnPlateau on the val loss (published); cosine: "
@@ -66,9 +73,21 @@ class CvaeTrainSettings:
         """The epoch cap: ``epochs``, or the preset's default cap."""
         return int(self.epochs if self.epochs is not None else DEFAULT_CVAE_EPOCHS.get(self.preset, 30))
 
+    def resolved_bf16(self, device_type: str | None = None) -> bool:
+        """``bf16``, or for none whether ``device_type`` (default: the setting's device, else cuda if
+        available) runs bf16 natively (:func:`cvampose.hardware.native_bf16`)."""
+        if self.bf16 is not None:
+            return bool(self.bf16)
+        from cvampose.hardware import native_bf16
+
+        if device_type is None:
+            device_type = self.device or ("cuda" if _cuda_available() else "cpu")
+        return native_bf16(device_type)
+
     def resolved(self) -> "CvaeTrainSettings":
-        """A copy with the derived defaults filled in (the epoch cap), as ``--print-config`` shows it."""
-        return dataclasses.replace(self, epochs=self.resolved_epochs())
+        """A copy with the derived defaults filled in (epoch cap, bf16 on this machine), as ``--print-config``
+        shows it."""
+        return dataclasses.replace(self, epochs=self.resolved_epochs(), bf16=self.resolved_bf16())
 
 
 @dataclass

@@ -194,7 +194,8 @@ def _prepare_run_folder(settings: CvaeTrainSettings, run: Path, cfg, is_main: bo
             (run / "cvae" / name).unlink(missing_ok=True)
 
 
-def _run_config(settings: CvaeTrainSettings, train_store, cfg, world_size: int, recipe: dict | None) -> dict:
+def _run_config(settings: CvaeTrainSettings, train_store, cfg, world_size: int, recipe: dict | None,
+                device_type: str) -> dict:
     """What ``RUN/config.json`` records: the store, the network and every training setting."""
     return {
         "store": str(Path(settings.store).resolve()),
@@ -203,7 +204,8 @@ def _run_config(settings: CvaeTrainSettings, train_store, cfg, world_size: int, 
         "border": train_store.manifest.get("border", "pad"),
         "cvae": cfg.to_dict(),
         "recipe": recipe,
-        "train": settings_dict(settings) | {"epochs": settings.resolved_epochs(), "world_size": world_size},
+        "train": settings_dict(settings) | {"epochs": settings.resolved_epochs(), "world_size": world_size,
+                                            "bf16": settings.resolved_bf16(device_type)},
     }
 
 
@@ -232,10 +234,11 @@ def _batch_fns(settings: CvaeTrainSettings, train_store, val_store, augment, pos
     return train_batches, val_batches
 
 
-def _fit_config(settings: CvaeTrainSettings) -> FitConfig:
+def _fit_config(settings: CvaeTrainSettings, device_type: str) -> FitConfig:
     return FitConfig(lr=settings.lr, max_epochs=settings.resolved_epochs(), patience=settings.patience,
                      early_stop=settings.early_stop, min_lr=settings.min_lr, seed=settings.seed,
-                     bf16=settings.bf16, grad_clip=settings.grad_clip, schedule=settings.lr_schedule)
+                     bf16=settings.resolved_bf16(device_type), grad_clip=settings.grad_clip,
+                     schedule=settings.lr_schedule)
 
 
 def train_cvae(settings: CvaeTrainSettings, progress: bool = True, recipe: dict | None = None) -> dict[str, Any]:
@@ -259,7 +262,7 @@ def train_cvae(settings: CvaeTrainSettings, progress: bool = True, recipe: dict 
         cfg = cvae_config_for(settings, len(train_store.objects))
         _check_crop_size(settings, train_store, cfg)
         _prepare_run_folder(settings, run, cfg, ctx.is_main)
-        run_config = _run_config(settings, train_store, cfg, ctx.world_size, recipe)
+        run_config = _run_config(settings, train_store, cfg, ctx.world_size, recipe, device_type)
         augment = make_augment(settings.augment, train_store.manifest.get("target_view"))
         if augment is not None:
             run_config["augment"] = asdict(augment.config)
@@ -279,7 +282,7 @@ def train_cvae(settings: CvaeTrainSettings, progress: bool = True, recipe: dict 
         train_loss = _cvae_loss(alpha, float(settings.bootstrap), pose, settings.pose_weight)
         val_alpha = alpha if settings.val_criterion == "elbo" else 0.0
         val_loss = _cvae_loss(val_alpha, None, pose, settings.pose_weight)
-        fit_cfg = _fit_config(settings)
+        fit_cfg = _fit_config(settings, device_type)
         show = progress and not settings.quiet
         result = fit(model, train_batches, val_batches, train_loss, val_loss, fit_cfg, run / "cvae",
                      device=device, net=net, dist=ctx, resume=settings.resume, progress=show, desc="cvae",
