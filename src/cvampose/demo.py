@@ -26,7 +26,9 @@ class DemoSettings:
     version used by the end-to-end test (recipe ``quick``)."""
 
     synth_preset: str = "demo"
-    train_images: int | None = None  # synthetic training images (None: the preset's, 5,000 for demo)
+    # Synthetic training images (None: the preset's 5,000). 2,500 keeps the demo near 20 minutes on a 2-core
+    # Skylake Xeon without bf16, where synthesis alone runs at ~11 images/s (README, "Figures measured here").
+    train_images: int | None = 2500
     recipe: str = "cpu"
     seed: int = 0
 

@@ -5,8 +5,8 @@ name: cpu
 version: 1
 description: >
   The demo's settings for a CPU budget: 64 px padded crops with pixel-aligned (crop) targets, the compact
-  preset for 16 epochs (bf16 where native), lr 1e-3, the plain reconstruction sum, gradient clipping at
-  1000, pose-aware training (pose weight 100) and the ELBO as validation loss; 4x wider heads on shuffled minibatches of 1024 for 100 epochs, rotation
+  preset for 3 epochs (bf16 where native), lr 1e-3, the plain reconstruction sum, gradient clipping at
+  1000 and the ELBO as validation loss; 4x wider heads on shuffled minibatches of 1024 for 80 epochs, rotation
   about the viewing ray with the symmetric loss, trained on posterior draws, normalized coding.
 preprocess:
   size: 64                 # the compact preset's input
@@ -15,16 +15,16 @@ preprocess:
   target_view: crop        # val: same-object nearest-neighbour rotation error 62° vs 71° (centred targets)
 train_cvae:
   preset: compact
-  epochs: 16               # ~45 s each on 32k crops with bf16: the whole demo stays under 20 minutes
+  epochs: 3                # ~210 s each (32k crops, fp32, 2 Skylake cores): the demo stays near 20 minutes
   lr: 0.001                # lr 1e-4 with the bootstrapped loss is tuned for ~1000 GPU epochs
   bootstrap: 1.0           # the plain sum reached a lower val loss within the budget
   val_criterion: elbo      # the demo's figures were measured with recon + 0.1 KL as the val loss
   bf16: null               # where native (AMX/AVX512_BF16, bf16 GPUs): several times faster; emulated: slower
   augment: false           # slowed learning within the budget (val loss 567 vs ~690 after 1,750 steps)
   grad_clip: 1000.0        # ~3x the typical late norm; one run without it blew up at epoch 19
-  pose_weight: 100.0       # pose-aware code: small pose heads on mu trained with the CVAE (README)
+  pose_weight: 0.0         # on val, W=100 did not beat the two-stage code (rotation 66.0 vs 65.0 deg)
 train_heads:
-  epochs: 100              # minibatches of 1024 on 32k crops: the val error flattened by epoch ~90
+  epochs: 80               # minibatches of 1024 on 32k crops
   batch_size: 1024
   rotation_hidden: 512,256,128,64
   translation_hidden: 512,256,128,64,32,16
