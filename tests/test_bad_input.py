@@ -357,7 +357,7 @@ def test_stale_heads_and_latents_after_a_new_cvae(tiny, tmp_path, capsys):
 
 
 @pytest.mark.parametrize("flags, field", [(["--lr", "0.5"], "train.lr"), (["--seed", "7"], "train.seed"),
-                                          (["--no-augment"], "train.augment"), (["--alpha", "0.3"], "train.alpha")])
+                                          (["--augment"], "train.augment"), (["--alpha", "0.3"], "train.alpha")])
 def test_resume_with_changed_settings_is_refused(tiny, tmp_path, capsys, flags, field):
     run = copy(tiny, "run", tmp_path)
     config = (run / "config.json").read_bytes()

@@ -7,12 +7,15 @@ import csv
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 from safetensors.torch import load_file
 
 from cvampose.train.config import CvaeTrainSettings
 from cvampose.train.cvae import train_cvae
-from test_train_store import make_store, one_thread  # noqa: F401
+from test_train_store import make_store
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # conftest.py
 
 
 def _settings(store, out, **kw) -> CvaeTrainSettings:
@@ -45,8 +48,8 @@ def test_weight_zero_is_the_plain_cvae_training_bit_for_bit(tmp_path):
     """W = 0 must train exactly what a plain ELBO loop over the same batches trains (the published method)."""
     from cvampose.data.loader import CropDataset
     from cvampose.models import elbo_loss
-    from cvampose.models.presets import preset_config
     from cvampose.models.cvae import Cvae
+    from cvampose.models.presets import preset_config
     from cvampose.train.cvae import _crop_loader
     from cvampose.train.fit import FitConfig, epoch_generator, fit, seed_everything
 

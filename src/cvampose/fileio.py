@@ -74,26 +74,23 @@ def read_user_text(path: Path, what: str, max_bytes: int = MAX_JSON_BYTES) -> st
         raise CvamInputError(path, None, f"not UTF-8 text ({exc.reason} at byte {exc.start})") from None
 
 
-def load_json(path: str | os.PathLike) -> Any:
-    """Parse any JSON file; a missing file, a folder, non-UTF-8 bytes, bad syntax, nesting too deep or a
-    number too long to convert is a CvamInputError naming the file (and the position where known)."""
+def read_json(path: str | os.PathLike, kind: type | None = dict) -> Any:
+    """The one JSON reader: parse a file; a missing file, a folder, unreadable or too large, non-UTF-8
+    bytes, bad syntax (with its position), nesting too deep, a number too long to convert or, with
+    ``kind`` (default dict; None: anything), a top level of another type is a CvamInputError."""
     path = Path(path)
     text = read_user_text(path, "a JSON file", MAX_JSON_BYTES)
     try:
-        return json.loads(text)
+        obj = json.loads(text)
     except json.JSONDecodeError as exc:
         raise CvamInputError(path, f"line {exc.lineno} column {exc.colno}", f"invalid JSON: {exc.msg}") from None
     except RecursionError:
         raise CvamInputError(path, None, "invalid JSON: nested too deeply") from None
     except ValueError as exc:  # e.g. an integer literal longer than Python's 4,300-digit conversion limit
         raise CvamInputError(path, None, f"invalid JSON: {str(exc).splitlines()[0][:120]}") from None
-
-
-def read_json(path: str | os.PathLike) -> dict[str, Any]:
-    """Read a JSON object (a run's config, a settings file); missing file or bad JSON is a CvamInputError."""
-    obj = load_json(path)
-    if not isinstance(obj, dict):
-        raise CvamInputError(path, None, f"expected a JSON object, got {type(obj).__name__}")
+    if kind is not None and not isinstance(obj, kind):
+        want = "object" if kind is dict else ("array" if kind is list else kind.__name__)
+        raise CvamInputError(path, None, f"expected a JSON {want}, got {type(obj).__name__}")
     return obj
 
 

@@ -9,7 +9,6 @@ All detections of one image go through the networks as one batch under ``torch.i
 
 from __future__ import annotations
 
-import json
 import math
 import time
 import warnings
@@ -20,23 +19,19 @@ import numpy as np
 import torch
 
 from cvampose.errors import CvamInputError
+from cvampose.fileio import read_json
 
 __all__ = ["Predictor", "run_config_value", "pinhole_translation"]
 
 
-def run_config_value(cfg: dict, keys: Sequence[str], path: Any = None, default: Any = ...) -> Any:
-    """The first of ``keys`` found in a run config (top level or one nested dict deep); else ``default``."""
-    for k in keys:
-        if k in cfg:
-            return cfg[k]
-    for v in cfg.values():
-        if isinstance(v, dict):
-            for k in keys:
-                if k in v:
-                    return v[k]
-    if default is ...:
-        raise CvamInputError(path, keys[0], "missing key in run config")
-    return default
+def run_config_value(cfg: dict, key: str, path: Any = None, default: Any = ...) -> Any:
+    """``cfg[key]`` of a run config (``RUN/config.json``, as ``train cvae`` writes it); else ``default``,
+    or a CvamInputError where none is given."""
+    if key not in cfg:
+        if default is not ...:
+            return default
+        raise CvamInputError(path, key, "missing key in run config")
+    return cfg[key]
 
 
 def pinhole_translation(centre: np.ndarray, tz: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -99,7 +94,6 @@ class Predictor:
         method: str = "cvam",
     ) -> "Predictor":
         """Load ``RUN/config.json``, the best CVAE and ``RUN/<heads>/`` (or, for ``method="lut"``, the LUT)."""
-        from cvampose.fileio import read_json
         from cvampose.train.checkpoint import check_run_values, load_cvae
 
         run_dir = Path(run_dir)
@@ -108,9 +102,9 @@ class Predictor:
             raise CvamInputError(cfg_path, None, "missing: not a run folder (train the CVAE first)")
         cfg = read_json(cfg_path)
         objects, crop_size, border = check_run_values(
-            run_config_value(cfg, ("objects", "obj_ids"), cfg_path),
-            run_config_value(cfg, ("crop_size", "size", "input_size"), cfg_path),
-            run_config_value(cfg, ("border",), cfg_path, default="pad"), cfg_path)
+            run_config_value(cfg, "objects", cfg_path),
+            run_config_value(cfg, "crop_size", cfg_path),
+            run_config_value(cfg, "border", cfg_path, default="pad"), cfg_path)
         dev = _default_device(device)
         cvae = load_cvae(run_dir, device=dev)
         head_module, coding, lut = None, None, None
@@ -308,20 +302,12 @@ def _parse_detection(i: int, det: Any) -> tuple[int, np.ndarray, float]:
 
 def _load_heads(run_dir: Path, heads: str, device: torch.device):
     """(PoseHeads, coding) from ``RUN/<heads>/`` via :func:`cvampose.train.checkpoint.load_heads`."""
-    import inspect
-
     from cvampose.train import checkpoint
 
     heads_dir = run_dir / heads
     if not (heads_dir / "model.safetensors").is_file():
         raise CvamInputError(heads_dir / "model.safetensors", None, "missing: train the heads first")
-    params = inspect.signature(checkpoint.load_heads).parameters
-    for name in ("heads", "name", "subdir", "heads_name"):
-        if name in params:
-            return checkpoint.load_heads(run_dir, device=device, **{name: heads})
-    if heads != "heads":
-        return checkpoint.load_heads(heads_dir, device=device)
-    return checkpoint.load_heads(run_dir, device=device)
+    return checkpoint.load_heads(run_dir, device=device, name=heads)
 
 
 def _run_heads(heads, coding, mu: torch.Tensor, y: torch.Tensor, bbox: np.ndarray, K: np.ndarray):

@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from cvampose.errors import CvamInputError
+from cvampose.fileio import read_json
 
 __all__ = ["LutBaseline", "nearest_same_object", "lut_translation"]
 
@@ -177,14 +178,13 @@ class LutBaseline:
 
 def _train_store_dir(run_dir: Path) -> Path:
     """The training store folder a run was trained on (from ``RUN/config.json``)."""
-    from cvampose.fileio import read_json
     from cvampose.predict import run_config_value
 
     cfg_path = run_dir / "config.json"
     if not cfg_path.is_file():
         raise CvamInputError(cfg_path, None, "missing: not a run folder")
     cfg = read_json(cfg_path)
-    store = run_config_value(cfg, ("store", "store_dir", "store_path"), cfg_path)
+    store = run_config_value(cfg, "store", cfg_path)
     if not isinstance(store, str) or not store:
         raise CvamInputError(cfg_path, "store", f"expected the store folder as a string, got {store!r:.40}")
     store = Path(store)

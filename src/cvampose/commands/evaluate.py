@@ -47,10 +47,9 @@ def run(args: argparse.Namespace) -> int:
     from cvampose.bop.dataset import BopDataset
     from cvampose.bop.files import read_test_targets
     from cvampose.bop.results import read_results_csv
+    from cvampose.checks import check_input_file, check_output_file
     from cvampose.errors import CvamInputError
     from cvampose.eval.bop19 import evaluate_bop19, format_table, validate_estimates
-
-    from cvampose.checks import check_input_file, check_output_file
 
     if args.workers is not None and args.workers < 1:
         raise CvamInputError(None, "--workers", f"must be at least 1, got {args.workers}")

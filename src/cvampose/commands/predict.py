@@ -54,10 +54,9 @@ def run(args: argparse.Namespace) -> int:
     from cvampose.bop.dataset import BopDataset
     from cvampose.bop.detections import read_detections
     from cvampose.bop.results import write_results_csv
+    from cvampose.checks import check_output_file, device_name, finite_number
     from cvampose.errors import CvamInputError
     from cvampose.predict import Predictor
-
-    from cvampose.checks import check_output_file, device_name, finite_number
 
     device_name(args.device)
     finite_number(args.score_min, "--score-min", allow_none=True)

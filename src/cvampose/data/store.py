@@ -22,7 +22,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from cvampose.errors import CvamInputError
-from cvampose.fileio import atomic_path, write_json
+from cvampose.fileio import atomic_path, read_json, write_json
 
 FORMAT_VERSION = 1
 
@@ -63,15 +63,11 @@ def is_complete(split_dir: str | os.PathLike) -> bool:
 
 def read_manifest(split_dir: str | os.PathLike) -> dict | None:
     """The manifest of a finished store, or None if there is none (incomplete or absent)."""
-    from cvampose.fileio import load_json
 
     path = Path(split_dir) / MANIFEST
     if not path.is_file():
         return None
-    manifest = load_json(path)
-    if not isinstance(manifest, dict):
-        raise CvamInputError(path, None, f"expected a JSON object, got {type(manifest).__name__}")
-    return manifest
+    return read_json(path)
 
 
 def _check_manifest(manifest: dict, path: Path) -> tuple[list[int], int, int]:

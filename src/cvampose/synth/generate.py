@@ -23,7 +23,7 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -348,7 +348,7 @@ def render_image(split: str, scene_id: int, im_id: int) -> dict:
     from cvampose.render.gt_info import gt_info_from_masks
     from cvampose.render.raycast import render
     from cvampose.synth.backgrounds import random_background
-    from cvampose.synth.scene import LayoutParams, random_shading, sensor_effects, sample_layout
+    from cvampose.synth.scene import LayoutParams, random_shading, sample_layout, sensor_effects
 
     w = _WORKER
     cfg: SynthConfig = w["config"]
@@ -466,7 +466,7 @@ def _write_scene(root: Path, split: str, scene_id: int, results: dict[int, dict]
 
 
 def _check_existing(root: Path, fingerprint: dict) -> None:
-    from cvampose.bop.files import read_json
+    from cvampose.fileio import read_json
 
     path = root / CONFIG_NAME
     if not path.is_file():
@@ -474,7 +474,7 @@ def _check_existing(root: Path, fingerprint: dict) -> None:
             raise CvamInputError(root, None, f"the folder is not empty and has no {CONFIG_NAME}: not made by "
                                  "cvampose synth, so nothing is written there (choose a new or empty OUT_DIR)")
         return
-    old = read_json(path)
+    old = read_json(path, kind=None)
     if old != fingerprint:
         diff = sorted(k for k in fingerprint["config"] if old.get("config", {}).get(k) != fingerprint["config"][k])
         what = f"settings {', '.join(diff)}" if diff else "objects"
@@ -539,25 +539,7 @@ def generate_dataset(
             _write_scene(root, split, scene_id, pending.pop(key))
 
     if tasks:
-        if workers == 1:
-            import cv2
-
-            threads = cv2.getNumThreads()
-            try:
-                _init_worker(str(root), config, objects.models)
-                for task in tasks:
-                    collect(*_render_task(task))
-            finally:
-                cv2.setNumThreads(threads)
-                _WORKER.clear()
-        else:
-            import multiprocessing as mp
-
-            ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
-            chunk = max(1, min(8, len(tasks) // (workers * 4)))
-            with ctx.Pool(workers, initializer=_init_worker_safe, initargs=(str(root), config, objects.models)) as pool:
-                for out in pool.imap_unordered(_render_task, tasks, chunksize=chunk):
-                    collect(*out)
+        _render_tasks(tasks, root, config, objects, workers, collect)
     bar.close()
 
     if config.test_images > 0:
@@ -568,6 +550,30 @@ def generate_dataset(
     counts["generated_images"] = len(tasks)
     counts["workers"] = workers
     return counts
+
+
+def _render_tasks(tasks: list, root: Path, config: SynthConfig, objects, workers: int,
+                  collect: Callable[..., None]) -> None:
+    """Render every (split, scene, image) task, in this process or a fork pool, handing each to ``collect``."""
+    if workers == 1:
+        import cv2
+
+        threads = cv2.getNumThreads()
+        try:
+            _init_worker(str(root), config, objects.models)
+            for task in tasks:
+                collect(*_render_task(task))
+        finally:
+            cv2.setNumThreads(threads)
+            _WORKER.clear()
+        return
+    import multiprocessing as mp
+
+    ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
+    chunk = max(1, min(8, len(tasks) // (workers * 4)))
+    with ctx.Pool(workers, initializer=_init_worker_safe, initargs=(str(root), config, objects.models)) as pool:
+        for out in pool.imap_unordered(_render_task, tasks, chunksize=chunk):
+            collect(*out)
 
 
 def _cpu_seconds() -> float:

@@ -12,8 +12,8 @@ from pathlib import Path
 
 import torch
 
-from cvampose.errors import CvamInputError
 from cvampose.checks import check_finite_tensors
+from cvampose.errors import CvamInputError
 from cvampose.train.checkpoint import check_made_from, file_sha1, load_tensors, save_tensors
 
 SPLITS = ("train", "val", "test")
