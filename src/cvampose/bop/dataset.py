@@ -1,8 +1,11 @@
 """``BopDataset``: one split of a BOP dataset folder, read lazily.
 
-Construction reads only ``camera.json`` and ``models_info.json`` (both required). Scenes are the
-six-digit folders of the split, images the keys of each scene's ``scene_camera.json``; a scene's JSON
-files are read once, on first use, and cached.
+Construction reads only the camera file (``camera.json``; ``camera_primesense.json`` for T-LESS and HB,
+``camera_uw.json`` for YCB-V) and ``models_info.json`` (both required). The dataset's name (the folder's, or
+``dataset_name``) selects its :mod:`~cvampose.bop.conventions`: camera file, split folder (``test`` ->
+``test_primesense`` for T-LESS), image files (ITODD: ``gray/*.tif``), VSD δ. Scenes are the six-digit
+folders of the split, images the keys of each scene's ``scene_camera.json``; a scene's JSON files are read
+once, on first use, and cached.
 """
 
 from __future__ import annotations
@@ -11,6 +14,7 @@ import os
 from pathlib import Path
 
 from cvampose.bop import files, layout
+from cvampose.bop.conventions import DatasetConventions, SplitFolder, conventions_for, name_from_root
 from cvampose.bop.records import Camera, GtInfo, GtPose, ImageAnnotations, ObjectInfo, ObjectModel, SceneCamera, TestTarget
 from cvampose.errors import CvamInputError
 
@@ -18,14 +22,23 @@ PathLike = str | os.PathLike
 
 
 class BopDataset:
-    """One split (``test``, ``train_pbr``, ...) of a BOP dataset folder ``root``."""
+    """One split (``test``, ``train_pbr``, ...) of a BOP dataset folder ``root``.
 
-    def __init__(self, root: PathLike, split: str = "test"):
+    ``.name`` is the dataset's name (``dataset_name``, else the folder's), ``.conventions`` its
+    :class:`~cvampose.bop.conventions.DatasetConventions`, ``.split`` the split *folder* (``split="test"`` on
+    T-LESS gives ``test_primesense``; a dataset whose default folder is absent but has ``split`` itself keeps it).
+    """
+
+    def __init__(self, root: PathLike, split: str = "test", dataset_name: str | None = None):
         self.root = Path(root)
-        self.split = split
         if not self.root.is_dir():
             raise CvamInputError(self.root, None, "dataset folder not found")
-        self.camera: Camera = files.read_camera(layout.camera_path(self.root))
+        self.name: str = dataset_name or name_from_root(self.root)
+        self.conventions: DatasetConventions = conventions_for(self.name)
+        self.split = self.conventions.resolve_split(split)
+        if not layout.split_dir(self.root, self.split).is_dir() and layout.split_dir(self.root, split).is_dir():
+            self.split = split
+        self.camera: Camera = files.read_camera(self._camera_path())
         info_path = layout.find_models_info(self.root)
         if info_path is None:
             raise CvamInputError(layout.models_info_path(self.root), None,
@@ -43,7 +56,45 @@ class BopDataset:
         self._models: dict[tuple[int, bool], ObjectModel] = {}
 
     def __repr__(self) -> str:
-        return f"BopDataset({str(self.root)!r}, split={self.split!r})"
+        return f"BopDataset({str(self.root)!r}, split={self.split!r}, dataset_name={self.name!r})"
+
+    def _camera_path(self) -> Path:
+        path = layout.camera_path(self.root, self.conventions.camera_file)
+        if not path.is_file():
+            present = sorted(p.name for p in self.root.glob("camera*.json"))
+            raise CvamInputError(path, None, f"camera file of dataset {self.name!r} not found"
+                                 + (f" (present: {', '.join(present)}; --dataset-name sets the dataset)" if present else ""))
+        return path
+
+    @property
+    def eval_models_info(self) -> dict[int, ObjectInfo]:
+        """``models_eval/models_info.json`` (what BOP19 evaluation reads), else ``models_info``; read once."""
+        if not hasattr(self, "_eval_info"):
+            p = layout.models_info_path(self.root, eval=True)
+            self._eval_info = files.read_models_info(p) if p.is_file() and p != self.models_info_path else self.models_info
+        return self._eval_info
+
+    @property
+    def split_folder(self) -> SplitFolder:
+        """The tabulated facts of this split folder (image size, modality, image and depth suffixes)."""
+        return self.conventions.folder(self.split)
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        """(width, height) px of the split's images: the table's for a known dataset, else the camera file's.
+        The BOP19 MSPD thresholds scale with this width."""
+        return self.split_folder.size_wh or (int(self.camera.width), int(self.camera.height))
+
+    @property
+    def vsd_delta(self) -> float:
+        """The VSD misalignment tolerance δ of the dataset in mm (ITODD 5, else 15)."""
+        return float(self.conventions.vsd_delta)
+
+    @property
+    def results_split(self) -> str:
+        """The SPLIT part of this split's results file name ``METHOD_DATASET-SPLIT.csv`` (``test`` for T-LESS'
+        ``test_primesense``, ``test-kinect`` for ``test_kinect``)."""
+        return self.conventions.results_split(self.split)
 
     @property
     def obj_ids(self) -> list[int]:
@@ -112,17 +163,26 @@ class BopDataset:
                 )
         return ImageAnnotations(scene_id=scene_id, im_id=im_id, camera=cams[im_id], gts=gts, gt_infos=infos)
 
+    def find_image(self, scene_id: int, im_id: int) -> Path | None:
+        """The image file of ``(scene, im)``, the dataset's own kind first (``rgb/*.png``, PBR ``rgb/*.jpg``,
+        ITODD ``gray/*.tif``), then any other rgb/gray png/jpg/tif; None if there is none."""
+        f = self.split_folder
+        return layout.find_image_path(self.root, self.split, scene_id, im_id, (f.modality, f.image_ext))
+
     def rgb_path(self, scene_id: int, im_id: int) -> Path:
-        """The rgb image of ``(scene, im)``: ``rgb/{im:06d}.png`` or ``.jpg``, whichever exists."""
-        p = layout.find_rgb_path(self.root, self.split, scene_id, im_id)
+        """The image of ``(scene, im)`` (see :meth:`find_image`; grey images are read as three channels)."""
+        p = self.find_image(scene_id, im_id)
         if p is None:
-            missing = layout.rgb_path(self.root, self.split, scene_id, im_id, ".png")
-            raise CvamInputError(missing.with_suffix(""), None, "rgb image not found (neither .png nor .jpg)")
+            f = self.split_folder
+            missing = layout.image_path(self.root, self.split, scene_id, im_id, f.modality, f.image_ext)
+            raise CvamInputError(missing.with_suffix(""), None,
+                                 f"{f.modality} image not found (no rgb/ or gray/ file with suffix .png, .jpg or .tif)")
         return p
 
     def depth_path(self, scene_id: int, im_id: int) -> Path:
-        """``depth/{im:06d}.png`` of ``(scene, im)`` (may not exist: not every split has depth)."""
-        return layout.depth_path(self.root, self.split, scene_id, im_id)
+        """``depth/{im:06d}.png`` (ITODD ``.tif``) of ``(scene, im)``, whichever suffix exists (may not exist:
+        not every split has depth)."""
+        return layout.find_depth_path(self.root, self.split, scene_id, im_id, self.split_folder.depth_ext)
 
     def mask_path(self, scene_id: int, im_id: int, gt_idx: int) -> Path:
         """``mask/{im:06d}_{gt:06d}.png``: the full silhouette of GT instance ``gt_idx``."""

@@ -1,4 +1,4 @@
-"""Image files of a BOP split: RGB (jpg/png), 16-bit depth PNGs and instance masks.
+"""Image files of a BOP split: RGB or grey (jpg/png/tif), 16-bit depth PNGs or TIFFs and instance masks.
 
 In memory, colour images are RGB uint8 HxWx3 (cv2's BGR order is converted here, at the file boundary),
 depth is float32 millimetres HxW with 0 = no data (PNG value * depth_scale), masks are bool HxW.
@@ -16,7 +16,7 @@ from cvampose.errors import CvamInputError
 
 PathLike = str | os.PathLike
 
-_WRITE_SUFFIXES = (".png", ".jpg", ".jpeg")
+_WRITE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif")
 
 
 def _imread(path: PathLike, flags: int) -> np.ndarray:
@@ -36,14 +36,14 @@ def _imwrite(path: PathLike, img: np.ndarray, params: list[int] | None = None) -
 
     path = Path(path)
     if path.suffix.lower() not in _WRITE_SUFFIXES:
-        raise CvamInputError(path, None, f"unsupported image suffix {path.suffix!r} (expected .png or .jpg)")
+        raise CvamInputError(path, None, f"unsupported image suffix {path.suffix!r} (expected .png, .jpg or .tif)")
     with fileio.atomic_path(path) as tmp:
         if not cv2.imwrite(str(tmp), img, params or []):
             raise OSError(f"cv2 could not write {path}")
 
 
 def read_rgb(path: PathLike) -> np.ndarray:
-    """An RGB uint8 (H,W,3) image from a jpg/png (grey images are expanded to three channels)."""
+    """An RGB uint8 (H,W,3) image from a jpg/png/tif (grey images, ITODD's, are expanded to three channels)."""
     import cv2
 
     img = _imread(path, cv2.IMREAD_COLOR)
@@ -62,17 +62,19 @@ def write_rgb(path: PathLike, rgb: np.ndarray, jpeg_quality: int = 95) -> None:
 
 
 def read_depth(path: PathLike, depth_scale: float) -> np.ndarray:
-    """Depth in mm, float32 (H,W): the 16-bit PNG value times ``depth_scale`` (0 stays 0 = no data)."""
+    """Depth in mm, float32 (H,W): the 16-bit PNG (or TIFF, 16-bit or float) value times ``depth_scale``
+    (0 stays 0 = no data)."""
     import cv2
 
     img = _imread(path, cv2.IMREAD_UNCHANGED)
-    if img.ndim != 2 or img.dtype not in (np.uint16, np.uint8):
-        raise CvamInputError(path, "depth", f"expected a one-channel 16-bit PNG, got {img.dtype} {img.shape}")
+    if img.ndim != 2 or img.dtype not in (np.uint16, np.uint8, np.float32):
+        raise CvamInputError(path, "depth", f"expected a one-channel 16-bit image, got {img.dtype} {img.shape}")
     return (img.astype(np.float64) * float(depth_scale)).astype(np.float32)
 
 
 def write_depth(path: PathLike, depth_mm: np.ndarray, depth_scale: float) -> None:
-    """Write depth (mm, HxW) as a 16-bit PNG of ``round(depth / depth_scale)``, clipped to [0, 65535].
+    """Write depth (mm, HxW) as a 16-bit PNG (or TIFF, by suffix) of ``round(depth / depth_scale)``, clipped
+    to [0, 65535].
 
     NaN and negative depths become 0 (no data).
     """

@@ -63,22 +63,35 @@ def inspect_dataset(
     detections: PathLike | list[PathLike] | None = None,
     rgb_sample: int = 5,
     progress: bool = False,
+    dataset_name: str | None = None,
 ) -> dict:
     """Validate and summarise split ``split`` of the BOP folder ``root``; returns a JSON-ready dict.
 
     Keys: ``objects`` (ids), ``object_info``, ``scenes``, ``n_images``, ``n_instances``,
     ``instances_per_object`` (str obj_id -> count), ``visib_hist`` (10 bins over [0, 1]), ``targets``,
     ``detections``, ``problems`` (first MAX_PROBLEMS of ``n_problems``, each {path, field, problem}), ``ok``.
-    ``detections`` overrides the default ``ROOT/detections/*.json``.
+    ``detections`` overrides the default ``ROOT/detections/*.json``. ``split`` resolves as in
+    :class:`BopDataset` (``test`` -> ``test_primesense`` on T-LESS); ``dataset_name`` overrides the folder's name.
     """
-    ds = BopDataset(root, split)  # missing camera.json / models_info / split: CvamInputError
+    ds = BopDataset(root, split, dataset_name=dataset_name)  # missing camera / models_info / split: CvamInputError
+    split = ds.split
     problems = _Problems()
     known = set(ds.obj_ids)
     cam = ds.camera
 
     report: dict[str, Any] = {
         "dataset": str(ds.root),
+        "dataset_name": ds.name,
+        "known_dataset": ds.conventions.known,
         "split": split,
+        "conventions": {
+            "camera_file": ds.conventions.camera_file,
+            "image_size": list(ds.image_size),
+            "modality": ds.split_folder.modality,
+            "image_ext": ds.split_folder.image_ext,
+            "depth_ext": ds.split_folder.depth_ext,
+            "vsd_delta": ds.vsd_delta,
+        },
         "camera": {
             "width": cam.width,
             "height": cam.height,
@@ -111,6 +124,11 @@ def inspect_dataset(
     if not ds.scene_ids:
         problems.add(layout.split_dir(ds.root, split), None, "no scene folders (six-digit names) in the split")
 
+    if ds.conventions.known:
+        foreign = sorted(set(ds.obj_ids) - set(ds.conventions.obj_ids))
+        if foreign:
+            problems.add(ds.models_info_path, f'["{foreign[0]}"]',
+                         f"obj_id {foreign[0]} is not an object of {ds.name} ({len(foreign)} such objects)")
     scenes = ds.scene_ids
     if progress:
         from tqdm import tqdm
@@ -164,9 +182,10 @@ def inspect_dataset(
 
         for im_id in _sample(im_ids, rgb_sample):
             n_rgb_checked += 1
-            if layout.find_rgb_path(ds.root, split, scene_id, im_id) is None:
-                p = layout.rgb_path(ds.root, split, scene_id, im_id, "")
-                problems.add(p, None, "rgb image not found (neither .png nor .jpg)")
+            if ds.find_image(scene_id, im_id) is None:
+                f = ds.split_folder
+                p = layout.image_path(ds.root, split, scene_id, im_id, f.modality, "")
+                problems.add(p, None, f"{f.modality} image not found (no rgb/ or gray/ file with suffix .png, .jpg or .tif)")
 
     counts, edges = np.histogram(np.asarray(visib, dtype=np.float64), bins=10, range=(0.0, 1.0))
     report.update(
@@ -300,7 +319,11 @@ def format_summary(report: dict) -> str:
     r = report
     cam = r["camera"]
     lines = [
-        f"dataset  {r['dataset']}  split {r['split']}",
+        f"dataset  {r['dataset']}  name {r['dataset_name']}"
+        f"{'' if r['known_dataset'] else ' (unknown: LM-O-like conventions)'}  split {r['split']}",
+        f"files    {r['conventions']['camera_file']}, {r['conventions']['modality']}/*{r['conventions']['image_ext']}, "
+        f"depth/*{r['conventions']['depth_ext']}, {r['conventions']['image_size'][0]}x"
+        f"{r['conventions']['image_size'][1]} images, VSD delta {r['conventions']['vsd_delta']:g} mm",
         f"camera   {cam['width']}x{cam['height']}  fx {cam['fx']:g} fy {cam['fy']:g} cx {cam['cx']:g} "
         f"cy {cam['cy']:g}  depth_scale {cam['depth_scale']:g}",
         f"objects  {len(r['objects'])} (from {r['models_info']})",

@@ -6,7 +6,7 @@ A BOP dataset folder looks like::
     ROOT/models/obj_000001.ply, models_info.json      (models_eval/ likewise)
     ROOT/test_targets_bop19.json
     ROOT/{split}/{scene:06d}/scene_camera.json, scene_gt.json, scene_gt_info.json
-    ROOT/{split}/{scene:06d}/rgb/{im:06d}.png|jpg, depth/{im:06d}.png
+    ROOT/{split}/{scene:06d}/rgb/{im:06d}.png|jpg, depth/{im:06d}.png   (ITODD: gray/{im:06d}.tif, depth .tif)
     ROOT/{split}/{scene:06d}/mask/{im:06d}_{gt:06d}.png, mask_visib/{im:06d}_{gt:06d}.png
 
 Every function takes and returns :class:`pathlib.Path` (any ``os.PathLike`` or ``str`` is accepted).
@@ -21,6 +21,9 @@ from pathlib import Path
 PathLike = str | os.PathLike
 
 RGB_SUFFIXES = (".png", ".jpg")  # the order in which an existing rgb file is looked for
+IMAGE_MODALITIES = ("rgb", "gray")  # image folders of a scene
+IMAGE_SUFFIXES = (".png", ".jpg", ".tif")
+DEPTH_SUFFIXES = (".png", ".tif")
 TEST_TARGETS_BOP19 = "test_targets_bop19.json"
 
 _ID_RE = re.compile(r"^\d{6}$")
@@ -54,9 +57,9 @@ def model_name(obj_id: int, suffix: str = ".ply") -> str:
     return f"obj_{id_name(obj_id)}{suffix}"
 
 
-def camera_path(root: PathLike) -> Path:
-    """``ROOT/camera.json``."""
-    return Path(root) / "camera.json"
+def camera_path(root: PathLike, filename: str = "camera.json") -> Path:
+    """``ROOT/camera.json`` (``camera_primesense.json`` for T-LESS and HB, ``camera_uw.json`` for YCB-V)."""
+    return Path(root) / filename
 
 
 def models_dir(root: PathLike, eval: bool = False) -> Path:
@@ -122,9 +125,14 @@ def rgb_path(root: PathLike, split: str, scene_id: int, im_id: int, suffix: str 
     return scene_dir(root, split, scene_id) / "rgb" / image_name(im_id, suffix)
 
 
-def depth_path(root: PathLike, split: str, scene_id: int, im_id: int) -> Path:
-    """``.../{scene:06d}/depth/{im:06d}.png`` (16-bit PNG)."""
-    return scene_dir(root, split, scene_id) / "depth" / image_name(im_id, ".png")
+def image_path(root: PathLike, split: str, scene_id: int, im_id: int, modality: str, suffix: str) -> Path:
+    """``.../{scene:06d}/{modality}/{im:06d}{suffix}``: ``rgb/000003.png``, ``gray/000003.tif``."""
+    return scene_dir(root, split, scene_id) / modality / image_name(im_id, suffix)
+
+
+def depth_path(root: PathLike, split: str, scene_id: int, im_id: int, suffix: str = ".png") -> Path:
+    """``.../{scene:06d}/depth/{im:06d}.png`` (16-bit PNG; ITODD: ``.tif``)."""
+    return scene_dir(root, split, scene_id) / "depth" / image_name(im_id, suffix)
 
 
 def mask_path(root: PathLike, split: str, scene_id: int, im_id: int, gt_idx: int) -> Path:
@@ -144,6 +152,27 @@ def find_rgb_path(root: PathLike, split: str, scene_id: int, im_id: int) -> Path
         if p.is_file():
             return p
     return None
+
+
+def find_image_path(root: PathLike, split: str, scene_id: int, im_id: int,
+                    prefer: tuple[str, str] = ("rgb", ".png")) -> Path | None:
+    """The existing image file of an image: ``prefer`` (modality, suffix) first, then every other
+    modality and suffix in the order of IMAGE_MODALITIES and IMAGE_SUFFIXES; None if there is none."""
+    order = [prefer] + [(m, s) for m in IMAGE_MODALITIES for s in IMAGE_SUFFIXES if (m, s) != prefer]
+    for modality, suffix in order:
+        p = image_path(root, split, scene_id, im_id, modality, suffix)
+        if p.is_file():
+            return p
+    return None
+
+
+def find_depth_path(root: PathLike, split: str, scene_id: int, im_id: int, prefer: str = ".png") -> Path:
+    """The existing depth file of an image (``prefer`` suffix first); the preferred path if none exists."""
+    for suffix in (prefer,) + tuple(s for s in DEPTH_SUFFIXES if s != prefer):
+        p = depth_path(root, split, scene_id, im_id, suffix)
+        if p.is_file():
+            return p
+    return depth_path(root, split, scene_id, im_id, prefer)
 
 
 def list_scene_ids(root: PathLike, split: str) -> list[int]:

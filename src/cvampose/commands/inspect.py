@@ -20,7 +20,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("dataset", metavar="DATASET", help="BOP dataset folder (holds camera.json, models/, SPLIT/)")
-    p.add_argument("--split", default="test", help="split folder to inspect (default: test; e.g. train_pbr)")
+    p.add_argument("--split", default="test",
+                   help="split to inspect (default: test, the dataset's default test folder, e.g. test_primesense "
+                        "for tless; or a folder: train_pbr, test_kinect)")
+    p.add_argument("--dataset-name", default=None,
+                   help="BOP dataset name (lmo, tless, ycbv, itodd, ...; default: the folder's name)")
     p.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
     p.add_argument(
         "--detections",
@@ -48,6 +52,7 @@ def run(args: argparse.Namespace) -> int:
         detections=args.detections,
         rgb_sample=max(0, args.rgb_sample),
         progress=not args.quiet and sys.stderr.isatty(),
+        dataset_name=args.dataset_name,
     )
     if args.json:
         print(json.dumps(report, indent=2))
