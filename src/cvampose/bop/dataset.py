@@ -62,7 +62,7 @@ class BopDataset:
         path = layout.camera_path(self.root, self.conventions.camera_file)
         if not path.is_file():
             present = sorted(p.name for p in self.root.glob("camera*.json"))
-            raise CvamInputError(path, None, f"camera file of dataset {self.name!r} not found"
+            raise CvamInputError(path, None, f"file not found (the camera file of dataset {self.name!r})"
                                  + (f" (present: {', '.join(present)}; --dataset-name sets the dataset)" if present else ""))
         return path
 
