@@ -349,18 +349,24 @@ def test_target_without_estimate_bop_vs_paper(ds):
     ests = gt_estimates(ds, skip={(0, 1)})  # no estimate at all for the cylinder of image 0
     bop = evaluate(ds, ests, protocol="bop")
     assert bop["AR"] == pytest.approx(5 / 6) and bop["per_object"][CYL]["AR"] == pytest.approx(0.5)
+    # paper, no detection file: only targets with a row are kept (the cylinder of image 0 is dropped); the two
+    # boxes of image 1 share that target's one estimate (the first row, box 0's GT): box recall 2/3
     paper = evaluate(ds, ests, protocol="paper")
-    assert paper["protocol"] == "paper" and paper["AR"] == 1.0 and paper["n_targets"] == 5
-    assert [r["counted"] for r in paper["targets"] if r["obj_id"] == CYL and r["im_id"] == 0] == [False]
+    assert paper["protocol"] == "paper" and paper["n_targets"] == 5
+    assert paper["AR"] == pytest.approx((2 / 3 + 1 + 1) / 3)
+    assert not [r for r in paper["targets"] if r["obj_id"] == CYL and r["im_id"] == 0]
 
 
 def test_paper_protocol_averages_per_object(ds):
     ests = gt_estimates(ds)
-    # make the first box of image 1 wrong: box recall 2/3 (bop: pooled 5/6), paper: mean of (2/3, 1, 1)
-    ests = [e if not (e.im_id == 1 and e.obj_id == BOX and e.t_m2c[0] < 0) else
-            PoseEstimate(e.scene_id, e.im_id, e.obj_id, e.score, e.R_m2c, e.t_m2c + [0, 0, 300.0], e.time) for e in ests]
-    assert evaluate(ds, ests, protocol="bop")["AR"] == pytest.approx(5 / 6)
-    assert evaluate(ds, ests, protocol="paper")["AR"] == pytest.approx((2 / 3 + 1 + 1) / 3)
+    # make the second box of image 1 the higher-scoring row: it is the target's estimate, the first box misses
+    ests = [e if not (e.im_id == 1 and e.obj_id == BOX and e.t_m2c[0] > 0) else
+            PoseEstimate(e.scene_id, e.im_id, e.obj_id, 2.0, e.R_m2c, e.t_m2c, e.time) for e in ests]
+    assert evaluate(ds, ests, protocol="bop")["AR"] == 1.0
+    paper = evaluate(ds, ests, protocol="paper")
+    assert paper["AR"] == pytest.approx((2 / 3 + 1 + 1) / 3)
+    box1 = sorted((r["gt_idx"], r["mssd"]) for r in paper["targets"] if r["im_id"] == 1 and r["obj_id"] == BOX)
+    assert box1[0][1] > 50 and box1[1][1] == pytest.approx(0.0, abs=1e-9)
 
 
 def test_recall_grows_with_the_threshold_for_a_small_shift(ds):

@@ -2,13 +2,16 @@
 
 Every command module defines ``add_parser(subparsers)`` (registering its parser with ``func=run``) and
 ``run(args) -> int``; heavy imports (torch, trimesh) happen inside ``run`` so that ``--help`` is instant.
-A :class:`~cvampose.errors.CvamInputError` becomes one line on stderr and exit code 2.
+A :class:`~cvampose.errors.CvamInputError` becomes one line on stderr and exit code 2. Notes the library logs
+(the ``cvampose`` logger, e.g. an unknown dataset name) are printed on stderr when the command has succeeded,
+so a failing command still prints exactly one line.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 import sys
 
 from cvampose import __version__
@@ -57,14 +60,33 @@ def main(argv: list[str] | None = None) -> int:
     prefer_passive_wait()  # before anything loads torch's OpenMP runtime
     parser = build_parser()
     args = parser.parse_args(argv)
+    notes = _NoteCollector()
+    logger = logging.getLogger("cvampose")
+    logger.addHandler(notes)
     try:
-        return int(args.func(args) or 0)
+        rc = int(args.func(args) or 0)
+        for msg in notes.messages:
+            print(f"cvampose {args.command}: note: {msg}", file=sys.stderr)
+        return rc
     except CvamInputError as exc:
         print(f"cvampose {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"cvampose {args.command}: interrupted", file=sys.stderr)
         return 130
+    finally:
+        logger.removeHandler(notes)
+
+
+class _NoteCollector(logging.Handler):
+    """Keeps the messages of the ``cvampose`` logger (warnings and above) until the command has finished."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.messages: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.messages.append(record.getMessage())
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import os
 import re
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
@@ -38,6 +39,35 @@ def parse_results_filename(name: str) -> tuple[str, str, str]:
     if not m:
         raise CvamInputError(name, "file name", "expected METHOD_DATASET-SPLIT.csv")
     return m.group(1), m.group(2), m.group(3)
+
+
+@dataclass(frozen=True)
+class ResultsName:
+    """The parts of a results file name as the BOP toolkit's ``parse_result_filename`` reads them:
+    ``METHOD_DATASET-SPLIT[-SPLITTYPE][_ID].csv``."""
+
+    result_name: str  # the name before the first dot: the toolkit's folder name for its scores
+    method: str
+    dataset: str
+    split: str
+    split_type: str | None
+
+    @property
+    def split_folder(self) -> str:
+        """``SPLIT_SPLITTYPE`` (``test_primesense``) or ``SPLIT``; the dataset's default type is applied later."""
+        return self.split if self.split_type is None else f"{self.split}_{self.split_type}"
+
+
+def results_name_parts(path: PathLike) -> ResultsName | None:
+    """The :class:`ResultsName` of a results file, or None where the name is not ``METHOD_DATASET-SPLIT...``."""
+    result_name = Path(path).name.split(".")[0]
+    parts = result_name.split("_")
+    if len(parts) < 2:
+        return None
+    info = parts[1].split("-")
+    if len(info) < 2 or not parts[0] or not info[0] or not info[1]:
+        return None
+    return ResultsName(result_name, parts[0], info[0], info[1], info[2] if len(info) > 2 and info[2] else None)
 
 
 def _fmt(x: float) -> str:

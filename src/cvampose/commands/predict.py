@@ -25,7 +25,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--run", required=True, help="run folder (config.json, cvae/, heads/, latents/)")
     p.add_argument("--dataset", required=True, help="BOP dataset folder")
-    p.add_argument("--split", default="test", help="split to predict (default: test)")
+    p.add_argument("--split", default="test",
+                   help="split to predict (default: test, the dataset's default test folder, e.g. test_primesense)")
+    p.add_argument("--dataset-name", default=None,
+                   help="BOP dataset name (lmo, tless, ycbv, itodd, ...; default: the folder's name); it names the CSV")
     p.add_argument("--detections", required=True, help="BOP'22 default-detection JSON")
     p.add_argument("--out", required=True,
                    help="results CSV; a folder (existing, or ending with /) gets METHOD_DATASET-SPLIT.csv inside")
@@ -38,12 +41,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def output_path(out: str, method: str, dataset_root: str | Path, split: str) -> Path:
-    """Where the CSV goes: ``OUT`` itself, or ``OUT/METHOD_DATASET-SPLIT.csv`` if OUT is a folder or ends with /."""
+def output_path(out: str, method: str, dataset_name: str, split: str) -> Path:
+    """Where the CSV goes: ``OUT`` itself, or ``OUT/METHOD_DATASET-SPLIT.csv`` if OUT is a folder or ends with /
+    (``split`` is the name's SPLIT part: ``test`` for T-LESS' test_primesense, as the BOP toolkit reads it)."""
     from cvampose.bop.results import results_filename
 
     if out.endswith(("/", "\\")) or Path(out).is_dir():
-        return Path(out) / results_filename(method, Path(dataset_root).resolve().name, split)
+        return Path(out) / results_filename(method, dataset_name, split)
     return Path(out)
 
 
@@ -57,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
     from cvampose.errors import CvamInputError
     from cvampose.predict import Predictor
 
-    dataset = BopDataset(args.dataset, split=args.split)
+    dataset = BopDataset(args.dataset, split=args.split, dataset_name=args.dataset_name)
     det_path = Path(args.detections)
     if not det_path.is_file():
         raise CvamInputError(det_path, None, "detection file not found")
@@ -69,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
             raise CvamInputError(None, "--device", f"{args.device} requested but CUDA is not available")
     predictor = Predictor.from_run(args.run, device=args.device, heads=args.heads, method=args.method)
     n_known = sum(1 for d in detections if d.obj_id in predictor.label_of)
-    out = output_path(args.out, args.method, dataset.root, args.split)
+    out = output_path(args.out, args.method, dataset.name, dataset.results_split)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         estimates = predictor.predict_many(dataset, detections, progress=not args.quiet,

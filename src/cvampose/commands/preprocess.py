@@ -27,6 +27,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("dataset", metavar="DATASET", help="BOP dataset folder (with camera.json, models/, SPLIT/)")
     p.add_argument("--split", default="train_pbr", help="split folder to crop (default: train_pbr)")
+    p.add_argument("--dataset-name", default=None,
+                   help="BOP dataset name (lmo, tless, ycbv, itodd, ...; default: the folder's name)")
     p.add_argument("--out", required=True, metavar="STORE", help="store folder (gets train/, val/ or test/)")
     p.add_argument("--objects", default=None, help="comma-separated obj ids (label order = sorted); default: all")
     p.add_argument("--size", type=int, default=128, help="crop side in px (default: 128)")
@@ -84,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
     )
     objects = _parse_objects(args.objects)
     common = dict(objects=objects, config=config, workers=args.workers, progress=not args.quiet,
-                  overwrite=args.overwrite)
+                  overwrite=args.overwrite, dataset_name=args.dataset_name)
     if args.detections is not None:
         man = preprocess_test(args.dataset, args.split, args.detections, args.out, **common)
         summary = {"test": {k: man[k] for k in ("count", "per_object", "misses", "skipped")}}

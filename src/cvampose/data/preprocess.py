@@ -121,17 +121,21 @@ def preprocess_gt(
     workers: int | None = None,
     progress: bool = True,
     overwrite: bool = False,
+    dataset_name: str | None = None,
 ) -> dict[str, dict]:
     """Crop every GT instance (visib_fract >= visib_min) of ``split`` into ``OUT/train`` and ``OUT/val``.
 
     Returns ``{"train": manifest, "val": manifest}``. Boxes are ``bbox_visib``; targets are clean renders.
+    ``split`` and ``dataset_name`` resolve as in :class:`~cvampose.bop.dataset.BopDataset` (grey images become
+    three channels; K per image from ``scene_camera.json``).
     """
     from cvampose import __version__
     from cvampose.bop.dataset import BopDataset
 
     config = config or PreprocessConfig()
     config.validate()
-    dataset = BopDataset(dataset_root, split=split)
+    dataset = BopDataset(dataset_root, split=split, dataset_name=dataset_name)
+    split = dataset.split
     objects = _select_objects(dataset, objects)
     out = Path(out)
     settings = _settings(dataset, split, objects, config, extra={})
@@ -168,6 +172,7 @@ def preprocess_test(
     workers: int | None = None,
     progress: bool = True,
     overwrite: bool = False,
+    dataset_name: str | None = None,
 ) -> dict:
     """Crop, for every target of ``test_targets_bop19.json``, that object's best detections (up to
     ``inst_count``, score >= score_min) into ``OUT/test``; targets without one are misses
@@ -178,7 +183,8 @@ def preprocess_test(
 
     config = config or PreprocessConfig()
     config.validate()
-    dataset = BopDataset(dataset_root, split=split)
+    dataset = BopDataset(dataset_root, split=split, dataset_name=dataset_name)
+    split = dataset.split
     objects = _select_objects(dataset, objects)
     detections = Path(detections)
     out = Path(out)
@@ -447,7 +453,8 @@ def project_centre(K: np.ndarray, t_m2c: np.ndarray) -> np.ndarray:
 _W: dict[str, Any] = {}
 
 
-def _init_worker(dataset_root: str, split: str, slot_paths: dict, config: dict, with_targets: bool) -> None:
+def _init_worker(dataset_root: str, split: str, name: str, slot_paths: dict, config: dict,
+                 with_targets: bool) -> None:
     """Per-process state: the store memmaps (r+), crop settings and a lazy RenderModel cache."""
     try:
         import cv2
@@ -456,7 +463,7 @@ def _init_worker(dataset_root: str, split: str, slot_paths: dict, config: dict, 
     except ImportError:  # pragma: no cover
         pass
     _W.clear()
-    _W["root"], _W["split"] = dataset_root, split
+    _W["root"], _W["split"], _W["name"] = dataset_root, split, name
     _W["config"] = config
     _W["with_targets"] = with_targets
     _W["slots"] = {s: open_slots(Path(i), None if t is None else Path(t)) for s, (i, t) in slot_paths.items()}
@@ -471,7 +478,7 @@ def _render_model(obj_id: int):
         from cvampose.render.raycast import RenderModel
 
         if _W["dataset"] is None:
-            _W["dataset"] = BopDataset(_W["root"], split=_W["split"])
+            _W["dataset"] = BopDataset(_W["root"], split=_W["split"], dataset_name=_W["name"])
         models[obj_id] = RenderModel(_W["dataset"].load_model(obj_id))
     return models[obj_id]
 
@@ -563,7 +570,7 @@ def _execute(plan: _Plan, dataset, out: Path, config: PreprocessConfig, workers:
         slot_paths[s] = (str(i), None if t is None else str(t))
     keep = {s: np.zeros(len(plan.rows[s]["obj_id"]), dtype=bool) for s in plan.splits}
     failed: dict[str, Counter] = {s: Counter() for s in plan.splits}
-    init_args = (str(dataset.root), dataset.split, slot_paths, asdict(config), with_targets)
+    init_args = (str(dataset.root), dataset.split, dataset.name, slot_paths, asdict(config), with_targets)
     total = sum(len(t[3]) for t in plan.tasks)
     n_workers = _n_workers(workers, len(plan.tasks))
     bar = tqdm(total=total, unit="crop", desc=f"preprocess {dataset.split}", disable=not progress, file=sys.stderr)

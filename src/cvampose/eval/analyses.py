@@ -81,7 +81,7 @@ def per_target_records(dataset: Any, estimates: Sequence[Any], progress: bool = 
     per_image: dict[tuple[int, int], dict[int, int]] = {}
     for tg in targets:
         per_image.setdefault((tg.scene_id, tg.im_id), {})[tg.obj_id] = tg.inst_count
-    width = dataset.camera.width
+    width = dataset.image_size[0]
     syms: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     pts: dict[int, np.ndarray] = {}
     records: list[dict] = []
@@ -136,7 +136,7 @@ def records_from_eval(eval_result: dict, dataset: Any = None, estimates: Sequenc
     if width is None:
         if dataset is None:
             return None
-        width = dataset.camera.width
+        width = dataset.image_size[0]
     records = []
     for t in targets:
         scene, im, obj = int(t["scene_id"]), int(t["im_id"]), int(t["obj_id"])

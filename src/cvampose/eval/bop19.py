@@ -16,8 +16,9 @@ What the toolkit does, and so what this module does:
    (:mod:`cvampose.eval.matching`); recall = matched targets / all targets, pooled over the dataset.
 6. AR_VSD / AR_MSSD / AR_MSPD = mean recall over their settings; AR = mean of the three.
 
-``protocol="paper"`` (the CVAM-Pose authors' published script) instead drops the targets of every
-(scene, image, object) that received no estimate at all, and averages recall per object, then over objects.
+``protocol="paper"`` is the CVAM-Pose authors' published protocol instead (:mod:`cvampose.eval.paper`:
+detections scoring > 0.9 decide the targets, VSD on the ten diagonal settings, recall per object, then the
+mean over objects).
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from cvampose.bop.records import PoseEstimate, TestTarget
+from cvampose.bop.records import Detection, PoseEstimate, TestTarget
 from cvampose.errors import CvamInputError
 from cvampose.eval import pose_error as pe
 from cvampose.eval.matching import assign_unthresholded, greedy_match, valid_gt_mask
@@ -78,7 +79,7 @@ class _ErrorContext:
         if obj_id not in self._objects:
             from cvampose.bop.symmetries import symmetry_transforms
 
-            info = self.dataset.models_info.get(obj_id)
+            info = self.dataset.eval_models_info.get(obj_id)
             if info is None:
                 raise CvamInputError(self.dataset.root, f"models_info obj_id {obj_id}", "object not in models_info.json")
             model = self.dataset.load_model(obj_id, eval=True)
@@ -102,11 +103,11 @@ class _ErrorContext:
 _CONTEXT: _ErrorContext | None = None
 
 
-def _init_worker(root: str, split: str, vsd_delta: float, max_sym_disc_step: float) -> None:
+def _init_worker(root: str, split: str, name: str, vsd_delta: float, max_sym_disc_step: float) -> None:
     global _CONTEXT
     from cvampose.bop.dataset import BopDataset
 
-    _CONTEXT = _ErrorContext(BopDataset(root, split=split), vsd_delta, max_sym_disc_step)
+    _CONTEXT = _ErrorContext(BopDataset(root, split=split, dataset_name=name), vsd_delta, max_sym_disc_step)
 
 
 def _worker_run(job: _ImageJob) -> dict:
@@ -289,8 +290,9 @@ def evaluate_bop19(
     *,
     targets: Sequence[TestTarget] | None = None,
     targets_filename: str = "test_targets_bop19.json",
-    vsd_delta: float = pe.VSD_DELTA,
+    vsd_delta: float | None = None,
     max_sym_disc_step: float = 0.01,
+    detections: Sequence[Detection] | None = None,
 ) -> dict:
     """Evaluate pose estimates on a BOP dataset split as ``eval_bop19_pose.py`` does (or the paper's way).
 
@@ -300,11 +302,21 @@ def evaluate_bop19(
     ``recalls`` (per setting) and ``targets``: one record per target instance with the estimate attached by
     greedy matching on MSPD without threshold and its errors (``vsd`` list over tau, ``mssd`` mm, ``mspd``
     px; null without estimate). Work is spread over ``workers`` processes (default min(cpu, 4)).
+    The dataset's conventions give the VSD δ (``vsd_delta`` overrides it; ITODD 5 mm, else 15 mm), the image
+    width the MSPD thresholds scale with, and the models (``models_eval/``) and diameters
+    (``models_eval/models_info.json``). ``detections`` (BOP'22 records) are used by the paper protocol only.
     """
+    if vsd_delta is None:
+        vsd_delta = float(getattr(dataset, "vsd_delta", pe.VSD_DELTA))
     if protocol not in PROTOCOLS:
         raise CvamInputError(None, "protocol", f"unknown protocol {protocol!r}; choose one of {', '.join(PROTOCOLS)}")
     if targets is None:
         targets = dataset.test_targets(targets_filename)
+    if protocol == "paper":
+        from cvampose.eval.paper import evaluate_paper
+
+        return evaluate_paper(dataset, estimates, targets, detections, vsd_delta=vsd_delta,
+                              max_sym_disc_step=max_sym_disc_step, progress=progress)
     targets_org = _organize_targets(targets)
     jobs, n_kept = _build_jobs(targets_org, estimates)
     if workers is None:
@@ -312,9 +324,9 @@ def evaluate_bop19(
     workers = max(1, min(int(workers), len(jobs) or 1))
     results = _run_jobs(dataset, jobs, workers, progress, vsd_delta, max_sym_disc_step)
 
-    width = int(dataset.camera.width)
+    width = int(dataset.image_size[0])
     thresholds = _thresholds()
-    diameters = {int(k): float(v.diameter) for k, v in dataset.models_info.items()}
+    diameters = {int(k): float(v.diameter) for k, v in dataset.eval_models_info.items()}
     obj_tp: dict[int, np.ndarray] = {}
     obj_n: dict[int, int] = {}
     records: list[dict] = []
@@ -332,16 +344,13 @@ def evaluate_bop19(
             if n_valid == 0:
                 continue
             has_est = len(group.est_index) > 0
-            counted = protocol == "bop" or has_est
             tp = obj_tp.setdefault(group.obj_id, np.zeros(len(thresholds)))
-            if counted:
-                obj_n[group.obj_id] = obj_n.get(group.obj_id, 0) + n_valid
+            obj_n[group.obj_id] = obj_n.get(group.obj_id, 0) + n_valid
             assigned = np.full(len(gt_idx), -1)
             if has_est:
                 errs = _settings_errors(gerr, diameters[group.obj_id], width)
                 gt_est = greedy_match(errs, thresholds, group.score, g_valid)
-                if counted:
-                    tp += (gt_est[:, g_valid] >= 0).sum(axis=1)
+                tp += (gt_est[:, g_valid] >= 0).sum(axis=1)
                 assigned = assign_unthresholded(gerr["mspd"], group.score, g_valid)
             for j, g in enumerate(gt_idx):
                 if not g_valid[j]:
@@ -350,7 +359,7 @@ def evaluate_bop19(
                 t_gt = res["gt_t"][g]
                 rec = {
                     "scene_id": job.scene_id, "im_id": job.im_id, "obj_id": group.obj_id, "gt_idx": int(g),
-                    "visib_fract": float(res["gt_visib"][g]), "counted": bool(counted),
+                    "visib_fract": float(res["gt_visib"][g]), "counted": True,
                     "est_index": None, "score": None, "vsd": None, "mssd": None, "mspd": None,
                     "t_gt": [float(x) for x in t_gt], "t_est": None,
                     "centre_gt": _project(K, t_gt), "centre_est": None,
@@ -376,16 +385,9 @@ def evaluate_bop19(
         if obj_n[obj_id] > 0:
             per_object[obj_id] = _ar_from_recalls(obj_tp[obj_id] / obj_n[obj_id])
             per_object[obj_id]["n_targets"] = obj_n[obj_id]
-    if protocol == "bop":
-        total_tp = sum(obj_tp.values()) if obj_tp else np.zeros(len(thresholds))
-        recalls = total_tp / n_targets if n_targets else np.zeros(len(thresholds))
-        scores = _ar_from_recalls(np.asarray(recalls, dtype=np.float64))
-    else:
-        objs = [o for o in obj_n if obj_n[o] > 0]
-        recalls = (
-            np.mean([obj_tp[o] / obj_n[o] for o in objs], axis=0) if objs else np.zeros(len(thresholds))
-        )
-        scores = _ar_from_recalls(recalls)
+    total_tp = sum(obj_tp.values()) if obj_tp else np.zeros(len(thresholds))
+    recalls = total_tp / n_targets if n_targets else np.zeros(len(thresholds))
+    scores = _ar_from_recalls(np.asarray(recalls, dtype=np.float64))
     return {
         **scores,
         "per_object": per_object,
@@ -418,7 +420,7 @@ def _run_jobs(dataset, jobs: list[_ImageJob], workers: int, progress: bool, vsd_
     method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
     mp = multiprocessing.get_context(method)
     chunk = max(1, min(8, len(jobs) // (4 * workers)))
-    with mp.Pool(workers, initializer=_init_worker, initargs=(str(dataset.root), str(dataset.split), vsd_delta, step)) as pool:
+    with mp.Pool(workers, initializer=_init_worker, initargs=(str(dataset.root), str(dataset.split), dataset.name, vsd_delta, step)) as pool:
         return list(tqdm(pool.imap(_worker_run, jobs, chunksize=chunk), **bar))
 
 
@@ -439,7 +441,8 @@ def format_table(result: dict) -> str:
     note = (
         "protocol: bop (BOP toolkit: misses count, recall pooled over all targets)"
         if result["protocol"] == "bop"
-        else "protocol: paper (targets without any estimate dropped; recall averaged per object, then over objects)"
+        else "protocol: paper (the authors' scripts: targets with a detection scoring > 0.9, VSD on the ten "
+        "diagonal settings, recall per object, then over objects)"
     )
     lines.append(f"{result['n_estimates']} estimates evaluated; {note}")
     return "\n".join(lines)
