@@ -369,6 +369,93 @@ def test_paper_protocol_averages_per_object(ds):
     assert box1[0][1] > 50 and box1[1][1] == pytest.approx(0.0, abs=1e-9)
 
 
+# ---------------------------------------------------------------------------------- the paper's protocol
+
+def _paper_case(ds):
+    """A hand-made case: detections (scores around 0.9, file order), rows (ties, duplicates, a miss)."""
+    from cvampose.bop.records import Detection
+
+    box = np.array([10.0, 10.0, 40.0, 40.0])
+    det = lambda im, obj, score: Detection(2, im, obj, score, box, 0.01)  # noqa: E731
+    detections = [det(0, BOX, 0.95), det(0, CYL, 0.9), det(0, CYL, 0.5),  # the cylinder: none > 0.9, dropped
+                  det(0, EGG, 0.3), det(0, EGG, 0.99), det(1, BOX, 0.92), det(1, CYL, 0.97),  # (1, CYL): no row
+                  det(1, EGG, 0.99)]  # not a target
+    gt = {(im, g): (o, R, t) for im, insts in SCENE.items() for g, (o, R, t) in enumerate(insts)}
+    row = lambda im, g, score, R=None, t=None: PoseEstimate(  # noqa: E731
+        2, im, gt[(im, g)][0], score, gt[(im, g)][1] if R is None else R, gt[(im, g)][2] if t is None else t, 0.5)
+    R0, t0 = gt[(0, 0)][1], gt[(0, 0)][2]
+    shifted = t0 + [4.0, 0.0, 14.0]
+    flip = np.diag([-1.0, -1.0, 1.0])  # the eggbox's symmetry: as good as its GT
+    rows = [row(0, 0, 0.6, t=shifted), row(0, 0, 0.6, t=t0 + [0, 0, 200.0]), row(0, 0, 0.1),  # tie: earliest
+            row(0, 1, 1.0), row(0, 2, 1.0, R=gt[(0, 2)][1] @ flip), row(1, 0, 1.0), row(1, 3, 1.0)]
+    return detections, rows, (R0, shifted)
+
+
+def test_paper_protocol_on_a_hand_made_case(ds):
+    """Computed by hand from the three errors: VSD on the diagonal (tau_i, th_i), per-object mean."""
+    detections, rows, (R0, shifted) = _paper_case(ds)
+    th = np.asarray(pe.VSD_THRESHOLDS)
+    D = ds.models_info[BOX].diameter
+    pts, R_s, t_s, _ = obj_data(ds, BOX)
+    model = _render_model(ds, BOX)
+    # box, image 0: the shifted estimate (the earliest of the two 0.6 rows)
+    v_a = pe.vsd(R0, shifted, R0, SCENE[0][0][2], _depth(ds, 0), K, 15.0, pe.VSD_TAUS, D, model)
+    m_a = pe.mssd(R0, shifted, R0, SCENE[0][0][2], pts, R_s, t_s)
+    p_a = pe.mspd(R0, shifted, R0, SCENE[0][0][2], K, pts, R_s, t_s)
+    # box, image 1: one estimate (box 0's GT) for both GT boxes: box 0 exact, box 1 far off
+    (_, R1, t1), (_, R2, t2) = SCENE[1][0], SCENE[1][1]
+    v_c = pe.vsd(R1, t1, R2, t2, _depth(ds, 1), K, 15.0, pe.VSD_TAUS, D, model)
+    m_c = pe.mssd(R1, t1, R2, t2, pts, R_s, t_s)
+    p_c = pe.mspd(R1, t1, R2, t2, K, pts, R_s, t_s)
+    diag = lambda v: np.mean(v < th)  # noqa: E731
+    below = lambda e, ths: np.mean(e < np.asarray(ths))  # noqa: E731
+    box_vsd = (diag(v_a) + 1.0 + diag(v_c)) / 3
+    box_mssd = (below(m_a, np.asarray(pe.MSSD_THRESHOLDS) * D) + 1.0 + below(m_c, np.asarray(pe.MSSD_THRESHOLDS) * D)) / 3
+    ths_px = np.asarray(pe.MSPD_THRESHOLDS) * W / 640
+    box_mspd = (below(p_a, ths_px) + 1.0 + below(p_c, ths_px)) / 3
+    # objects: box (3 samples), eggbox (1, exact), cylinder (image 1 only: a detection but no row, a miss)
+    want = {"AR_VSD": (box_vsd + 1 + 0) / 3, "AR_MSSD": (box_mssd + 1 + 0) / 3, "AR_MSPD": (box_mspd + 1 + 0) / 3}
+    res = evaluate(ds, rows, protocol="paper", detections=detections)
+    for k, v in want.items():
+        assert res[k] == pytest.approx(v, abs=1e-12), k
+    assert res["AR"] == pytest.approx(sum(want.values()) / 3, abs=1e-12)
+    assert res["n_targets"] == 5 and res["per_object"][CYL]["AR"] == 0.0
+    assert diag(v_a) == 0.7 and np.mean(v_a[:, None] < th[None, :]) < 0.5  # the grid would give less
+    assert 0 < m_a < 0.5 * D and m_c > 0.5 * D
+
+
+def test_paper_protocol_rules_for_unmet_cases(ds):
+    detections, rows, _ = _paper_case(ds)
+    res = evaluate(ds, rows, protocol="paper", detections=detections)
+    recs = {(r["im_id"], r["obj_id"], r["gt_idx"]): r for r in res["targets"]}
+    assert set(recs) == {(0, BOX, 0), (0, EGG, 2), (1, BOX, 0), (1, BOX, 1), (1, CYL, 2)}
+    assert recs[(0, BOX, 0)]["est_index"] == 0  # highest score, earliest on ties
+    assert recs[(1, BOX, 0)]["est_index"] == recs[(1, BOX, 1)]["est_index"] == 5  # both boxes, one estimate
+    assert recs[(1, CYL, 2)]["est_index"] is None  # kept, no row: a miss in the denominator
+    # no object without a kept target is averaged in: drop every cylinder detection
+    res = evaluate(ds, rows, protocol="paper", detections=[d for d in detections if d.obj_id != CYL])
+    assert CYL not in res["per_object"] and res["AR"] > 0.5
+
+
+def test_cli_paper_protocol_with_detections(ds, dataset_root, tmp_path, capsys):
+    from cvampose.bop.detections import write_detections
+    from cvampose.bop.results import write_results_csv
+
+    detections, rows, _ = _paper_case(ds)
+    det, csv, out = tmp_path / "det.json", tmp_path / "hand_synth-test.csv", tmp_path / "eval.json"
+    write_detections(det, detections)
+    write_results_csv(csv, rows)
+    argv = ["evaluate", str(dataset_root), str(csv), "--quiet", "--protocol", "paper", "--detections", str(det),
+            "--out", str(out), "--workers", "1"]
+    assert cli.main(argv) == 0
+    data = json.loads(out.read_text())
+    assert data["AR"] == pytest.approx(evaluate(ds, rows, protocol="paper", detections=detections)["AR"])
+    det.write_text('[{"scene_id": 2, "image_id": 0, "category_id": 1, "score": "high", "bbox": [0, 0, 1, 1]}]')
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(det) in err[0] and "score" in err[0]
+
+
 def test_recall_grows_with_the_threshold_for_a_small_shift(ds):
     ests = [PoseEstimate(e.scene_id, e.im_id, e.obj_id, e.score, e.R_m2c, e.t_m2c + [4.0, 0, 0], e.time) for e in gt_estimates(ds)]
     res = evaluate(ds, ests)

@@ -45,11 +45,11 @@ class BopDataset:
                                  "file not found (nor models_eval/models_info.json)")
         self.models_info_path = info_path
         self.models_info: dict[int, ObjectInfo] = files.read_models_info(info_path)
-        split_dir = layout.split_dir(self.root, split)
+        split_dir = layout.split_dir(self.root, self.split)
         if not split_dir.is_dir():
             present = sorted(p.name for p in self.root.iterdir() if p.is_dir())
             raise CvamInputError(split_dir, None, f"split folder not found (folders here: {', '.join(present)})")
-        self.scene_ids: list[int] = layout.list_scene_ids(self.root, split)
+        self.scene_ids: list[int] = layout.list_scene_ids(self.root, self.split)
         self._cameras: dict[int, dict[int, SceneCamera]] = {}
         self._gts: dict[int, dict[int, list[GtPose]] | None] = {}
         self._gt_infos: dict[int, dict[int, list[GtInfo]] | None] = {}

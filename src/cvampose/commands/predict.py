@@ -36,6 +36,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="cvam: the regression heads (default); lut: the AAE-style nearest-code baseline")
     p.add_argument("--heads", default="heads", help="heads folder inside the run (default: heads)")
     p.add_argument("--score-min", type=float, default=None, help="drop detections scoring below this")
+    p.add_argument("--protocol", choices=("bop", "paper"), default="bop",
+                   help="bop: every detection (default); paper: per target of test_targets_bop19.json only the "
+                        "first detection in file order with score > 0.9, as the authors' detection_bop.py")
     p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 ... (default: cuda if available)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -66,6 +69,10 @@ def run(args: argparse.Namespace) -> int:
     if not det_path.is_file():
         raise CvamInputError(det_path, None, "detection file not found")
     detections = read_detections(det_path, known_obj_ids=dataset.obj_ids)
+    if args.protocol == "paper":
+        from cvampose.eval.paper import first_confident_detections
+
+        detections = [detections[i] for i in sorted(first_confident_detections(detections, dataset.test_targets()).values())]
     if args.device is not None and args.device.startswith("cuda"):
         import torch
 
