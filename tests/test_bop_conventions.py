@@ -26,7 +26,7 @@ from test_predict_cli import make_run
 TOOLKIT = {
     "tless": (0.1526190476190476, 0.48809523809523814, 0.5142857142857143, 0.38500000000000006),
     "ycbv": (0.1492857142857143, 0.48809523809523814, 0.4738095238095238, 0.37039682539682534),
-    "itodd": None,
+    "itodd": (0.15547619047619046, 0.48809523809523814, 0.6928571428571428, 0.4454761904761904),
 }
 
 
@@ -145,3 +145,21 @@ def test_results_name_must_match_the_dataset(shaped_datasets, tmp_path, capsys):
     assert cli.main(["evaluate", str(other), str(csv), "--quiet", "--workers", "1", "--out", str(out)]) == 0
     r = json.loads(out.read_text())
     assert r["dataset_name"] == "tless" and r["split"] == "test_primesense" and r["settings"]["image_width"] == 720
+
+
+@pytest.mark.parametrize("kind", ["tless", "itodd"])
+def test_preprocess_crops_the_default_test_folder(shaped_datasets, kind, tmp_path, capsys):
+    import numpy as np
+
+    root = shaped_datasets[kind]
+    store = tmp_path / "store"
+    argv = ["preprocess", str(root), "--split", "test", "--detections",
+            str(root / "detections" / "synth-detector_test.json"), "--out", str(store), "--size", "16",
+            "--workers", "1", "--quiet"]
+    assert cli.main(argv) == 0
+    man = json.loads((store / "test" / "manifest.json").read_text())
+    assert man["source"]["split"] == ("test_primesense" if kind == "tless" else "test") and man["count"] > 30
+    x = np.load(store / "test" / "inputs.npy")
+    assert x.shape[1:] == (16, 16, 3) and x.max() > 0
+    if kind == "itodd":  # grey images become three equal channels
+        assert np.array_equal(x[..., 0], x[..., 1]) and np.array_equal(x[..., 0], x[..., 2])

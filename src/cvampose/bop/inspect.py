@@ -57,33 +57,14 @@ def default_detection_files(root: PathLike) -> list[Path]:
     return [Path(p) for p in sorted(glob.glob(str(layout.detections_dir(root) / "*.json")))]
 
 
-def inspect_dataset(
-    root: PathLike,
-    split: str = "test",
-    detections: PathLike | list[PathLike] | None = None,
-    rgb_sample: int = 5,
-    progress: bool = False,
-    dataset_name: str | None = None,
-) -> dict:
-    """Validate and summarise split ``split`` of the BOP folder ``root``; returns a JSON-ready dict.
-
-    Keys: ``objects`` (ids), ``object_info``, ``scenes``, ``n_images``, ``n_instances``,
-    ``instances_per_object`` (str obj_id -> count), ``visib_hist`` (10 bins over [0, 1]), ``targets``,
-    ``detections``, ``problems`` (first MAX_PROBLEMS of ``n_problems``, each {path, field, problem}), ``ok``.
-    ``detections`` overrides the default ``ROOT/detections/*.json``. ``split`` resolves as in
-    :class:`BopDataset` (``test`` -> ``test_primesense`` on T-LESS); ``dataset_name`` overrides the folder's name.
-    """
-    ds = BopDataset(root, split, dataset_name=dataset_name)  # missing camera / models_info / split: CvamInputError
-    split = ds.split
-    problems = _Problems()
-    known = set(ds.obj_ids)
+def _header(ds: BopDataset) -> dict[str, Any]:
+    """The part of the report that needs no scene: dataset, conventions, camera, objects."""
     cam = ds.camera
-
-    report: dict[str, Any] = {
+    return {
         "dataset": str(ds.root),
         "dataset_name": ds.name,
         "known_dataset": ds.conventions.known,
-        "split": split,
+        "split": ds.split,
         "conventions": {
             "camera_file": ds.conventions.camera_file,
             "image_size": list(ds.image_size),
@@ -113,6 +94,30 @@ def inspect_dataset(
             for i, o in sorted(ds.models_info.items())
         },
     }
+
+
+def inspect_dataset(
+    root: PathLike,
+    split: str = "test",
+    detections: PathLike | list[PathLike] | None = None,
+    rgb_sample: int = 5,
+    progress: bool = False,
+    dataset_name: str | None = None,
+) -> dict:
+    """Validate and summarise split ``split`` of the BOP folder ``root``; returns a JSON-ready dict.
+
+    Keys: ``objects`` (ids), ``object_info``, ``scenes``, ``n_images``, ``n_instances``,
+    ``instances_per_object`` (str obj_id -> count), ``visib_hist`` (10 bins over [0, 1]), ``targets``,
+    ``detections``, ``problems`` (first MAX_PROBLEMS of ``n_problems``, each {path, field, problem}), ``ok``.
+    ``detections`` overrides the default ``ROOT/detections/*.json``. ``split`` resolves as in
+    :class:`BopDataset` (``test`` -> ``test_primesense`` on T-LESS); ``dataset_name`` overrides the folder's name.
+    """
+    ds = BopDataset(root, split, dataset_name=dataset_name)  # missing camera / models_info / split: CvamInputError
+    split = ds.split
+    problems = _Problems()
+    known = set(ds.obj_ids)
+
+    report = _header(ds)
 
     # -- scenes ------------------------------------------------------------------------------------
     images: set[tuple[int, int]] = set()

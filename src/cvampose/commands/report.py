@@ -20,7 +20,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("run", help="run folder")
     p.add_argument("--dataset", default=None, help="BOP dataset folder (default: the crop store's source dataset)")
-    p.add_argument("--split", default="test", help="evaluated split (default: test)")
+    p.add_argument("--split", default="test",
+                   help="evaluated split (default: test, the dataset's default test folder, e.g. test_primesense)")
+    p.add_argument("--dataset-name", default=None,
+                   help="BOP dataset name (lmo, tless, ycbv, itodd, ...; default: the folder's name)")
     p.add_argument("--out", default=None, help="output folder (default: RUN/report)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -29,6 +32,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from cvampose.eval.report import build_report
 
-    md = build_report(args.run, dataset=args.dataset, out_dir=args.out, split=args.split, progress=not args.quiet)
+    md = build_report(args.run, dataset=args.dataset, out_dir=args.out, split=args.split,
+                      dataset_name=args.dataset_name, progress=not args.quiet)
     print(f"report: {md}")
     return 0

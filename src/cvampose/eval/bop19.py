@@ -281,6 +281,34 @@ def _none_if_not_finite(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 
 
+def _target_record(ctx: _ErrorContext, job: _ImageJob, res: dict, group: _Group, gerr: dict, j: int, e: int) -> dict:
+    """The record of valid GT ``gerr["gt_idx"][j]``: its pose and, if estimate ``e`` >= 0 is assigned to it
+    (greedy on MSPD without threshold), that estimate's errors."""
+    g = gerr["gt_idx"][j]
+    K, t_gt = res["K"], res["gt_t"][g]
+    rec = {
+        "scene_id": job.scene_id, "im_id": job.im_id, "obj_id": group.obj_id, "gt_idx": int(g),
+        "visib_fract": float(res["gt_visib"][g]), "counted": True,
+        "est_index": None, "score": None, "vsd": None, "mssd": None, "mspd": None,
+        "t_gt": [float(x) for x in t_gt], "t_est": None, "centre_gt": _project(K, t_gt), "centre_est": None,
+    }
+    if e < 0:
+        return rec
+    t_e = group.t[e]
+    mssd_val = float(gerr["mssd"][e, j])
+    if not math.isfinite(mssd_val) and np.all(np.isfinite(t_e)) and np.all(np.isfinite(group.R[e])):
+        # The toolkit's shortcut said "inf"; the record keeps the real (>= diameter) distance.
+        pts, R_syms, t_syms, _ = ctx.object(group.obj_id)
+        mssd_val = pe.mssd(group.R[e], t_e, res["gt_R"][g], t_gt, pts, R_syms, t_syms)
+    rec.update(
+        est_index=int(group.est_index[e]), score=float(group.score[e]),
+        vsd=[float(x) for x in gerr["vsd"][e, j]], mssd=_none_if_not_finite(mssd_val),
+        mspd=_none_if_not_finite(float(gerr["mspd"][e, j])),
+        t_est=[float(x) for x in t_e], centre_est=_project(K, t_e),
+    )
+    return rec
+
+
 def evaluate_bop19(
     dataset,
     estimates: Sequence[PoseEstimate],
@@ -334,51 +362,31 @@ def evaluate_bop19(
     for job, res in zip(jobs, results):
         inst_counts = {g.obj_id: g.inst_count for g in job.groups}
         valid = valid_gt_mask(res["gt_obj_ids"], res["gt_visib"], inst_counts)
-        K = res["K"]
         for group, gerr in zip(job.groups, res["groups"]):
             gt_idx = gerr["gt_idx"]
-            if not gt_idx:
-                continue
-            g_valid = valid[gt_idx]
+            g_valid = valid[gt_idx] if gt_idx else np.zeros(0, dtype=bool)
             n_valid = int(g_valid.sum())
             if n_valid == 0:
                 continue
-            has_est = len(group.est_index) > 0
             tp = obj_tp.setdefault(group.obj_id, np.zeros(len(thresholds)))
             obj_n[group.obj_id] = obj_n.get(group.obj_id, 0) + n_valid
             assigned = np.full(len(gt_idx), -1)
-            if has_est:
+            if len(group.est_index) > 0:
                 errs = _settings_errors(gerr, diameters[group.obj_id], width)
                 gt_est = greedy_match(errs, thresholds, group.score, g_valid)
                 tp += (gt_est[:, g_valid] >= 0).sum(axis=1)
                 assigned = assign_unthresholded(gerr["mspd"], group.score, g_valid)
-            for j, g in enumerate(gt_idx):
-                if not g_valid[j]:
-                    continue
-                e = int(assigned[j])
-                t_gt = res["gt_t"][g]
-                rec = {
-                    "scene_id": job.scene_id, "im_id": job.im_id, "obj_id": group.obj_id, "gt_idx": int(g),
-                    "visib_fract": float(res["gt_visib"][g]), "counted": True,
-                    "est_index": None, "score": None, "vsd": None, "mssd": None, "mspd": None,
-                    "t_gt": [float(x) for x in t_gt], "t_est": None,
-                    "centre_gt": _project(K, t_gt), "centre_est": None,
-                }
-                if e >= 0:
-                    t_e = group.t[e]
-                    mssd_val = float(gerr["mssd"][e, j])
-                    if not math.isfinite(mssd_val) and np.all(np.isfinite(t_e)) and np.all(np.isfinite(group.R[e])):
-                        # The toolkit's shortcut said "inf"; the record keeps the real (>= diameter) distance.
-                        pts, R_syms, t_syms, _ = rec_ctx.object(group.obj_id)
-                        mssd_val = pe.mssd(group.R[e], t_e, res["gt_R"][g], t_gt, pts, R_syms, t_syms)
-                    rec.update(
-                        est_index=int(group.est_index[e]), score=float(group.score[e]),
-                        vsd=[float(x) for x in gerr["vsd"][e, j]], mssd=_none_if_not_finite(mssd_val),
-                        mspd=_none_if_not_finite(float(gerr["mspd"][e, j])),
-                        t_est=[float(x) for x in t_e], centre_est=_project(K, t_e),
-                    )
-                records.append(rec)
+            records += [_target_record(rec_ctx, job, res, group, gerr, j, int(assigned[j]))
+                        for j in range(len(gt_idx)) if g_valid[j]]
 
+    return _bop_result(obj_tp, obj_n, records, n_kept, len(estimates), protocol, vsd_delta, width,
+                       max_sym_disc_step)
+
+
+def _bop_result(obj_tp: dict, obj_n: dict, records: list[dict], n_kept: int, n_total: int, protocol: str,
+                vsd_delta: float, width: int, max_sym_disc_step: float) -> dict:
+    """The result dict of :func:`evaluate_bop19` from the true positives and target counts per object."""
+    thresholds = _thresholds()
     n_targets = int(sum(obj_n.values()))
     per_object = {}
     for obj_id in sorted(obj_n):
@@ -393,7 +401,7 @@ def evaluate_bop19(
         "per_object": per_object,
         "n_targets": n_targets,
         "n_estimates": int(n_kept),
-        "n_estimates_total": len(estimates),
+        "n_estimates_total": n_total,
         "protocol": protocol,
         "recalls": {
             "vsd": np.asarray(recalls[:N_VSD]).reshape(len(pe.VSD_TAUS), len(pe.VSD_THRESHOLDS)).tolist(),

@@ -117,6 +117,7 @@ def build_report(
     dataset: str | Path | None = None,
     out_dir: str | Path | None = None,
     split: str = "test",
+    dataset_name: str | None = None,
     n_recon: int = 6,
     n_overlays: int = 3,
     progress: bool = True,
@@ -143,7 +144,7 @@ def build_report(
     if ds_root is not None:
         from cvampose.bop.dataset import BopDataset
 
-        ds = _section(page, f"dataset `{ds_root}`", BopDataset, ds_root, split)
+        ds = _section(page, f"dataset `{ds_root}`", BopDataset, ds_root, split, dataset_name)
     summary["dataset"] = str(ds_root) if ds_root else None
 
     # --- evaluations ----------------------------------------------------------------------------------
