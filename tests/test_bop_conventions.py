@@ -163,3 +163,22 @@ def test_preprocess_crops_the_default_test_folder(shaped_datasets, kind, tmp_pat
     assert x.shape[1:] == (16, 16, 3) and x.max() > 0
     if kind == "itodd":  # grey images become three equal channels
         assert np.array_equal(x[..., 0], x[..., 1]) and np.array_equal(x[..., 0], x[..., 2])
+
+
+def test_predict_paper_protocol_keeps_the_first_confident_detection(shaped_datasets, tmp_path):
+    from cvampose.bop.detections import read_detections
+    from cvampose.bop.results import read_results_csv
+    from cvampose.eval.paper import first_confident_detections
+
+    root = shaped_datasets["tless"]
+    det = root / "detections" / "synth-detector_test.json"
+    run = make_run(tmp_path / "run", tmp_path / "store")
+    csv = tmp_path / "paper.csv"
+    assert cli.main(["predict", "--run", str(run), "--dataset", str(root), "--detections", str(det), "--out", str(csv),
+                     "--quiet", "--device", "cpu", "--protocol", "paper"]) == 0
+    rows = read_results_csv(csv)
+    ds = BopDataset(root, "test")
+    keep = first_confident_detections(read_detections(det), ds.test_targets())
+    want = {k for k in keep if k[2] in (1, 5)}  # the run's objects
+    assert {(e.scene_id, e.im_id, e.obj_id) for e in rows} == want and len(rows) == len(want)
+    assert all(e.score > 0.9 for e in rows)

@@ -448,6 +448,7 @@ def test_cli_paper_protocol_with_detections(ds, dataset_root, tmp_path, capsys):
     argv = ["evaluate", str(dataset_root), str(csv), "--quiet", "--protocol", "paper", "--detections", str(det),
             "--out", str(out), "--workers", "1"]
     assert cli.main(argv) == 0
+    capsys.readouterr()
     data = json.loads(out.read_text())
     assert data["AR"] == pytest.approx(evaluate(ds, rows, protocol="paper", detections=detections)["AR"])
     det.write_text('[{"scene_id": 2, "image_id": 0, "category_id": 1, "score": "high", "bbox": [0, 0, 1, 1]}]')
