@@ -24,6 +24,8 @@ COMMANDS = (
     "predict",
     "evaluate",
     "report",
+    "vis",
+    "export",
     "demo",
     "ablate",
 )

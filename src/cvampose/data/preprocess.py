@@ -25,9 +25,9 @@ from cvampose.data.crop import BORDER_MODES, INTERPOLATIONS, CropError, check_bo
 from cvampose.data.store import StoreWriter, clear_split, empty_meta, open_slots, read_manifest
 from cvampose.errors import CvamInputError
 from cvampose.fileio import write_json
+from cvampose.render.object_view import TARGET_VIEWS
 
 TRAIN, VAL, TEST = "train", "val", "test"
-TARGET_VIEWS = ("allocentric", "camera", "crop")
 
 
 @dataclass
@@ -529,18 +529,11 @@ def _render_target(obj_id: int, pose: tuple, bbox: np.ndarray, cfg: dict) -> np.
     the target is a function of the crop's pixels; at the camera-frame rotation (``camera``, the published
     code) two crops that look the same can ask for views up to ~29° apart with the Linemod camera.
     """
-    from cvampose.render.object_view import render_crop_view, render_object_view
+    from cvampose.render.object_view import render_target_view
 
     R, t, K = pose
-    ss = int(cfg["target_supersample"])
-    view = cfg.get("target_view", "allocentric")
-    if view == "crop":
-        return render_crop_view(_render_model(obj_id), R, t, K, bbox, cfg["size"], supersample=ss)
-    if view == "allocentric":
-        from cvampose.models.view_ray import to_allocentric
-
-        R = to_allocentric(R[None], K, np.asarray(bbox, np.float64)[None])[0]
-    return render_object_view(_render_model(obj_id), R, cfg["size"], supersample=ss)
+    return render_target_view(_render_model(obj_id), cfg.get("target_view", "allocentric"), R, t, K, bbox,
+                              cfg["size"], supersample=int(cfg["target_supersample"]))
 
 
 def _execute(plan: _Plan, dataset, out: Path, config: PreprocessConfig, workers: int | None, progress: bool,

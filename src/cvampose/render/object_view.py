@@ -130,3 +130,37 @@ def render_crop_view(
     img = render([(model, np.asarray(R_m2c, np.float64), np.asarray(t_m2c, np.float64))], Kc, n, n,
                  rgb=True, shading=shading).rgb
     return img if supersample == 1 else cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA)
+
+
+TARGET_VIEWS = ("allocentric", "camera", "crop")
+
+
+def render_target_view(
+    model: RenderModel,
+    view: str,
+    R_m2c: np.ndarray,
+    t_m2c: np.ndarray,
+    K: np.ndarray,
+    bbox_xywh,
+    size: int,
+    *,
+    supersample: int = 2,
+) -> np.ndarray:
+    """The clean CVAE target (size, size, 3) uint8 of one crop as ``preprocess --target-view`` renders it.
+
+    ``view``: ``"crop"`` → :func:`render_crop_view` (the object where it lies in the crop's square);
+    ``"allocentric"`` → :func:`render_object_view` at the crop's allocentric rotation (about the viewing ray
+    through the centre of ``bbox_xywh``, :mod:`cvampose.models.view_ray`); ``"camera"`` →
+    :func:`render_object_view` at ``R_m2c`` (the published target). ``t_m2c`` (mm), ``K`` and the box are
+    used by the views that need them. One definition for preprocessing and the report's test grid.
+    """
+    if view not in TARGET_VIEWS:
+        raise CvamInputError(None, "target_view", f"expected one of {TARGET_VIEWS}, got {view!r}")
+    R = np.asarray(R_m2c, np.float64)
+    if view == "crop":
+        return render_crop_view(model, R, t_m2c, K, bbox_xywh, size, supersample=supersample)
+    if view == "allocentric":
+        from cvampose.models.view_ray import to_allocentric
+
+        R = to_allocentric(R[None], np.asarray(K, np.float64), np.asarray(bbox_xywh, np.float64)[None])[0]
+    return render_object_view(model, R, size, supersample=supersample)

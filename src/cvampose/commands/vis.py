@@ -1,0 +1,56 @@
+"""``cvampose vis``: draw a results CSV's estimated poses over the test images (estimate vs GT, errors)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "vis",
+        help="draw a results CSV's poses over the test images: PNGs + index.html",
+        description=(
+            "For N images of the results CSV (spread evenly over its images, or the one given by --scene and "
+            "--image), draw the model outline at each estimated pose (green) and at its ground-truth pose "
+            "(magenta) over the dimmed image, the object id above each estimate and, in a panel below the "
+            "image, the legend and per estimate its score, MSSD (mm), MSPD (px), rotation error (deg, up to "
+            "symmetry) and translation error (mm). Per object the k highest-scoring estimates are drawn (k = "
+            "its GT instances in the image, at least 1), each paired with the GT instance of lowest MSSD. "
+            "Writes OUT/vis_SCENE_IMAGE.png and OUT/index.html."
+        ),
+        epilog=("Example: cvampose vis demo_out/synlmo demo_out/run/results/cvam_synlmo-test.csv "
+                "--out demo_out/vis --n 8"),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("dataset", help="BOP dataset folder")
+    p.add_argument("results", help="BOP19 results CSV (scene_id,im_id,obj_id,score,R,t,time)")
+    p.add_argument("--out", required=True, help="output folder (PNGs and index.html)")
+    p.add_argument("--split", default="test", help="split the CSV was predicted on (default: test)")
+    p.add_argument("--n", type=int, default=10, help="number of images (default 10; 0 = all)")
+    p.add_argument("--scene", type=int, default=None, help="only this scene")
+    p.add_argument("--image", type=int, default=None, help="only this image (needs --scene)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from cvampose.bop.dataset import BopDataset
+    from cvampose.bop.results import read_results_csv
+    from cvampose.errors import CvamInputError
+    from cvampose.eval.vis import write_vis
+
+    if args.image is not None and args.scene is None:
+        raise CvamInputError(None, "--image", "needs --scene")
+    if args.n < 0:
+        raise CvamInputError(None, "--n", f"must be >= 0, got {args.n}")
+    csv = Path(args.results)
+    if not csv.is_file():
+        raise CvamInputError(csv, None, "results file not found")
+    dataset = BopDataset(args.dataset, split=args.split)
+    estimates = read_results_csv(csv)
+    res = write_vis(dataset, estimates, args.out, n=args.n, scene=args.scene, image=args.image,
+                    csv_name=csv.name, progress=not args.quiet)
+    print(f"{len(res['pngs'])} images drawn -> {res['index']}")
+    return 0

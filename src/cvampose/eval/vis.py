@@ -1,0 +1,195 @@
+"""``cvampose vis``: a results CSV's poses drawn over the test images, estimate vs GT, with their errors.
+
+Per image: for each object with estimates, the ``k`` highest-scoring ones (k = the number of GT instances of
+the object in the image, at least 1), each paired greedily (by score) with the not yet paired GT instance
+of its object with the lowest MSSD. Each estimate's outline is drawn in green, its GT's in magenta, the
+object id written above the estimate; the panel below the image holds the legend and, per estimate, the
+object id, score and errors: MSSD (mm) and MSPD (px), both up to the object's symmetries as BOP19 computes
+them, the rotation error (degrees, the smallest over the symmetries) and ‖t_e − t_g‖ (mm).
+"""
+
+from __future__ import annotations
+
+import html
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from cvampose.errors import CvamInputError
+from cvampose.fileio import write_text
+
+__all__ = ["pose_errors", "pair_estimates", "select_images", "render_image", "write_vis"]
+
+
+def pose_errors(est: Any, gt: Any, K: np.ndarray, pts: np.ndarray, syms: tuple[np.ndarray, np.ndarray]) -> dict:
+    """Errors of one estimate against one GT pose: ``mssd_mm``, ``mspd_px``, ``re_deg``, ``te_mm``.
+
+    ``pts`` (N,3) mm model points, ``syms`` = (R_syms (S,3,3), t_syms (S,3) mm) as
+    :func:`cvampose.bop.symmetries.symmetry_transforms`. The rotation error is the smallest angle of
+    R_e^T R_g R_s over the symmetries s.
+    """
+    from cvampose.eval.pose_error import mspd, mssd
+
+    R_syms, t_syms = syms
+    R_gs = np.einsum("ij,sjk->sik", np.asarray(gt.R_m2c, np.float64), R_syms)
+    cos = (np.einsum("ji,sji->s", np.asarray(est.R_m2c, np.float64), R_gs) - 1.0) / 2.0
+    return {
+        "mssd_mm": float(mssd(est.R_m2c, est.t_m2c, gt.R_m2c, gt.t_m2c, pts, R_syms, t_syms)),
+        "mspd_px": float(mspd(est.R_m2c, est.t_m2c, gt.R_m2c, gt.t_m2c, K, pts, R_syms, t_syms)),
+        "re_deg": float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)).min())),
+        "te_mm": float(np.linalg.norm(np.asarray(est.t_m2c) - np.asarray(gt.t_m2c))),
+    }
+
+
+class _Objects:
+    """Per-object caches over a BopDataset: RenderModel, eval-model points, symmetry transforms."""
+
+    def __init__(self, dataset: Any) -> None:
+        self.dataset = dataset
+        self._render: dict[int, Any] = {}
+        self._pts: dict[int, np.ndarray] = {}
+        self._syms: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def render_model(self, obj_id: int) -> Any:
+        from cvampose.render import RenderModel
+
+        if obj_id not in self._render:
+            self._render[obj_id] = RenderModel(self.dataset.load_model(obj_id))
+        return self._render[obj_id]
+
+    def points(self, obj_id: int) -> np.ndarray:
+        if obj_id not in self._pts:
+            self._pts[obj_id] = self.dataset.load_model(obj_id, eval=True).vertices
+        return self._pts[obj_id]
+
+    def syms(self, obj_id: int) -> tuple[np.ndarray, np.ndarray]:
+        from cvampose.bop.symmetries import symmetry_transforms
+
+        if obj_id not in self._syms:
+            if obj_id not in self.dataset.models_info:
+                raise CvamInputError(self.dataset.root / "models" / "models_info.json", str(obj_id),
+                                     "object of a results row is not in models_info")
+            self._syms[obj_id] = symmetry_transforms(self.dataset.models_info[obj_id])
+        return self._syms[obj_id]
+
+
+def pair_estimates(objects: _Objects, ann: Any, estimates: Sequence[Any]) -> list[dict]:
+    """The drawn estimates of one image, each ``{"est", "gt" (GtPose or None), "errors" (dict or None)}``.
+
+    ``ann``: the image's ImageAnnotations; ``estimates``: its PoseEstimate rows (any objects, any order).
+    Sorted by object id, then by decreasing score.
+    """
+    K = ann.camera.K
+    by_obj: dict[int, list[Any]] = {}
+    for e in estimates:
+        by_obj.setdefault(int(e.obj_id), []).append(e)
+    pairs: list[dict] = []
+    for obj in sorted(by_obj):
+        gts = [g for g in ann.gts if int(g.obj_id) == obj]
+        ests = sorted(by_obj[obj], key=lambda e: -float(e.score))[: max(1, len(gts))]
+        free = list(range(len(gts)))
+        for e in ests:
+            if not free:
+                pairs.append({"est": e, "gt": None, "errors": None})
+                continue
+            errs = [pose_errors(e, gts[g], K, objects.points(obj), objects.syms(obj)) for g in free]
+            best = int(np.argmin([d["mssd_mm"] for d in errs]))
+            pairs.append({"est": e, "gt": gts[free[best]], "errors": errs[best]})
+            free.pop(best)
+    return pairs
+
+
+def select_images(keys: Sequence[tuple[int, int]], n: int, scene: int | None = None,
+                  image: int | None = None) -> list[tuple[int, int]]:
+    """Which (scene, image) pairs to draw: ``n`` spread evenly over the sorted ``keys`` (the images with
+    estimates), only scene ``scene`` if given, only image ``image`` of it if given."""
+    keys = sorted(set(keys))
+    if scene is not None:
+        keys = [k for k in keys if k[0] == scene]
+    if image is not None:
+        keys = [k for k in keys if k[1] == image]
+    if n <= 0 or len(keys) <= n:
+        return keys
+    return [keys[i] for i in np.unique(np.linspace(0, len(keys) - 1, n).round().astype(int))]
+
+
+def _line(p: dict) -> str:
+    e, d = p["est"], p["errors"]
+    head = f"obj {int(e.obj_id)}  score {float(e.score):.2f}"
+    if d is None:
+        return head + "  (no GT instance left in this image)"
+    return (head + f"  MSSD {d['mssd_mm']:.1f} mm  MSPD {d['mspd_px']:.1f} px  "
+            f"dR {d['re_deg']:.1f} deg  dt {d['te_mm']:.1f} mm")
+
+
+def render_image(objects: _Objects, rgb: np.ndarray, ann: Any, estimates: Sequence[Any],
+                 title: str = "") -> tuple[np.ndarray, list[dict]]:
+    """The annotated overlay (uint8, image at the top left, panel below) of one image and its pairs."""
+    from cvampose.eval.overlay import annotate_overlay, draw_pose_overlay
+
+    K = ann.camera.K
+    pairs = pair_estimates(objects, ann, estimates)
+    model = objects.render_model
+    est = [(model(int(p["est"].obj_id)), p["est"].R_m2c, p["est"].t_m2c) for p in pairs]
+    gts = [(model(int(p["gt"].obj_id)), p["gt"].R_m2c, p["gt"].t_m2c) for p in pairs if p["gt"] is not None]
+    overlay = draw_pose_overlay(rgb, K, est, gts)
+    tags = [(m, R, t, str(int(p["est"].obj_id))) for (m, R, t), p in zip(est, pairs)]
+    return annotate_overlay(overlay, K, tags, [_line(p) for p in pairs], title), pairs
+
+
+def _index_html(csv_name: str, rows: list[tuple[str, tuple[int, int], list[dict]]]) -> str:
+    parts = ["<!DOCTYPE html>", "<html><head><meta charset='utf-8'>",
+             f"<title>cvampose vis: {html.escape(csv_name)}</title></head><body>",
+             f"<h1>{html.escape(csv_name)}</h1>",
+             "<p>Green: estimated pose (model outline); magenta: ground truth. MSSD / MSPD up to symmetry "
+             "(BOP19), dR the smallest rotation error over the symmetries, dt = |t_e - t_g|.</p>"]
+    for png, (scene, im), pairs in rows:
+        parts.append(f"<h2>scene {scene} image {im}</h2><img src='{html.escape(png)}' alt='scene {scene} "
+                     f"image {im}'><ul>")
+        parts += [f"<li>{html.escape(_line(p))}</li>" for p in pairs]
+        parts.append("</ul>")
+    parts.append("</body></html>")
+    return "\n".join(parts) + "\n"
+
+
+def _group_by_image(estimates: Sequence[Any]) -> dict[tuple[int, int], list[Any]]:
+    per: dict[tuple[int, int], list[Any]] = {}
+    for e in estimates:
+        per.setdefault((int(e.scene_id), int(e.im_id)), []).append(e)
+    return per
+
+
+def write_vis(dataset: Any, estimates: Sequence[Any], out_dir: str | Path, n: int = 10,
+              scene: int | None = None, image: int | None = None, csv_name: str = "results",
+              prefix: str = "vis", progress: bool = True) -> dict:
+    """Draw the selected images (:func:`select_images`) into ``OUT/PREFIX_SCENE_IMAGE.png`` and write
+    ``OUT/index.html``; returns ``{"images": [...], "index": path, "pngs": [...]}``."""
+    from tqdm import tqdm
+
+    from cvampose.bop.images import read_rgb, write_rgb
+
+    per = _group_by_image(estimates)
+    known = set(dataset.images())
+    unknown = sorted(set(per) - known)
+    if unknown:
+        raise CvamInputError(csv_name, "scene_id/im_id", f"scene {unknown[0][0]} image {unknown[0][1]} is not in "
+                             f"the {dataset.split} split of {dataset.root}")
+    keys = select_images(list(per), n, scene, image)
+    if not keys:
+        field = "--image" if image is not None else "--scene" if scene is not None else "rows"
+        raise CvamInputError(csv_name, field, "no estimates for the requested image(s)")
+    out = Path(out_dir)
+    objects = _Objects(dataset)
+    rows, pngs = [], []
+    for key in tqdm(keys, desc="vis", unit="img", disable=not progress):
+        ann = dataset.annotations(*key)
+        img, pairs = render_image(objects, read_rgb(dataset.rgb_path(*key)), ann, per[key],
+                                  f"{csv_name}: scene {key[0]} image {key[1]}")
+        name = f"{prefix}_{key[0]:06d}_{key[1]:06d}.png"
+        write_rgb(out / name, img)
+        rows.append((name, key, pairs))
+        pngs.append(out / name)
+    index = out / "index.html"
+    write_text(index, _index_html(csv_name, rows))
+    return {"images": keys, "index": index, "pngs": pngs}
