@@ -261,3 +261,30 @@ def test_context_training_crops_cut_back_to_the_plain_crops(dataset, tmp_path):
         plain = crop_and_resize(_image(im), tr.meta["bbox"][i], 16).astype(np.float32)
         # bilinear resampling of a 24 px context at the 16 px window: close to the direct (bicubic) crop
         assert np.abs(batch["image"][i].permute(1, 2, 0).numpy() * 255 - plain).mean() < 25
+
+
+def test_report_renders_test_targets_as_the_run_trained(dataset, tmp_path):
+    """A test crop cut at a training crop's box gets, in the report, exactly that training crop's clean
+    target for every --target-view (for `crop` the camera-frame centred view would not line up)."""
+    from cvampose.bop.dataset import BopDataset
+    from cvampose.eval.report import _target_view, render_store_targets
+    from cvampose.eval.vis import ObjectCache
+
+    objects = ObjectCache(BopDataset(dataset, split="test"))
+    for view in ("crop", "allocentric", "camera"):
+        store = tmp_path / view
+        cfg = PreprocessConfig(size=16, target_view=view, val_fraction=0.0)
+        preprocess_gt(dataset, "test", store, config=cfg, workers=1, progress=False)
+        tr = CropStore(store / "train")
+        rows = [i for i in range(len(tr)) if tr.meta["obj_id"][i] == 1][:3]
+        dets = _write_dets(tmp_path / f"{view}.json", [
+            (2, int(tr.meta["im_id"][i]), 1, 0.9, tuple(float(v) for v in tr.meta["bbox"][i])) for i in rows])
+        preprocess_test(dataset, "test", dets, store, config=PreprocessConfig(size=16), workers=1, progress=False)
+        te = CropStore(store / "test")
+        assert _target_view(store)[0] == view and len(te) == len(rows)
+        got = render_store_targets(te, np.arange(len(te)), objects, view, 16)
+        order = [rows[[int(tr.meta["im_id"][i]) for i in rows].index(int(im))] for im in te.meta["im_id"]]
+        np.testing.assert_array_equal(got, np.asarray(tr.targets[order]))
+        if view == "crop":
+            camera = render_store_targets(te, np.arange(len(te)), objects, "camera", 16)
+            assert np.abs(camera.astype(int) - got).mean() > 5

@@ -67,6 +67,11 @@ def test_report_page_pngs_and_hand_checked_mae(run_with_results):
         assert f"({png})" in page
     overlays = sorted(rep.glob("overlay_*.png"))
     assert len(overlays) == 4  # 2 images × 2 methods
+    from cvampose.bop.images import read_rgb
+    from cvampose.eval.overlay import EST_COLOR, GT_COLOR
+
+    panel = read_rgb(overlays[0])[120:]  # the legend panel below the 160×120 image
+    assert np.all(panel == EST_COLOR, axis=2).sum() > 20 and np.all(panel == GT_COLOR, axis=2).sum() > 20
     assert "CVAM-Pose AR_VSD" in page and "| **mean** | 0.500 | 0.600 | 0.700 | 0.600 |" in page
     assert "`bop`" in page
     summary = json.loads((rep / "summary.json").read_text())

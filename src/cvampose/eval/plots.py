@@ -9,7 +9,7 @@ import numpy as np
 
 from cvampose.fileio import atomic_path
 
-__all__ = ["plot_mspd_recall_boxes", "plot_centre_error_boxes", "plot_reconstruction_grid", "save_rgb_png"]
+__all__ = ["plot_mspd_recall_boxes", "plot_centre_error_boxes", "plot_reconstruction_grid"]
 
 _COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red")
 
@@ -111,20 +111,3 @@ def plot_reconstruction_grid(
                 ax.set_ylabel(row_titles[i], fontsize=8)
     fig.tight_layout()
     return _save(fig, path)
-
-
-def save_rgb_png(rgb: np.ndarray, path: str | Path, title: str | None = None) -> Path:
-    """An RGB uint8 image as a PNG (with an optional title), atomically."""
-    plt = _plt()
-    h, w = rgb.shape[:2]
-    fig = plt.figure(figsize=(w / 100.0, h / 100.0 + (0.3 if title else 0)))
-    ax = fig.add_axes((0, 0, 1, h / (h + (30 if title else 0))))
-    ax.imshow(np.asarray(rgb, np.uint8))
-    ax.axis("off")
-    if title:
-        fig.suptitle(title, fontsize=9, y=0.995)
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    return path

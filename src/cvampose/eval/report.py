@@ -19,7 +19,7 @@ import numpy as np
 
 from cvampose.fileio import write_json, write_text
 
-__all__ = ["build_report", "METHODS"]
+__all__ = ["build_report", "render_store_targets", "METHODS"]
 
 METHODS = {"cvam": "CVAM-Pose", "lut": "LUT"}
 METRICS = ("AR_VSD", "AR_MSSD", "AR_MSPD", "AR")
@@ -279,87 +279,115 @@ def _box_plots(page: _Page, records: dict[str, list[dict]], out: Path, summary: 
 
 
 def _reconstructions(page: _Page, run: Path, cfg: dict, ds: Any, out: Path, n: int, summary: dict) -> None:
-    from cvampose.data.store import CropStore
-    from cvampose.eval.plots import plot_reconstruction_grid
     from cvampose.predict import Predictor
     from cvampose.train.checkpoint import load_cvae
 
     store_root = Path(cfg.get("store", ""))
     pred = Predictor(load_cvae(run, device="cpu"), None, None, cfg["objects"], cfg["crop_size"],
                      cfg.get("border", "pad"), device="cpu")
-    made = False
-    val_dir = store_root / "val"
-    if (val_dir / "manifest.json").is_file():
-        st = CropStore(val_dir)
-        if len(st) and st.targets is not None:
-            idx = np.unique(np.linspace(0, len(st) - 1, min(n, len(st))).astype(int))
-            inputs = np.asarray(st.inputs[idx])
-            rec = pred.reconstruct(inputs, st.meta["label"][idx])
-            plot_reconstruction_grid(inputs, rec, np.asarray(st.targets[idx]), out / "reconstructions_val.png",
-                                     [f"obj {int(o)}" for o in st.meta["obj_id"][idx]])
-            page.add("Validation crops (targets from the store):", "", "![val reconstructions](reconstructions_val.png)", "")
-            summary["figures"].append("reconstructions_val.png")
-            made = True
-    test_dir = store_root / "test"
-    if (test_dir / "manifest.json").is_file() and ds is not None:
-        from cvampose.render import RenderModel
-        from cvampose.render.object_view import render_object_view
-
-        st = CropStore(test_dir)
-        has_gt = np.nonzero(np.isfinite(st.meta["R"]).all(axis=(1, 2)))[0] if len(st) else np.zeros(0, int)
-        if len(has_gt):
-            idx = has_gt[np.unique(np.linspace(0, len(has_gt) - 1, min(n, len(has_gt))).astype(int))]
-            inputs = np.asarray(st.inputs[idx])
-            rec = pred.reconstruct(inputs, st.meta["label"][idx])
-            models: dict[int, Any] = {}
-            targets = []
-            for i in idx:
-                o = int(st.meta["obj_id"][i])
-                if o not in models:
-                    models[o] = RenderModel(ds.load_model(o))
-                targets.append(render_object_view(models[o], st.meta["R"][i], pred.crop_size))
-            plot_reconstruction_grid(inputs, rec, np.stack(targets), out / "reconstructions_test.png",
-                                     [f"obj {int(st.meta['obj_id'][i])} vis {st.meta['visib_fract'][i]:.2f}" for i in idx])
-            page.add("Test crops (clean targets rendered at the GT rotation):", "",
-                     "![test reconstructions](reconstructions_test.png)", "")
-            summary["figures"].append("reconstructions_test.png")
-            made = True
+    made = _val_grid(page, pred, store_root / "val", out, n, summary)
+    if ds is not None:
+        made = _test_grid(page, pred, store_root, ds, out, n, summary) or made
     if not made:
         page.miss(f"reconstructions (no val/test crop store under `{store_root}`)")
 
 
+def _spread(idx: np.ndarray, n: int) -> np.ndarray:
+    """At most ``n`` entries of ``idx``, evenly spread."""
+    return idx[np.unique(np.linspace(0, len(idx) - 1, min(n, len(idx))).astype(int))]
+
+
+def _val_grid(page: _Page, pred: Any, val_dir: Path, out: Path, n: int, summary: dict) -> bool:
+    """Input | reconstruction | stored target of ``n`` validation crops; False if there is no val store."""
+    from cvampose.data.store import CropStore
+    from cvampose.eval.plots import plot_reconstruction_grid
+
+    if not (val_dir / "manifest.json").is_file():
+        return False
+    st = CropStore(val_dir)
+    if not len(st) or st.targets is None:
+        return False
+    idx = _spread(np.arange(len(st)), n)
+    inputs = np.asarray(st.inputs[idx])
+    rec = pred.reconstruct(inputs, st.meta["label"][idx])
+    plot_reconstruction_grid(inputs, rec, np.asarray(st.targets[idx]), out / "reconstructions_val.png",
+                             [f"obj {int(o)}" for o in st.meta["obj_id"][idx]])
+    page.add("Validation crops (targets from the store):", "", "![val reconstructions](reconstructions_val.png)", "")
+    summary["figures"].append("reconstructions_val.png")
+    return True
+
+
+def _target_view(store_root: Path) -> tuple[str, int, str]:
+    """(target view, supersample, where it came from) of the run's training targets (train manifest)."""
+    man, err = _read_json(store_root / "train" / "manifest.json")
+    view = (man or {}).get("target_view")
+    if not view:
+        return "camera", 2, f"`camera` (no target view in `{store_root / 'train' / 'manifest.json'}`: {err or 'absent'})"
+    return str(view), int(man.get("target_supersample") or 2), f"`{view}`, the run's `--target-view`"
+
+
+def render_store_targets(store: Any, idx: np.ndarray, objects: Any, view: str, size: int,
+                         supersample: int = 2) -> np.ndarray:
+    """Clean targets (len(idx), size, size, 3) uint8 of crops ``idx`` of a CropStore, rendered at each row's
+    GT pose (meta ``R``, ``t``, ``K``, ``bbox``) as ``preprocess --target-view view`` renders them.
+    ``objects``: a :class:`cvampose.eval.vis.ObjectCache` of the dataset."""
+    from cvampose.render.object_view import render_target_view
+
+    m = store.meta
+    return np.stack([render_target_view(objects.render_model(int(m["obj_id"][i])), view, m["R"][i], m["t"][i],
+                                        m["K"][i], m["bbox"][i], size, supersample=supersample) for i in idx])
+
+
+def _test_grid(page: _Page, pred: Any, store_root: Path, ds: Any, out: Path, n: int, summary: dict) -> bool:
+    """Input | reconstruction | clean target rendered as the run's ``--target-view`` of ``n`` test crops with
+    a GT pose; False if there is no test store or no crop with GT."""
+    from cvampose.data.store import CropStore
+    from cvampose.eval.plots import plot_reconstruction_grid
+    from cvampose.eval.vis import ObjectCache
+
+    test_dir = store_root / "test"
+    if not (test_dir / "manifest.json").is_file():
+        return False
+    st = CropStore(test_dir)
+    has_gt = np.nonzero(np.isfinite(st.meta["R"]).all(axis=(1, 2)))[0] if len(st) else np.zeros(0, int)
+    if not len(has_gt):
+        return False
+    view, ss, said = _target_view(store_root)
+    idx = _spread(has_gt, n)
+    inputs = np.asarray(st.inputs[idx])
+    rec = pred.reconstruct(inputs, st.meta["label"][idx])
+    targets = render_store_targets(st, idx, ObjectCache(ds), view, pred.crop_size, ss)
+    m = st.meta
+    plot_reconstruction_grid(inputs, rec, targets, out / "reconstructions_test.png",
+                             [f"obj {int(m['obj_id'][i])} vis {m['visib_fract'][i]:.2f}" for i in idx])
+    page.add(f"Test crops (clean targets rendered at the GT pose as target view {said}):", "",
+             "![test reconstructions](reconstructions_test.png)", "")
+    summary["figures"].append("reconstructions_test.png")
+    summary["test_target_view"] = view
+    return True
+
+
 def _overlays(page: _Page, ds: Any, estimates: dict[str, list], out: Path, n: int, summary: dict) -> None:
-    from cvampose.bop.images import read_rgb
-    from cvampose.eval.overlay import draw_pose_overlay
-    from cvampose.eval.plots import save_rgb_png
-    from cvampose.render import RenderModel
+    """The ``n`` images with the most estimates, drawn per method by :func:`cvampose.eval.vis.render_image`."""
+    from cvampose.bop.images import read_rgb, write_rgb
+    from cvampose.eval.vis import ObjectCache, render_image
 
     first = estimates.get("cvam") or next(iter(estimates.values()))
     counts: dict[tuple[int, int], int] = {}
     for e in first:
         counts[(e.scene_id, e.im_id)] = counts.get((e.scene_id, e.im_id), 0) + 1
     images = sorted(counts, key=lambda k: (-counts[k], k))[:n]
-    models: dict[int, Any] = {}
-
-    def model(o: int):
-        if o not in models:
-            models[o] = RenderModel(ds.load_model(o))
-        return models[o]
-
-    page.add("Green: the model at the estimated pose (top estimate per object); magenta: ground truth.", "")
+    objects = ObjectCache(ds)
+    page.add("Green: the model outline at the estimated pose (per object the top estimates, as many as it has GT "
+             "instances); magenta: its ground truth; errors in the panel (MSSD, MSPD up to symmetry).", "")
     for key in sorted(images):
         ann = ds.annotations(*key)
         rgb = read_rgb(ds.rgb_path(*key))
         for m, ests in estimates.items():
-            best: dict[int, Any] = {}
-            for e in ests:
-                if (e.scene_id, e.im_id) == key and (e.obj_id not in best or e.score > best[e.obj_id].score):
-                    best[e.obj_id] = e
-            objs = set(best)
-            gts = [(model(g.obj_id), g.R_m2c, g.t_m2c) for g in ann.gts if g.obj_id in objs]
-            img = draw_pose_overlay(rgb, ann.camera.K, [(model(o), e.R_m2c, e.t_m2c) for o, e in best.items()], gts)
+            rows = [e for e in ests if (e.scene_id, e.im_id) == key]
+            img, _ = render_image(objects, rgb, ann, rows, f"{METHODS.get(m, m)}: scene {key[0]} image {key[1]}")
             name = f"overlay_{m}_{key[0]:06d}_{key[1]:06d}.png"
-            save_rgb_png(img, out / name, f"{METHODS.get(m, m)}: scene {key[0]} image {key[1]}")
+            write_rgb(out / name, img)
             page.add(f"![{METHODS.get(m, m)} scene {key[0]} image {key[1]}]({name})")
             summary["figures"].append(name)
         page.add("")

@@ -19,7 +19,7 @@ import numpy as np
 from cvampose.errors import CvamInputError
 from cvampose.fileio import write_text
 
-__all__ = ["pose_errors", "pair_estimates", "select_images", "render_image", "write_vis"]
+__all__ = ["ObjectCache", "pose_errors", "pair_estimates", "select_images", "render_image", "write_vis"]
 
 
 def pose_errors(est: Any, gt: Any, K: np.ndarray, pts: np.ndarray, syms: tuple[np.ndarray, np.ndarray]) -> dict:
@@ -42,7 +42,7 @@ def pose_errors(est: Any, gt: Any, K: np.ndarray, pts: np.ndarray, syms: tuple[n
     }
 
 
-class _Objects:
+class ObjectCache:
     """Per-object caches over a BopDataset: RenderModel, eval-model points, symmetry transforms."""
 
     def __init__(self, dataset: Any) -> None:
@@ -74,7 +74,7 @@ class _Objects:
         return self._syms[obj_id]
 
 
-def pair_estimates(objects: _Objects, ann: Any, estimates: Sequence[Any]) -> list[dict]:
+def pair_estimates(objects: ObjectCache, ann: Any, estimates: Sequence[Any]) -> list[dict]:
     """The drawn estimates of one image, each ``{"est", "gt" (GtPose or None), "errors" (dict or None)}``.
 
     ``ann``: the image's ImageAnnotations; ``estimates``: its PoseEstimate rows (any objects, any order).
@@ -123,7 +123,7 @@ def _line(p: dict) -> str:
             f"dR {d['re_deg']:.1f} deg  dt {d['te_mm']:.1f} mm")
 
 
-def render_image(objects: _Objects, rgb: np.ndarray, ann: Any, estimates: Sequence[Any],
+def render_image(objects: ObjectCache, rgb: np.ndarray, ann: Any, estimates: Sequence[Any],
                  title: str = "") -> tuple[np.ndarray, list[dict]]:
     """The annotated overlay (uint8, image at the top left, panel below) of one image and its pairs."""
     from cvampose.eval.overlay import annotate_overlay, draw_pose_overlay
@@ -180,7 +180,7 @@ def write_vis(dataset: Any, estimates: Sequence[Any], out_dir: str | Path, n: in
         field = "--image" if image is not None else "--scene" if scene is not None else "rows"
         raise CvamInputError(csv_name, field, "no estimates for the requested image(s)")
     out = Path(out_dir)
-    objects = _Objects(dataset)
+    objects = ObjectCache(dataset)
     rows, pngs = [], []
     for key in tqdm(keys, desc="vis", unit="img", disable=not progress):
         ann = dataset.annotations(*key)
