@@ -157,3 +157,23 @@ def test_predict_missing_heads_is_input_error(setup, capsys):
     assert rc == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "nope" in err[0]
+
+
+def test_predict_backend_onnx_gives_the_torch_poses(setup, capsys):
+    pytest.importorskip("onnxruntime")
+    from cvampose.bop.results import read_results_csv
+
+    tmp, root, det, run = setup
+    args = ["predict", "--run", str(run), "--dataset", str(root), "--detections", str(det), "--quiet"]
+    assert main(args + ["--out", str(tmp / "torch.csv"), "--device", "cpu"]) == 0
+    assert main(args + ["--out", str(tmp / "onnx.csv"), "--backend", "onnx"]) == 0
+    assert "onnx on cpu" in capsys.readouterr().out
+    a, b = read_results_csv(tmp / "torch.csv"), read_results_csv(tmp / "onnx.csv")
+    assert [(e.im_id, e.obj_id) for e in a] == [(e.im_id, e.obj_id) for e in b] and len(a) == 6
+    for x, y in zip(a, b):
+        np.testing.assert_allclose(y.R_m2c, x.R_m2c, atol=1e-4)
+        np.testing.assert_allclose(y.t_m2c, x.t_m2c, rtol=1e-4)
+    assert main(args + ["--out", str(tmp / "x.csv"), "--backend", "onnx", "--method", "lut"]) == 2
+    assert main(args + ["--out", str(tmp / "x.csv"), "--onnx", str(tmp / "m.onnx")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and "--backend" in err[0] and "--onnx" in err[1]

@@ -5,6 +5,8 @@ encoder's mean code ``mu`` (no sampling), the heads' rotation (6D → R), projec
 distance T_z mm, then ``T_x = (c_x − p_x) T_z / f_x``, ``T_y = (c_y − p_y) T_z / f_y`` (pinhole).
 All detections of one image go through the networks as one batch under ``torch.inference_mode()``.
 ``method="lut"`` replaces the heads by the AAE-style lookup table of :mod:`cvampose.baselines.lut`.
+``backend="onnx"`` runs encoder + heads as the ONNX graph of :mod:`cvampose.export` under ONNX Runtime
+(CPU) instead of PyTorch, with the same cropping and decoding.
 """
 
 from __future__ import annotations
@@ -74,9 +76,12 @@ class Predictor:
         device: str | torch.device | None = None,
         lut: Any = None,
         method: str = "cvam",
+        onnx_session: Any = None,
     ) -> None:
         if method not in ("cvam", "lut"):
             raise ValueError(f"method must be 'cvam' or 'lut', not {method!r}")
+        if onnx_session is not None and method != "cvam":
+            raise ValueError("an ONNX session replaces the encoder and the heads: method must be 'cvam'")
         self.device = _default_device(device)
         self.cvae = cvae.to(self.device).eval()
         self.heads = heads.to(self.device).eval() if heads is not None else None
@@ -87,6 +92,9 @@ class Predictor:
         self.border = border
         self.lut = lut
         self.method = method
+        self.onnx = onnx_session
+        """An :class:`cvampose.export.OnnxPoseSession` that ``predict`` uses instead of torch, or None."""
+        self.backend = "torch" if onnx_session is None else "onnx"
         # heads / lut may be None for an encoder-only Predictor (encode_crops, reconstruct); predict() checks.
 
     # ------------------------------------------------------------------ construction
@@ -97,8 +105,15 @@ class Predictor:
         device: str | torch.device | None = None,
         heads: str = "heads",
         method: str = "cvam",
+        backend: str = "torch",
+        onnx_path: str | Path | None = None,
     ) -> "Predictor":
-        """Load ``RUN/config.json``, the best CVAE and ``RUN/<heads>/`` (or, for ``method="lut"``, the LUT)."""
+        """Load ``RUN/config.json``, the best CVAE and ``RUN/<heads>/`` (or, for ``method="lut"``, the LUT).
+
+        ``backend="onnx"`` (CPU, ``method="cvam"`` only) runs :func:`cvampose.export.ensure_export`'s graph:
+        ``onnx_path`` if given (it must have been exported from this run's current weights), else
+        ``RUN/export/<heads>.onnx``, exported there when missing or made from other weights.
+        """
         from cvampose.train.checkpoint import load_cvae
 
         run_dir = Path(run_dir)
@@ -113,6 +128,7 @@ class Predictor:
         crop_size = run_config_value(cfg, ("crop_size", "size", "input_size"), cfg_path)
         border = run_config_value(cfg, ("border",), cfg_path, default="pad")
         dev = _default_device(device)
+        session = _onnx_session(run_dir, heads, method, dev, backend, onnx_path)
         cvae = load_cvae(run_dir, device=dev)
         head_module, coding, lut = None, None, None
         if method == "cvam":
@@ -123,7 +139,8 @@ class Predictor:
             lut = LutBaseline.from_run(run_dir, device=dev)
         else:
             raise CvamInputError(None, "method", f"must be 'cvam' or 'lut', not {method!r}")
-        return cls(cvae, head_module, coding, objects, crop_size, border, dev, lut=lut, method=method)
+        return cls(cvae, head_module, coding, objects, crop_size, border, dev, lut=lut, method=method,
+                   onnx_session=session)
 
     # ------------------------------------------------------------------ networks
     def _labels_onehot(self, labels: np.ndarray) -> torch.Tensor:
@@ -222,10 +239,13 @@ class Predictor:
         labels_a = np.asarray(labels, np.int64)
         obj_ids = np.asarray([d["obj_id"] for d in kept], np.int64)
         boxes = np.stack([d["bbox"] for d in kept])
-        with torch.inference_mode():
-            x = self._to_input(np.stack(crops))
-            mu, _ = self.cvae.encode(x, self._labels_onehot(labels_a))
-            R, t = self._poses_from_codes(mu.float(), labels_a, obj_ids, boxes, K, (rgb.shape[1], rgb.shape[0]))
+        if self.onnx is not None:
+            R, _, t = self.onnx.poses(np.stack(crops), labels_a, boxes, K)
+        else:
+            with torch.inference_mode():
+                x = self._to_input(np.stack(crops))
+                mu, _ = self.cvae.encode(x, self._labels_onehot(labels_a))
+                R, t = self._poses_from_codes(mu.float(), labels_a, obj_ids, boxes, K, (rgb.shape[1], rgb.shape[0]))
         out = []
         for j, d in enumerate(kept):
             if not (np.all(np.isfinite(R[j])) and np.all(np.isfinite(t[j]))):
@@ -278,6 +298,24 @@ class Predictor:
                 estimates.append(PoseEstimate(scene_id=key[0], im_id=key[1], obj_id=p["obj_id"], score=p["score"],
                                               R_m2c=p["R"], t_m2c=p["t"], time=elapsed))
         return estimates
+
+
+def _onnx_session(run_dir: Path, heads: str, method: str, device: torch.device, backend: str,
+                  onnx_path: str | Path | None):
+    """The OnnxPoseSession of ``backend="onnx"`` (None for torch); wrong combinations are CvamInputErrors."""
+    if backend == "torch":
+        if onnx_path is not None:
+            raise CvamInputError(None, "--onnx", "needs --backend onnx")
+        return None
+    if backend != "onnx":
+        raise CvamInputError(None, "--backend", f"must be 'torch' or 'onnx', not {backend!r}")
+    if method != "cvam":
+        raise CvamInputError(None, "--backend", "onnx runs the regression heads: use it with --method cvam")
+    if device.type != "cpu":
+        raise CvamInputError(None, "--backend", f"onnx runs on the CPU (ONNX Runtime), not on {device}")
+    from cvampose.export import OnnxPoseSession, ensure_export
+
+    return OnnxPoseSession(ensure_export(run_dir, heads, onnx_path))
 
 
 def _load_heads(run_dir: Path, heads: str, device: torch.device):

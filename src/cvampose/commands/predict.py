@@ -34,6 +34,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--heads", default="heads", help="heads folder inside the run (default: heads)")
     p.add_argument("--score-min", type=float, default=None, help="drop detections scoring below this")
     p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 ... (default: cuda if available)")
+    p.add_argument("--backend", choices=("torch", "onnx"), default="torch",
+                   help="torch (default) or onnx: encoder + heads as one ONNX graph under ONNX Runtime on the CPU "
+                        "(needs pip install 'cvampose[onnx]'; exported to RUN/export/ on first use)")
+    p.add_argument("--onnx", default=None, help="with --backend onnx: a file from `cvampose export` of this run")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -67,7 +71,9 @@ def run(args: argparse.Namespace) -> int:
 
         if not torch.cuda.is_available():
             raise CvamInputError(None, "--device", f"{args.device} requested but CUDA is not available")
-    predictor = Predictor.from_run(args.run, device=args.device, heads=args.heads, method=args.method)
+    device = "cpu" if args.backend == "onnx" and args.device is None else args.device
+    predictor = Predictor.from_run(args.run, device=device, heads=args.heads, method=args.method,
+                                   backend=args.backend, onnx_path=args.onnx)
     n_known = sum(1 for d in detections if d.obj_id in predictor.label_of)
     out = output_path(args.out, args.method, dataset.root, args.split)
     with warnings.catch_warnings(record=True) as caught:
@@ -82,5 +88,5 @@ def run(args: argparse.Namespace) -> int:
     n_img = len({(e.scene_id, e.im_id) for e in estimates})
     mean_t = sum({(e.scene_id, e.im_id): e.time for e in estimates}.values()) / max(n_img, 1)
     print(f"{len(estimates)} estimates for {n_img} images from {n_known} detections of the run's objects "
-          f"({args.method}, {mean_t * 1000:.1f} ms per image on {predictor.device}) -> {out}")
+          f"({args.method}, {mean_t * 1000:.1f} ms per image, {predictor.backend} on {predictor.device}) -> {out}")
     return 0

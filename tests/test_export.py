@@ -1,0 +1,154 @@
+"""`cvampose export`: one ONNX graph (encoder + heads) that ONNX Runtime runs like PyTorch; its JSON decodes it."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from cvampose.cli import main
+
+K = np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1]])
+OBJECTS = [1, 5, 8]
+
+
+def make_run(run, preset="smoke", rotation="allocentric"):
+    """A run folder (config, CVAE, heads) with random weights and random BatchNorm statistics, so that the
+    export has to carry every parameter and running statistic to agree with PyTorch."""
+    from cvampose.models.coding import HeadCoding
+    from cvampose.models.heads import HeadsConfig, PoseHeads
+    from cvampose.models.presets import build_cvae
+    from cvampose.train.checkpoint import heads_config_dict, save_module
+
+    torch.manual_seed(0)
+    cvae = build_cvae(preset, len(OBJECTS))
+    for m in cvae.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.2, 0.2)
+            m.running_var.uniform_(0.5, 2.0)
+            m.weight.data.uniform_(0.5, 1.5)
+            m.bias.data.uniform_(-0.1, 0.1)
+    run.mkdir(parents=True, exist_ok=True)
+    (run / "config.json").write_text(json.dumps({"store": str(run / "store"), "objects": OBJECTS,
+                                                 "crop_size": cvae.config.input_size, "border": "pad",
+                                                 "cvae": cvae.config.to_dict()}))
+    save_module(run / "cvae" / "model.safetensors", cvae)
+    hc = HeadsConfig(latent_dim=cvae.config.latent_dim, num_labels=len(OBJECTS))
+    boxes = np.array([[100, 80, 60, 60], [300, 200, 40, 50.0], [200, 300, 80, 70]])
+    coding = HeadCoding(rotation=rotation).fit(boxes, K, boxes[:, :2] + boxes[:, 2:] / 2,
+                                               np.array([[0, 0, 500], [0, 0, 800.0], [10, 0, 600]]))
+    save_module(run / "heads" / "model.safetensors", PoseHeads(hc))
+    (run / "heads" / "config.json").write_text(json.dumps(heads_config_dict(hc, coding)))
+    return run
+
+
+ort = pytest.importorskip("onnxruntime")
+onnx = pytest.importorskip("onnx")
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("export")
+    run = make_run(tmp / "run")
+    out = tmp / "model.onnx"
+    assert main(["export", str(run), "--out", str(out)]) == 0
+    return tmp, run, out
+
+
+def _crops(n, size, seed=0):
+    return np.random.default_rng(seed).integers(0, 256, (n, size, size, 3), dtype=np.uint8)
+
+
+def test_graph_and_description(exported):
+    from cvampose.export import sources_of
+    from cvampose.train.checkpoint import load_heads
+
+    tmp, run, out = exported
+    onnx.checker.check_model(onnx.load(str(out)))
+    meta = json.loads(out.with_suffix(".json").read_text())
+    _, coding = load_heads(run)
+    assert meta["objects"] == OBJECTS and meta["input_size"] == 16 and meta["rotation_frame"] == "allocentric"
+    assert meta["coding"] == coding.to_dict() and meta["crop"]["border"] == "pad"
+    assert meta["normalisation"]["scale"] == pytest.approx(1 / 255) and meta["sources"] == sources_of(run)
+    sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    assert [i.name for i in sess.get_inputs()] == ["crops", "labels", "box_features"]
+    assert [o.name for o in sess.get_outputs()] == ["rot6d", "centre", "distance"]
+
+
+@pytest.mark.parametrize("n", [1, 5])
+def test_onnx_runtime_matches_pytorch_on_the_same_crops(exported, n):
+    """Same uint8 crops, labels and boxes through the torch Predictor's path and through ONNX Runtime."""
+    from cvampose.export import OnnxPoseSession
+    from cvampose.predict import Predictor, _run_heads
+
+    _, run, out = exported
+    pred = Predictor.from_run(run, device="cpu")
+    crops = _crops(n, 16, seed=n)
+    labels = np.arange(n) % len(OBJECTS)
+    boxes = np.c_[np.linspace(50, 400, n), np.linspace(40, 300, n), np.full(n, 60.0), np.linspace(40, 90, n)]
+    feat, _ = pred.coding.encode_inputs(boxes, K)
+    sess = OnnxPoseSession(out)
+    y = np.eye(len(OBJECTS), dtype=np.float32)[labels]
+    x = crops.transpose(0, 3, 1, 2).astype(np.float32) / 255
+    got = sess.run_codes(x, y, feat)
+    with torch.inference_mode():
+        mu, _ = pred.cvae.encode(pred._to_input(crops), pred._labels_onehot(labels))
+        ref = pred.heads.predict(mu, torch.as_tensor(feat, dtype=torch.float32), pred._labels_onehot(labels))
+        R_ref, c_ref, t_ref = _run_heads(pred.heads, pred.coding, mu, pred._labels_onehot(labels), boxes, K)
+    for a, b in zip(got, (ref["r6"], ref["centre"], ref["dist"])):
+        assert a.shape == tuple(b.shape)
+        np.testing.assert_allclose(a, b.numpy(), atol=1e-4, rtol=0)
+    R, c, t = sess.poses(crops, labels, boxes, K)
+    np.testing.assert_allclose(R, R_ref, atol=1e-4)
+    np.testing.assert_allclose(c, c_ref, atol=1e-3)
+    np.testing.assert_allclose(t, t_ref, rtol=1e-4)
+
+
+def test_predictor_onnx_backend_exports_once_and_follows_the_weights(tmp_path):
+    from cvampose.errors import CvamInputError
+    from cvampose.predict import Predictor
+    from cvampose.train.checkpoint import load_heads, save_module
+
+    run = make_run(tmp_path / "run", rotation="camera")
+    rgb = np.random.default_rng(3).integers(0, 256, (480, 640, 3), dtype=np.uint8)
+    dets = [{"obj_id": 5, "bbox": [200, 150, 60, 80], "score": 0.9}, {"obj_id": 8, "bbox": [400, 100, 90, 70]}]
+    torch_poses = Predictor.from_run(run, device="cpu").predict(rgb, dets, K)
+    p = Predictor.from_run(run, device="cpu", backend="onnx")
+    path = run / "export" / "heads.onnx"
+    assert p.backend == "onnx" and path.is_file()
+    for a, b in zip(p.predict(rgb, dets, K), torch_poses):
+        np.testing.assert_allclose(a["R"], b["R"], atol=1e-4)
+        np.testing.assert_allclose(a["t"], b["t"], rtol=1e-4)
+    stamp = path.stat().st_mtime_ns
+    Predictor.from_run(run, device="cpu", backend="onnx")
+    assert path.stat().st_mtime_ns == stamp  # fresh: reused
+    old = tmp_path / "old.onnx"
+    old.write_bytes(path.read_bytes())
+    old.with_suffix(".json").write_bytes(path.with_suffix(".json").read_bytes())
+    heads, _ = load_heads(run)
+    with torch.no_grad():
+        heads.distance.out.bias += 1.0
+    save_module(run / "heads" / "model.safetensors", heads)
+    moved = Predictor.from_run(run, device="cpu", backend="onnx").predict(rgb, dets, K)
+    assert path.stat().st_mtime_ns != stamp  # stale: exported again
+    assert not np.allclose(moved[0]["t"], torch_poses[0]["t"])
+    with pytest.raises(CvamInputError, match="old.json.*sources"):
+        Predictor.from_run(run, device="cpu", backend="onnx", onnx_path=old)
+    with pytest.raises(CvamInputError, match="--backend"):
+        Predictor.from_run(run, device="cpu", backend="onnx", method="lut")
+
+
+def test_bad_input_is_one_line(exported, tmp_path, capsys):
+    _, run, out = exported
+    assert main(["export", str(run), "--out", str(tmp_path / "model.txt")]) == 2
+    assert main(["export", str(tmp_path / "nope"), "--out", str(tmp_path / "m.onnx")]) == 2
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(out.read_bytes())
+    bad.with_suffix(".json").write_text("{\"format\": \"other\"}")
+    from cvampose.errors import CvamInputError
+    from cvampose.export import OnnxPoseSession
+
+    with pytest.raises(CvamInputError, match="bad.json.*format"):
+        OnnxPoseSession(bad)
+    errs = capsys.readouterr().err.strip().splitlines()
+    assert len(errs) == 2 and "model.txt" in errs[0] and "nope" in errs[1]
