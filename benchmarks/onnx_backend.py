@@ -117,8 +117,11 @@ def main(argv: list[str] | None = None) -> int:
                     help="thread counts for both backends, comma-separated (default: 1 and torch's default)")
     ap.add_argument("--repeats", type=int, default=5, help="timed rounds per batch size (default 5)")
     ap.add_argument("--labels", type=int, default=8, help="number of objects (default 8)")
+    ap.add_argument("--quick", action="store_true", help="one crop per call, 2 repeats")
     ap.add_argument("--out", default=None, help="also write the JSON here")
     args = ap.parse_args(argv)
+    if args.quick:
+        args.batches, args.repeats = "1", 2
     import onnxruntime
 
     out: dict = {"device": "cpu", "torch": torch.__version__, "onnxruntime": onnxruntime.__version__,

@@ -55,6 +55,11 @@ HEADLINES: dict[str, dict[str, Callable[[dict], Any]]] = {
         "compact_infer_ms_per_image_8": lambda j: j["compact_infer_ms_per_image_8"],
         "paper_infer_ms_per_image_8_fast": lambda j: j["paper_infer_ms_per_image_8_fast"],
     },
+    "onnx_backend.py": {
+        "paper_onnx_ms_per_crop_1_thread": lambda j: _dig(j, "paper", "threads_1_batch_1", "onnx_ms"),
+        "paper_torch_ms_per_crop_1_thread": lambda j: _dig(j, "paper", "threads_1_batch_1", "torch_ms"),
+        "paper_torch_over_onnx_1_thread": lambda j: _dig(j, "paper", "threads_1_batch_1", "torch_over_onnx"),
+    },
     "evaluate.py": {
         "eval_s_per_1000_estimates": lambda j: j["seconds_per_1000_estimates"]["workers=2"],
         "eval_s_per_1000_estimates_1_worker": lambda j: j["seconds_per_1000_estimates"]["workers=1"],
