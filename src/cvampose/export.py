@@ -22,7 +22,6 @@ concatenations) does not need.
 from __future__ import annotations
 
 import hashlib
-import json
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +29,7 @@ import numpy as np
 import torch
 
 from cvampose.errors import CvamInputError
-from cvampose.fileio import atomic_path, write_json
+from cvampose.fileio import atomic_path, read_json, write_json
 
 __all__ = ["PoseGraph", "export_onnx", "ensure_export", "parity_check", "OnnxPoseSession", "read_description", "sources_of",
            "OPSET", "INPUTS", "OUTPUTS"]
@@ -205,11 +204,8 @@ def read_description(onnx_path: str | Path) -> dict[str, Any]:
     jpath = onnx_path.with_suffix(".json")
     if not jpath.is_file():
         raise CvamInputError(jpath, None, "missing: the description written next to the .onnx by cvampose export")
-    try:
-        meta = json.loads(jpath.read_text())
-    except json.JSONDecodeError as exc:
-        raise CvamInputError(jpath, None, f"not valid JSON ({exc.msg}, line {exc.lineno})") from None
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+    meta = read_json(jpath)
+    if meta.get("format") != FORMAT:
         raise CvamInputError(jpath, "format", f"expected {FORMAT!r} (a file written by cvampose export)")
     for key in ("coding", "objects", "input_size", "sources"):
         if key not in meta:
