@@ -115,6 +115,15 @@ def test_scene_image_selection_and_bad_input(drawn, tmp_path, capsys):
     assert main(["vis", str(root), str(bad), "--out", str(tmp_path / "y")]) == 2
     err = capsys.readouterr().err.strip()
     assert "bad.csv" in err and len(err.splitlines()) == 1
+    from cvampose.bop.records import PoseEstimate
+    from cvampose.bop.results import write_results_csv
+
+    for name, row in (("obj.csv", PoseEstimate(1, 0, 99, 0.5, np.eye(3), T_EST, 0.1)),
+                      ("scene.csv", PoseEstimate(4, 0, 1, 0.5, np.eye(3), T_EST, 0.1))):
+        write_results_csv(tmp_path / name, [row])
+        assert main(["vis", str(root), str(tmp_path / name), "--out", str(tmp_path / "w"), "--quiet"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert name in err and ("obj_id" in err or "scene_id" in err) and len(err.splitlines()) == 1
     assert main(["vis", str(root), str(csv), "--out", str(tmp_path / "z"), "--image", "0"]) == 2
     assert "--scene" in capsys.readouterr().err
 

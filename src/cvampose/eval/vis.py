@@ -175,6 +175,10 @@ def write_vis(dataset: Any, estimates: Sequence[Any], out_dir: str | Path, n: in
     if unknown:
         raise CvamInputError(csv_name, "scene_id/im_id", f"scene {unknown[0][0]} image {unknown[0][1]} is not in "
                              f"the {dataset.split} split of {dataset.root}")
+    foreign = sorted({int(e.obj_id) for e in estimates} - set(dataset.obj_ids))
+    if foreign:
+        raise CvamInputError(csv_name, "obj_id", f"object {foreign[0]} is not one of the dataset's objects "
+                             f"{dataset.obj_ids}")
     keys = select_images(list(per), n, scene, image)
     if not keys:
         field = "--image" if image is not None else "--scene" if scene is not None else "rows"
