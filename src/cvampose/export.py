@@ -117,6 +117,16 @@ def _description(predictor: Any, cvae_cfg: Any) -> dict[str, Any]:
     }
 
 
+def _export_graph(graph: torch.nn.Module, args: tuple, path: Path) -> None:
+    """torch.onnx.export with the TorchScript exporter; a missing ``onnx`` package is a one-line error."""
+    try:
+        torch.onnx.export(graph, args, str(path), dynamo=False, input_names=list(INPUTS),
+                          output_names=list(OUTPUTS), dynamic_axes={n: {0: "batch"} for n in (*INPUTS, *OUTPUTS)},
+                          opset_version=OPSET, do_constant_folding=True)
+    except ModuleNotFoundError as exc:
+        raise CvamInputError(None, "export", f"needs the {exc.name!r} package: pip install 'cvampose[onnx]'") from None
+
+
 def export_onnx(run_dir: str | Path, out_path: str | Path, heads: str = "heads") -> dict[str, Any]:
     """Export ``RUN`` (best CVAE encoder + ``RUN/<heads>``) to ``out_path`` (.onnx) and ``out_path`` .json.
 
@@ -137,9 +147,7 @@ def export_onnx(run_dir: str | Path, out_path: str | Path, heads: str = "heads")
     args = (torch.rand(2, 3, s, s), torch.eye(L)[torch.arange(2) % L], torch.randn(2, 4))
     with atomic_path(out) as tmp, warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
-        torch.onnx.export(graph, args, str(tmp), dynamo=False, input_names=list(INPUTS), output_names=list(OUTPUTS),
-                          dynamic_axes={n: {0: "batch"} for n in (*INPUTS, *OUTPUTS)}, opset_version=OPSET,
-                          do_constant_folding=True)
+        _export_graph(graph, args, tmp)
     desc = _description(pred, pred.cvae.config)
     desc.update(sources=sources, run=str(Path(run_dir).resolve()), heads=heads, onnx=out.name,
                 onnx_sha256=_sha256(out), tool_version=f"cvampose {__version__}", torch_version=torch.__version__)
