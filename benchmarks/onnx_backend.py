@@ -10,7 +10,8 @@ Builds a run folder with random weights (speed does not depend on them) for a pr
 
 Both are called in turn (interleaved, after one warm-up each), ``--repeats`` times per batch size; the
 median is reported, and the ratio torch / onnx of the medians measured in this run (> 1: ONNX Runtime is
-faster). Both use the same number of threads, 1 and torch's default (``--threads``). Also reported: the export time, the ONNX
+faster). Both use the same number of threads, 1 and torch's default (``--threads``); torch's OpenMP threads
+wait passively (``OMP_WAIT_POLICY=PASSIVE`` unless set), as under the ``cvampose`` CLI. Also reported: the export time, the ONNX
 file size and the largest |onnx − torch| of the three raw outputs. On a shared CPU only the same-run ratio
 means much.
 
@@ -28,7 +29,11 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
+
+from cvampose.threads import prefer_passive_wait
+
+PASSIVE_WAIT = prefer_passive_wait()  # as the `cvampose` CLI does, before torch loads its OpenMP runtime
+import torch  # noqa: E402
 
 K = np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1]])
 
@@ -125,6 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     import onnxruntime
 
     out: dict = {"device": "cpu", "torch": torch.__version__, "onnxruntime": onnxruntime.__version__,
+                 "omp_wait_policy": "PASSIVE" if PASSIVE_WAIT else "default (spinning)",
                  "preset": args.preset, "repeats": args.repeats,
                  "note": "median of interleaved repeats; torch_over_onnx > 1 means ONNX Runtime is faster"}
     threads = ([int(t) for t in args.threads.split(",")] if args.threads
