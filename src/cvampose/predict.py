@@ -92,6 +92,10 @@ class Predictor:
         self.border = border
         self.lut = lut
         self.method = method
+        if onnx_session is not None and (onnx_session.objects != self.objects
+                                         or int(onnx_session.meta["input_size"]) != self.crop_size):
+            raise ValueError(f"the ONNX graph {onnx_session.path} is for objects {onnx_session.objects} at "
+                             f"{onnx_session.meta['input_size']} px, not {self.objects} at {self.crop_size} px")
         self.onnx = onnx_session
         """An :class:`cvampose.export.OnnxPoseSession` that ``predict`` uses instead of torch, or None."""
         self.backend = "torch" if onnx_session is None else "onnx"
