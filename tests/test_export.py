@@ -136,6 +136,8 @@ def test_predictor_onnx_backend_exports_once_and_follows_the_weights(tmp_path):
         Predictor.from_run(run, device="cpu", backend="onnx", onnx_path=old)
     with pytest.raises(CvamInputError, match="--backend"):
         Predictor.from_run(run, device="cpu", backend="onnx", method="lut")
+    with pytest.raises(ValueError, match="objects"):
+        Predictor(p.cvae, p.heads, p.coding, OBJECTS[::-1], 16, onnx_session=p.onnx)
 
 
 def test_bad_input_is_one_line(exported, tmp_path, capsys):
