@@ -154,3 +154,41 @@ def test_bad_input_is_one_line(exported, tmp_path, capsys):
         OnnxPoseSession(bad)
     errs = capsys.readouterr().err.strip().splitlines()
     assert len(errs) == 2 and "model.txt" in errs[0] and "nope" in errs[1]
+
+
+def test_the_json_alone_decodes_the_graph(exported):
+    """Feed and decode the graph from FILE.json's numbers and formulas only (no HeadCoding): the Predictor's
+    poses for the same crops."""
+    from cvampose.models.view_ray import view_ray_rotation
+    from cvampose.predict import Predictor
+
+    _, run, out = exported
+    meta = json.loads(out.with_suffix(".json").read_text())
+    cod = meta["coding"]
+    assert cod["mode"] == "normalized" and "K[0,0]" in meta["box_features_formula"]
+    rgb = np.random.default_rng(5).integers(0, 256, (480, 640, 3), dtype=np.uint8)
+    dets = [{"obj_id": 8, "bbox": [200, 150, 60, 80]}, {"obj_id": 1, "bbox": [420, 90, 90, 70]}]
+    ref = Predictor.from_run(run, device="cpu").predict(rgb, dets, K)
+    from cvampose.data.crop import crop_and_resize
+
+    box = np.array([d["bbox"] for d in dets], float)
+    x, y, w, h = box.T
+    crops = np.stack([crop_and_resize(rgb, b, meta["input_size"], border=meta["crop"]["border"]) for b in box])
+    feat = np.stack([(x + w / 2 - K[0, 2]) / K[0, 0], (y + h / 2 - K[1, 2]) / K[1, 1], w / K[0, 0], h / K[1, 1]], 1)
+    feed = {"crops": (crops.transpose(0, 3, 1, 2) * meta["normalisation"]["scale"]).astype(np.float32),
+            "labels": np.eye(len(meta["objects"]), dtype=np.float32)[[meta["objects"].index(8), 0]],
+            "box_features": ((feat - cod["feat_mean"]) / np.array(cod["feat_std"])).astype(np.float32)}
+    r6, centre, dist = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"]).run(None, feed)
+    a = r6[:, :3] / np.linalg.norm(r6[:, :3], axis=1, keepdims=True)
+    b = r6[:, 3:] - (a * r6[:, 3:]).sum(1, keepdims=True) * a
+    b /= np.linalg.norm(b, axis=1, keepdims=True)
+    R = view_ray_rotation(K, box) @ np.stack([a, b, np.cross(a, b)], axis=2)  # rotation_frame allocentric
+    c = centre * cod["centre_std"] + np.array(cod["centre_mean"])
+    d = dist[:, 0] * cod["distance_std"][0] + cod["distance_mean"][0]
+    s = np.maximum(w, h)
+    cx, cy = x + w / 2 + c[:, 0] * s, y + h / 2 + c[:, 1] * s
+    tz = d * (K[0, 0] + K[1, 1]) / 2 / s
+    t = np.stack([(cx - K[0, 2]) * tz / K[0, 0], (cy - K[1, 2]) * tz / K[1, 1], tz], 1)
+    for j, p in enumerate(ref):
+        np.testing.assert_allclose(R[j], p["R"], atol=1e-4)
+        np.testing.assert_allclose(t[j], p["t"], rtol=1e-4)

@@ -75,6 +75,18 @@ def sources_of(run_dir: str | Path, heads: str = "heads") -> dict[str, str]:
     return {name: _sha256(p) for name, p in files.items()}
 
 
+_FEATURES = {
+    "normalized": "f = [(x + w/2 - K[0,2]) / K[0,0], (y + h/2 - K[1,2]) / K[1,1], w / K[0,0], h / K[1,1]] "
+                  "for bbox_xywh = [x, y, w, h] px",
+    "paper": "f = [x, y, w, h] px (bbox_xywh)",
+}
+_DECODE = {
+    "normalized": "s = max(w, h); (c_x, c_y) = (x + w/2 + c[0] s, y + h/2 + c[1] s) px; "
+                  "T_z = d (K[0,0] + K[1,1]) / 2 / s mm",
+    "paper": "(c_x, c_y) = c px; T_z = d mm",
+}
+
+
 def _description(predictor: Any, cvae_cfg: Any) -> dict[str, Any]:
     """The JSON that says how to feed and decode the graph."""
     from cvampose.train.checkpoint import coding_to_dict
@@ -106,11 +118,17 @@ def _description(predictor: Any, cvae_cfg: Any) -> dict[str, Any]:
                           "channel_order": "RGB", "layout": "NCHW"},
         "rotation_frame": coding.rotation,
         "coding": coding_to_dict(coding),
+        "box_features_formula": _FEATURES[coding.mode] + " then (f - coding.feat_mean) / coding.feat_std",
         "decode": [
-            "R_out = rot6d_to_rotmat(rot6d) (cvampose.models.rotation)",
-            "R_m2c = R_out if rotation_frame == 'camera' else view_ray_rotation(K, bbox) @ R_out "
-            "(cvampose.models.view_ray.to_camera)",
-            "centre_px, t_m2c_mm = HeadCoding.from_dict(coding).decode_outputs(bbox_xywh, K, centre, distance)",
+            "R_out = rot6d_to_rotmat(rot6d): columns a = normalise(r[0:3]), b = normalise(r[3:6] - (a.r[3:6]) a), "
+            "c = a x b (cvampose.models.rotation)",
+            "R_m2c = R_out if rotation_frame == 'camera' else view_ray_rotation(K, bbox) @ R_out: the smallest "
+            "rotation turning the optical axis onto the ray through the box centre (cvampose.models.view_ray)",
+            "c = centre * coding.centre_std + coding.centre_mean; d = distance * coding.distance_std + "
+            "coding.distance_mean",
+            _DECODE[coding.mode],
+            "t_m2c = [(c_x - K[0,2]) T_z / K[0,0], (c_y - K[1,2]) T_z / K[1,1], T_z] mm "
+            "(all of it: HeadCoding.from_dict(coding).decode_outputs(bbox_xywh, K, centre, distance))",
         ],
         "latent_dim": int(cvae_cfg.latent_dim),
         "cvae_preset_config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(cvae_cfg).items()},
