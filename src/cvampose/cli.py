@@ -27,6 +27,8 @@ COMMANDS = (
     "predict",
     "evaluate",
     "report",
+    "vis",
+    "export",
     "demo",
     "ablate",
 )
