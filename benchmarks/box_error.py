@@ -27,12 +27,12 @@ def matched_boxes(dataset_root: str, split: str, det_path: str, min_iou: float =
     for (scene, im), image_dets in group_by_image(read_detections(det_path)).items():
         ann = ds.annotations(scene, im)
         for d in image_dets:
-            cands = [(box_iou(d.bbox, inf.bbox_visib), inf.bbox_visib) for g, inf in zip(ann.gts, ann.gt_infos)
+            cands = [(box_iou(d.bbox_xywh, inf.bbox_visib), inf.bbox_visib) for g, inf in zip(ann.gts, ann.gt_infos)
                      if g.obj_id == d.obj_id]
             if cands:
                 iou, box = max(cands, key=lambda c: c[0])
                 if iou >= min_iou:
-                    dets.append(np.asarray(d.bbox, float))
+                    dets.append(np.asarray(d.bbox_xywh, float))
                     gts.append(np.asarray(box, float))
     return np.array(dets).reshape(-1, 4), np.array(gts).reshape(-1, 4)
 
