@@ -4,7 +4,9 @@ Every command module defines ``add_parser(subparsers)`` (registering its parser 
 ``run(args) -> int``; heavy imports (torch, trimesh) happen inside ``run`` so that ``--help`` is instant.
 A :class:`~cvampose.errors.CvamInputError` becomes one line on stderr and exit code 2, a
 :class:`~cvampose.errors.TrainingDiverged` one line and exit code 3. The library reports through
-:mod:`logging` (logger ``cvampose``); the CLI shows those messages on stderr.
+:mod:`logging` (logger ``cvampose``): info messages go to stderr as they come; warnings (e.g. an unknown
+dataset name) are printed as notes when the command has succeeded, so a failing command still prints
+exactly one line.
 """
 
 from __future__ import annotations
@@ -27,6 +29,8 @@ COMMANDS = (
     "predict",
     "evaluate",
     "report",
+    "vis",
+    "export",
     "demo",
     "ablate",
     "recipes",
@@ -60,11 +64,13 @@ class _StderrHandler(logging.StreamHandler):
 
 
 def _show_log_messages() -> None:
-    """The library's :mod:`logging` messages (info and up) on stderr, as plain lines, for the CLI."""
+    """The library's :mod:`logging` info messages on stderr, as plain lines, for the CLI (warnings and up
+    are kept by :class:`_NoteCollector` and printed once the command has succeeded)."""
     logger = logging.getLogger("cvampose")
     if not any(isinstance(h, _StderrHandler) for h in logger.handlers):
         handler = _StderrHandler()
         handler.setFormatter(logging.Formatter("%(message)s"))
+        handler.addFilter(lambda record: record.levelno < logging.WARNING)
         logger.addHandler(handler)
         logger.setLevel(logging.INFO)
 
@@ -77,8 +83,14 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     _show_log_messages()
+    notes = _NoteCollector()
+    logger = logging.getLogger("cvampose")
+    logger.addHandler(notes)
     try:
-        return int(args.func(args) or 0)
+        rc = int(args.func(args) or 0)
+        for msg in notes.messages:
+            print(f"cvampose {args.command}: note: {msg}", file=sys.stderr)
+        return rc
     except CvamInputError as exc:
         print(f"cvampose {args.command}: error: {exc}", file=sys.stderr)
         return 2
@@ -92,6 +104,19 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"cvampose {args.command}: interrupted", file=sys.stderr)
         return 130
+    finally:
+        logger.removeHandler(notes)
+
+
+class _NoteCollector(logging.Handler):
+    """Keeps the messages of the ``cvampose`` logger (warnings and above) until the command has finished."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.messages: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.messages.append(record.getMessage())
 
 
 if __name__ == "__main__":  # pragma: no cover

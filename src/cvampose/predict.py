@@ -5,6 +5,8 @@ encoder's mean code ``mu`` (no sampling), the heads' rotation (6D → R), projec
 distance T_z mm, then ``T_x = (c_x − p_x) T_z / f_x``, ``T_y = (c_y − p_y) T_z / f_y`` (pinhole).
 All detections of one image go through the networks as one batch under ``torch.inference_mode()``.
 ``method="lut"`` replaces the heads by the AAE-style lookup table of :mod:`cvampose.baselines.lut`.
+``backend="onnx"`` runs encoder + heads as the ONNX graph of :mod:`cvampose.export` under ONNX Runtime
+(CPU) instead of PyTorch, with the same cropping and decoding.
 """
 
 from __future__ import annotations
@@ -69,9 +71,12 @@ class Predictor:
         device: str | torch.device | None = None,
         lut: Any = None,
         method: str = "cvam",
+        onnx_session: Any = None,
     ) -> None:
         if method not in ("cvam", "lut"):
             raise ValueError(f"method must be 'cvam' or 'lut', not {method!r}")
+        if onnx_session is not None and method != "cvam":
+            raise ValueError("an ONNX session replaces the encoder and the heads: method must be 'cvam'")
         self.device = _default_device(device)
         self.cvae = cvae.to(self.device).eval()
         self.heads = heads.to(self.device).eval() if heads is not None else None
@@ -82,6 +87,13 @@ class Predictor:
         self.border = border
         self.lut = lut
         self.method = method
+        if onnx_session is not None and (onnx_session.objects != self.objects
+                                         or int(onnx_session.meta["input_size"]) != self.crop_size):
+            raise ValueError(f"the ONNX graph {onnx_session.path} is for objects {onnx_session.objects} at "
+                             f"{onnx_session.meta['input_size']} px, not {self.objects} at {self.crop_size} px")
+        self.onnx = onnx_session
+        """An :class:`cvampose.export.OnnxPoseSession` that ``predict`` uses instead of torch, or None."""
+        self.backend = "torch" if onnx_session is None else "onnx"
         # heads / lut may be None for an encoder-only Predictor (encode_crops, reconstruct); predict() checks.
 
     # ------------------------------------------------------------------ construction
@@ -92,8 +104,15 @@ class Predictor:
         device: str | torch.device | None = None,
         heads: str = "heads",
         method: str = "cvam",
+        backend: str = "torch",
+        onnx_path: str | Path | None = None,
     ) -> "Predictor":
-        """Load ``RUN/config.json``, the best CVAE and ``RUN/<heads>/`` (or, for ``method="lut"``, the LUT)."""
+        """Load ``RUN/config.json``, the best CVAE and ``RUN/<heads>/`` (or, for ``method="lut"``, the LUT).
+
+        ``backend="onnx"`` (CPU, ``method="cvam"`` only) runs :func:`cvampose.export.ensure_export`'s graph:
+        ``onnx_path`` if given (it must have been exported from this run's current weights), else
+        ``RUN/export/<heads>.onnx``, exported there when missing or made from other weights.
+        """
         from cvampose.train.checkpoint import check_run_values, load_cvae
 
         run_dir = Path(run_dir)
@@ -106,6 +125,7 @@ class Predictor:
             run_config_value(cfg, "crop_size", cfg_path),
             run_config_value(cfg, "border", cfg_path, default="pad"), cfg_path)
         dev = _default_device(device)
+        session = _onnx_session(run_dir, heads, method, dev, backend, onnx_path)
         cvae = load_cvae(run_dir, device=dev)
         head_module, coding, lut = None, None, None
         if method == "cvam":
@@ -116,7 +136,8 @@ class Predictor:
             lut = LutBaseline.from_run(run_dir, device=dev)
         else:
             raise CvamInputError(None, "method", f"must be 'cvam' or 'lut', not {method!r}")
-        return cls(cvae, head_module, coding, objects, crop_size, border, dev, lut=lut, method=method)
+        return cls(cvae, head_module, coding, objects, crop_size, border, dev, lut=lut, method=method,
+                   onnx_session=session)
 
     # ------------------------------------------------------------------ networks
     def _labels_onehot(self, labels: np.ndarray) -> torch.Tensor:
@@ -212,10 +233,13 @@ class Predictor:
         labels_a = np.asarray(labels, np.int64)
         obj_ids = np.asarray([d["obj_id"] for d in kept], np.int64)
         boxes = np.stack([d["bbox"] for d in kept])
-        with torch.inference_mode():
-            x = self._to_input(np.stack(crops))
-            mu, _ = self.cvae.encode(x, self._labels_onehot(labels_a))
-            R, t = self._poses_from_codes(mu.float(), labels_a, obj_ids, boxes, K, (rgb.shape[1], rgb.shape[0]))
+        if self.onnx is not None:
+            R, _, t = self.onnx.poses(np.stack(crops), labels_a, boxes, K)
+        else:
+            with torch.inference_mode():
+                x = self._to_input(np.stack(crops))
+                mu, _ = self.cvae.encode(x, self._labels_onehot(labels_a))
+                R, t = self._poses_from_codes(mu.float(), labels_a, obj_ids, boxes, K, (rgb.shape[1], rgb.shape[0]))
         out = []
         for j, d in enumerate(kept):
             i = d.pop("index")
@@ -298,6 +322,24 @@ def _parse_detection(i: int, det: Any) -> tuple[int, np.ndarray, float]:
             or not math.isfinite(float(score)):
         raise CvamInputError(None, f"detections[{i}].score", f"expected a finite number, got {score!r:.40}")
     return int(obj), box, float(score)
+
+
+def _onnx_session(run_dir: Path, heads: str, method: str, device: torch.device, backend: str,
+                  onnx_path: str | Path | None):
+    """The OnnxPoseSession of ``backend="onnx"`` (None for torch); wrong combinations are CvamInputErrors."""
+    if backend == "torch":
+        if onnx_path is not None:
+            raise CvamInputError(None, "--onnx", "needs --backend onnx")
+        return None
+    if backend != "onnx":
+        raise CvamInputError(None, "--backend", f"must be 'torch' or 'onnx', not {backend!r}")
+    if method != "cvam":
+        raise CvamInputError(None, "--backend", "onnx runs the regression heads: use it with --method cvam")
+    if device.type != "cpu":
+        raise CvamInputError(None, "--backend", f"onnx runs on the CPU (ONNX Runtime), not on {device}")
+    from cvampose.export import OnnxPoseSession, ensure_export
+
+    return OnnxPoseSession(ensure_export(run_dir, heads, onnx_path))
 
 
 def _load_heads(run_dir: Path, heads: str, device: torch.device):

@@ -64,20 +64,28 @@ def inspect_dataset(
     detections: PathLike | list[PathLike] | None = None,
     rgb_sample: int = 5,
     progress: bool = False,
+    dataset_name: str | None = None,
 ) -> dict:
     """Validate and summarise split ``split`` of the BOP folder ``root``; returns a JSON-ready dict.
 
     Keys: ``objects`` (ids), ``object_info``, ``scenes``, ``n_images``, ``n_instances``,
     ``instances_per_object`` (str obj_id -> count), ``visib_hist`` (10 bins over [0, 1]), ``targets``,
     ``detections``, ``problems`` (first MAX_PROBLEMS of ``n_problems``, each {path, field, problem}), ``ok``.
-    ``detections`` overrides the default ``ROOT/detections/*.json``.
+    ``detections`` overrides the default ``ROOT/detections/*.json``. ``split`` resolves as in
+    :class:`BopDataset` (``test`` -> ``test_primesense`` on T-LESS); ``dataset_name`` overrides the folder's name.
     """
-    ds = BopDataset(root, split)  # missing camera.json / models_info / split: CvamInputError
+    ds = BopDataset(root, split, dataset_name=dataset_name)  # missing camera / models_info / split: CvamInputError
+    split = ds.split
     problems = _Problems()
-    report = _header(ds, split)
+    report = _header(ds)
     tally = _Tally()
     if not ds.scene_ids:
         problems.add(layout.split_dir(ds.root, split), None, "no scene folders (six-digit names) in the split")
+    if ds.conventions.known:
+        foreign = sorted(set(ds.obj_ids) - set(ds.conventions.obj_ids))
+        if foreign:
+            problems.add(ds.models_info_path, f'["{foreign[0]}"]',
+                         f"obj_id {foreign[0]} is not an object of {ds.name} ({len(foreign)} such objects)")
     scenes = ds.scene_ids
     if progress:
         from tqdm import tqdm
@@ -96,12 +104,22 @@ def inspect_dataset(
     return report
 
 
-def _header(ds: BopDataset, split: str) -> dict[str, Any]:
-    """The camera, models and objects part of the report."""
+def _header(ds: BopDataset) -> dict[str, Any]:
+    """The part of the report that needs no scene: dataset, conventions, camera, objects."""
     cam = ds.camera
     return {
         "dataset": str(ds.root),
-        "split": split,
+        "dataset_name": ds.name,
+        "known_dataset": ds.conventions.known,
+        "split": ds.split,
+        "conventions": {
+            "camera_file": ds.conventions.camera_file,
+            "image_size": list(ds.image_size),
+            "modality": ds.split_folder.modality,
+            "image_ext": ds.split_folder.image_ext,
+            "depth_ext": ds.split_folder.depth_ext,
+            "vsd_delta": ds.vsd_delta,
+        },
         "camera": {
             "width": cam.width,
             "height": cam.height,
@@ -223,10 +241,11 @@ def _check_rgb(ds: BopDataset, problems: _Problems, scene_id: int, im_id: int) -
     """The rgb file exists, decodes completely and has the camera's size."""
     from cvampose.bop.images import check_image_size, read_rgb
 
-    path = layout.find_rgb_path(ds.root, ds.split, scene_id, im_id)
+    path = ds.find_image(scene_id, im_id)
     if path is None:
-        p = layout.rgb_path(ds.root, ds.split, scene_id, im_id, "")
-        problems.add(p, None, "rgb image not found (neither .png nor .jpg)")
+        f = ds.split_folder
+        p = layout.image_path(ds.root, ds.split, scene_id, im_id, f.modality, "")
+        problems.add(p, None, f"{f.modality} image not found (no rgb/ or gray/ file with suffix .png, .jpg or .tif)")
         return
     try:
         check_image_size(read_rgb(path), ds.camera.width, ds.camera.height, path)
@@ -354,7 +373,11 @@ def format_summary(report: dict) -> str:
     r = report
     cam = r["camera"]
     lines = [
-        f"dataset  {r['dataset']}  split {r['split']}",
+        f"dataset  {r['dataset']}  name {r['dataset_name']}"
+        f"{'' if r['known_dataset'] else ' (unknown: LM-O-like conventions)'}  split {r['split']}",
+        f"files    {r['conventions']['camera_file']}, {r['conventions']['modality']}/*{r['conventions']['image_ext']}, "
+        f"depth/*{r['conventions']['depth_ext']}, {r['conventions']['image_size'][0]}x"
+        f"{r['conventions']['image_size'][1]} images, VSD delta {r['conventions']['vsd_delta']:g} mm",
         f"camera   {cam['width']}x{cam['height']}  fx {cam['fx']:g} fy {cam['fy']:g} cx {cam['cx']:g} "
         f"cy {cam['cy']:g}  depth_scale {cam['depth_scale']:g}",
         f"objects  {len(r['objects'])} (from {r['models_info']})",

@@ -25,7 +25,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--run", required=True, help="run folder (config.json, cvae/, heads/, latents/)")
     p.add_argument("--dataset", required=True, help="BOP dataset folder")
-    p.add_argument("--split", default="test", help="split to predict (default: test)")
+    p.add_argument("--split", default="test",
+                   help="split to predict (default: test, the dataset's default test folder, e.g. test_primesense)")
+    p.add_argument("--dataset-name", default=None,
+                   help="BOP dataset name (lmo, tless, ycbv, itodd, ...; default: the folder's name); it names the CSV")
     p.add_argument("--detections", required=True, help="BOP'22 default-detection JSON")
     p.add_argument("--out", required=True,
                    help="results CSV; a folder (existing, or ending with /) gets METHOD_DATASET-SPLIT.csv inside")
@@ -33,17 +36,25 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="cvam: the regression heads (default); lut: the AAE-style nearest-code baseline")
     p.add_argument("--heads", default="heads", help="heads folder inside the run (default: heads)")
     p.add_argument("--score-min", type=float, default=None, help="drop detections scoring below this")
+    p.add_argument("--protocol", choices=("bop", "paper"), default="bop",
+                   help="bop: every detection (default); paper: per target of test_targets_bop19.json only the "
+                        "first detection in file order with score > 0.9, as the authors' detection_bop.py")
     p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 ... (default: cuda if available)")
+    p.add_argument("--backend", choices=("torch", "onnx"), default="torch",
+                   help="torch (default) or onnx: encoder + heads as one ONNX graph under ONNX Runtime on the CPU "
+                        "(needs pip install 'cvampose[onnx]'; exported to RUN/export/ on first use)")
+    p.add_argument("--onnx", default=None, help="with --backend onnx: a file from `cvampose export` of this run")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 
-def output_path(out: str, method: str, dataset_root: str | Path, split: str) -> Path:
-    """Where the CSV goes: ``OUT`` itself, or ``OUT/METHOD_DATASET-SPLIT.csv`` if OUT is a folder or ends with /."""
+def output_path(out: str, method: str, dataset_name: str, split: str) -> Path:
+    """Where the CSV goes: ``OUT`` itself, or ``OUT/METHOD_DATASET-SPLIT.csv`` if OUT is a folder or ends with /
+    (``split`` is the name's SPLIT part: ``test`` for T-LESS' test_primesense, as the BOP toolkit reads it)."""
     from cvampose.bop.results import results_filename
 
     if out.endswith(("/", "\\")) or Path(out).is_dir():
-        return Path(out) / results_filename(method, Path(dataset_root).resolve().name, split)
+        return Path(out) / results_filename(method, dataset_name, split)
     return Path(out)
 
 
@@ -60,19 +71,25 @@ def run(args: argparse.Namespace) -> int:
 
     device_name(args.device)
     finite_number(args.score_min, "--score-min", allow_none=True)
-    out = output_path(args.out, args.method, args.dataset, args.split)
+    dataset = BopDataset(args.dataset, split=args.split, dataset_name=args.dataset_name)
+    out = output_path(args.out, args.method, dataset.name, dataset.results_split)
     check_output_file(out, "--out", inputs=(args.dataset,))
-    dataset = BopDataset(args.dataset, split=args.split)
     det_path = Path(args.detections)
     if not det_path.is_file():
         raise CvamInputError(det_path, None, "detection file not found")
     detections = read_detections(det_path, known_obj_ids=dataset.obj_ids)
+    if args.protocol == "paper":
+        from cvampose.eval.paper import first_confident_detections
+
+        detections = [detections[i] for i in sorted(first_confident_detections(detections, dataset.test_targets()).values())]
     if args.device is not None and args.device.startswith("cuda"):
         import torch
 
         if not torch.cuda.is_available():
             raise CvamInputError(None, "--device", f"{args.device} requested but CUDA is not available")
-    predictor = Predictor.from_run(args.run, device=args.device, heads=args.heads, method=args.method)
+    device = "cpu" if args.backend == "onnx" and args.device is None else args.device
+    predictor = Predictor.from_run(args.run, device=device, heads=args.heads, method=args.method,
+                                   backend=args.backend, onnx_path=args.onnx)
     n_known = sum(1 for d in detections if d.obj_id in predictor.label_of)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -86,5 +103,5 @@ def run(args: argparse.Namespace) -> int:
     n_img = len({(e.scene_id, e.im_id) for e in estimates})
     mean_t = sum({(e.scene_id, e.im_id): e.time for e in estimates}.values()) / max(n_img, 1)
     print(f"{len(estimates)} estimates for {n_img} images from {n_known} detections of the run's objects "
-          f"({args.method}, {mean_t * 1000:.1f} ms per image on {predictor.device}) -> {out}")
+          f"({args.method}, {mean_t * 1000:.1f} ms per image, {predictor.backend} on {predictor.device}) -> {out}")
     return 0
