@@ -43,3 +43,11 @@ def test_pose_weight_ablation_compares_the_published_two_stage_run_with_the_demo
     w0 = next(s for s in plan.stages if s.name.startswith("pose-weight/") and s.name.endswith("train-cvae"))
     i = len(w0.argv) - 1 - w0.argv[::-1].index("--pose-weight")
     assert w0.argv[i + 1] == "0"  # typed after the demo's flags: the last --pose-weight wins
+
+
+def test_quick_demo_uses_the_tiny_presets_image_count():
+    """The demo's own image count (2,500) must not leak into the tiny version (tests would synthesise 2,500)."""
+    assert DemoSettings.quick().train_images is None
+    synth = next(s for s in plan_ablation("alpha", Path("/tmp/never-written"), None, DemoSettings.quick()).stages
+                 if s.name == "synth")
+    assert "--train-images" not in synth.argv

@@ -52,7 +52,7 @@ class DemoSettings:
 
     @classmethod
     def quick(cls) -> "DemoSettings":
-        return cls(synth_preset="tiny", cvae_preset="smoke", cvae_epochs=2, heads_epochs=200)
+        return cls(synth_preset="tiny", train_images=None, cvae_preset="smoke", cvae_epochs=2, heads_epochs=200)
 
     def cvae_flags(self) -> list[str]:
         """Training flags of `cvampose train cvae` beyond store/out/preset/epochs."""

@@ -76,7 +76,9 @@ def gt_info_from_masks(
             raise CvamInputError(None, "depth_valid", f"expected shape {(h, w)}, got {depth_valid.shape}")
         px_count_valid = int(np.count_nonzero(full_in_image & depth_valid))
     px_count_visib = int(np.count_nonzero(mask_visib))
-    visib_fract = px_count_visib / float(px_count_all) if px_count_all > 0 else 0.0
+    # The visible mask is a subset of the full one by definition; a few pixels the two ray casts disagree on
+    # must not give a fraction above 1 (BOP readers refuse it).
+    visib_fract = min(1.0, px_count_visib / float(px_count_all)) if px_count_all > 0 else 0.0
     if px_count_visib > 0:
         bbox_obj = mask_bbox(mask_full, offset=(ox, oy))
         bbox_visib = mask_bbox(mask_visib)
