@@ -34,8 +34,8 @@ class DemoSettings:
 
     @classmethod
     def quick(cls) -> "DemoSettings":
-        """The tiny version: the tiny synthetic dataset and the ``quick`` recipe."""
-        return cls(synth_preset="tiny", recipe="quick")
+        """The tiny version: the tiny synthetic dataset (its own image count) and the ``quick`` recipe."""
+        return cls(synth_preset="tiny", train_images=None, recipe="quick")
 
     def cvae_epochs(self) -> int:
         """The CVAE epoch cap of the recipe."""
