@@ -45,7 +45,15 @@ def run_budget(out: Path, budget: float, demo_dir: Path | None, reuse: dict[floa
            "minutes": round(summary["total_seconds"] / 60.0, 2), "stage_seconds": summary["stage_seconds"]}
     for method in ("cvam", "lut"):
         row[method] = {k: summary[method][k] for k in ("AR", "AR_VSD", "AR_MSSD", "AR_MSPD")}
+    row["heads_val"] = heads_val(folder / "run")
     return row
+
+
+def heads_val(run: Path) -> dict:
+    """The heads' validation errors (mean rotation degrees, centre px, distance mm) of a demo run: what the
+    code gives at this budget, read before any test figure."""
+    results = json.loads((run / "heads" / "config.json").read_text())["results"]
+    return {name: {k: v for k, v in r.items() if k.startswith("val_")} for name, r in results.items()}
 
 
 def plot(rows: list[dict], path: Path) -> None:

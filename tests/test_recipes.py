@@ -77,8 +77,11 @@ def test_paper_recipe_prints_the_published_settings(capsys, command, published):
     printed = _printed(capsys, [*command, "--recipe", "paper", "--print-config"])
     for key, (value, source) in published.items():
         assert printed[key] == value, f"{key}: printed {printed[key]!r}, published {value!r} ({source})"
-    # the default recipe is the paper's: the plain command prints the same
-    assert _printed(capsys, [*command, "--print-config"]) == printed
+    # the command line's default recipe is cpu (made for a CPU budget and little data, issue 13), and the
+    # published method is one flag away: the plain command differs from it, --recipe cpu does not
+    plain = _printed(capsys, [*command, "--print-config"])
+    assert plain == _printed(capsys, [*command, "--recipe", "cpu", "--print-config"])
+    assert plain != printed
 
 
 # What the demo ran before recipes (its explicit flags resolved by the old code, captured at the change);
@@ -166,19 +169,20 @@ def test_flags_win_over_config_file_over_recipe(tmp_path, capsys):
                              "--print-config"])["grad_clip"] is None
     js = tmp_path / "c.json"
     js.write_text(json.dumps({"epochs": 7, "coding": "normalized"}))
-    out = _printed(capsys, ["train", "heads", "--config", str(js), "--print-config"])
+    out = _printed(capsys, ["train", "heads", "--recipe", "paper", "--config", str(js), "--print-config"])
     assert (out["epochs"], out["coding"], out["batch_size"]) == (7, "normalized", 0)
 
 
 def test_a_shown_recipe_is_a_valid_config(tmp_path, capsys):
     assert cli.main(["recipes"]) == 0
     listing = capsys.readouterr().out
-    assert "paper (default)" in listing and "cpu" in listing
+    assert "cpu (default)" in listing and "paper" in listing
     assert cli.main(["recipes", "show", "cpu"]) == 0
     shown = capsys.readouterr().out
     (tmp_path / "cpu.yaml").write_text(shown)
     direct = _printed(capsys, ["train", "heads", "--recipe", "cpu", "--print-config"])
-    via_file = _printed(capsys, ["train", "heads", "--config", str(tmp_path / "cpu.yaml"), "--print-config"])
+    via_file = _printed(capsys, ["train", "heads", "--recipe", "paper", "--config", str(tmp_path / "cpu.yaml"),
+                                 "--print-config"])
     assert direct == via_file and yaml.safe_load(shown)["train_heads"]["batch_size"] == 1024
 
 
@@ -230,7 +234,13 @@ def test_every_train_flag_shows_its_fields_default():
     parser = cli.build_parser()
     sub = parser._subparsers._group_actions[0].choices["train"]._subparsers._group_actions[0].choices["cvae"]
     text = " ".join(sub.format_help().split())
+    from cvampose.recipes import load_recipe
+
+    shown = load_recipe().section("train_cvae")  # the default recipe's values (cpu), the rest the fields'
     for info in setting_infos(CvaeTrainSettings):
         assert info.flag_name in text
-        if info.default != "":
-            assert f"default: {format_value(info.default)}" in text, info.name
+        default = shown.get(info.name, info.default)
+        if default != "":
+            assert f"default: {format_value(default)}" in text, info.name
+        if default != info.default:  # the published value (the field's, recipe paper) is shown beside it
+            assert f"recipe paper: {format_value(info.default)}" in text, info.name

@@ -31,6 +31,10 @@ class DemoSettings:
     train_images: int | None = 2500
     recipe: str = "cpu"
     seed: int = 0
+    # Torch threads of the training stages (None: each chooses from the load, see cvampose.threads). The
+    # figures depend on it in the last digits (a different thread count sums in another order), so a rerun
+    # that must match an earlier summary.json to the bit names the count that summary records.
+    threads: int | None = None
 
     @classmethod
     def quick(cls) -> "DemoSettings":
@@ -53,6 +57,7 @@ class DemoSettings:
 def demo_stages(out: Path, settings: DemoSettings) -> list[Stage]:
     """The demo's stages, in order, with the files each one must leave behind."""
     recipe = ["--recipe", settings.recipe]
+    threads = [] if settings.threads is None else ["--threads", str(settings.threads)]
     dataset = out / DATASET_NAME
     store = out / "store"
     run = out / "run"
@@ -68,9 +73,9 @@ def demo_stages(out: Path, settings: DemoSettings) -> list[Stage]:
         Stage("preprocess-test", ["preprocess", str(dataset), "--split", "test", "--detections", str(detections),
                                   "--out", str(store), *recipe],
               (store / "test" / "manifest.json",)),
-        Stage("train-cvae", ["train", "cvae", "--store", str(store), "--out", str(run), *recipe],
+        Stage("train-cvae", ["train", "cvae", "--store", str(store), "--out", str(run), *recipe, *threads],
               (run / "cvae" / "model.safetensors", run / "latents" / "train.safetensors")),
-        Stage("train-heads", ["train", "heads", "--run", str(run), *recipe],
+        Stage("train-heads", ["train", "heads", "--run", str(run), *recipe, *threads],
               (run / "heads" / "model.safetensors",)),
     ]
     for method in ("cvam", "lut"):
@@ -103,12 +108,22 @@ def run_demo(out: str | Path, settings: DemoSettings) -> dict:
         total_seconds=round(sum(stage_seconds.values()), 1),
         this_invocation_seconds=round(time.perf_counter() - start, 1),
         settings=asdict(settings),
+        threads_used=_threads_used(run),
         dataset=str(out / DATASET_NAME),
         run=str(run),
         report=str(run / "report" / "report.md"),
     )
     write_json(out / "summary.json", summary)
     return summary
+
+
+def _threads_used(run: Path) -> dict[str, int | None]:
+    """The torch thread count each training stage ran with (recorded in its config; chosen from the load
+    when the demo does not pin it): what a rerun passes as ``--threads`` to reproduce the figures."""
+    found: dict[str, int | None] = {}
+    for stage, path in (("train-cvae", run / "config.json"), ("train-heads", run / "heads" / "config.json")):
+        found[stage] = read_json(path).get("train", {}).get("threads") if path.is_file() else None
+    return found
 
 
 def format_summary(summary: dict) -> str:
@@ -120,11 +135,13 @@ def format_summary(summary: dict) -> str:
     return "\n".join(lines)
 
 
-def main_demo(out: str | Path, quick: bool) -> int:
+def main_demo(out: str | Path, quick: bool, threads: int | None = None) -> int:
     """CLI body of ``cvampose demo``."""
+    from dataclasses import replace
+
     from cvampose.pipeline import StageFailed
 
-    settings = DemoSettings.quick() if quick else DemoSettings()
+    settings = replace(DemoSettings.quick() if quick else DemoSettings(), threads=threads)
     try:
         summary = run_demo(out, settings)
     except StageFailed as exc:

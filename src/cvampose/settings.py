@@ -197,9 +197,10 @@ def _defaults_text(info: SettingInfo, shown: Mapping[str, Mapping[str, Any]]) ->
 
     default = shown.get(DEFAULT_RECIPE, {}).get(info.name, info.default)
     parts = [f"default: {format_value(default)}"] if default != "" else []
-    for name, values in shown.items():
-        if name != DEFAULT_RECIPE and values.get(info.name, default) != default:
-            parts.append(f"recipe {name}: {format_value(values[info.name])}")
+    for name, values in shown.items():  # a recipe that does not name a setting keeps the field's default
+        value = values.get(info.name, info.default)
+        if name != DEFAULT_RECIPE and value != default:
+            parts.append(f"recipe {name}: {format_value(value)}")
     return " (" + "; ".join(parts) + ")" if parts else ""
 
 

@@ -18,6 +18,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--out", default="demo_out", help="output folder (default: demo_out)")
     p.add_argument("--quick", action="store_true", help="a tiny version in under 2 minutes (smoke test)")
+    p.add_argument("--threads", type=int, metavar="N",
+                   help="torch threads of the training stages (default: chosen from the load at each stage's "
+                   "start and recorded in summary.json as threads_used; pass that N to reproduce a summary)")
     p.set_defaults(func=run)
 
 
@@ -26,5 +29,8 @@ def run(args: argparse.Namespace) -> int:
     from cvampose.demo import main_demo
 
     check_output_dir(args.out, "--out")
+    if args.threads is not None and args.threads < 1:
+        from cvampose.errors import CvamInputError
 
-    return main_demo(args.out, args.quick)
+        raise CvamInputError(None, "--threads", f"must be >= 1, got {args.threads}")
+    return main_demo(args.out, args.quick, args.threads)

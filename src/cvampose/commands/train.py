@@ -10,14 +10,15 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-_CVAE_EXAMPLE = """Example: cvampose train cvae --store demo_out/store --out demo_out/run --recipe cpu
+_CVAE_EXAMPLE = """Example: cvampose train cvae --store demo_out/store --out demo_out/run --epochs 30
+As published (GPU): cvampose train cvae --store STORE --out RUN --recipe paper --device cuda --bf16
 
 Several processes: torchrun --nproc_per_node 2 -m cvampose train cvae --store STORE --out RUN
 (--batch-size is the global batch, split over the processes; only rank 0 writes files).
 A NUMBER flag whose default is none takes `none` too (e.g. --grad-clip none)."""
 
-_HEADS_EXAMPLE = ("Example: cvampose train heads --run demo_out/run --recipe cpu\n"
-                  "As published (the default recipe paper): cvampose train heads --run RUN")
+_HEADS_EXAMPLE = ("Example: cvampose train heads --run demo_out/run   (the default recipe, cpu)\n"
+                  "As published: cvampose train heads --run RUN --recipe paper")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:

@@ -2,8 +2,9 @@
 
 A recipe names the values that differ from the settings dataclasses' defaults, per stage section
 (``preprocess``, ``train_cvae``, ``train_heads``); ``base: OTHER`` starts from another recipe. The default
-recipe is :data:`DEFAULT_RECIPE` (``paper``: the published method, which is what the dataclass defaults
-are, so its file overrides nothing). ``--recipe NAME`` selects one on ``preprocess`` and ``train``;
+recipe of the command line is :data:`DEFAULT_RECIPE` (``cpu``: settings chosen for a CPU budget and little
+data, which is what users run); ``paper`` is the published method, which is what the dataclass defaults are,
+so its file overrides nothing. ``--recipe NAME`` selects one on ``preprocess`` and ``train``;
 ``cvampose recipes`` lists them and ``cvampose recipes show NAME`` prints every stage's resolved settings.
 """
 
@@ -17,7 +18,7 @@ from typing import Any
 from cvampose.errors import CvamInputError
 
 RECIPE_DIR = Path(__file__).resolve().parent
-DEFAULT_RECIPE = "paper"
+DEFAULT_RECIPE = "cpu"
 SECTIONS = ("preprocess", "train_cvae", "train_heads")
 _HEADER_KEYS = ("name", "version", "description", "base")
 

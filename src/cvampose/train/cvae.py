@@ -1,6 +1,6 @@
 """``cvampose train cvae``: the label-embedded CVAE on a crop store, paper schedule (DESIGN.md 3, 6).
 
-By default (the ``paper`` recipe): lr 1e-4, batch 128, AdamW, ReduceLROnPlateau (patience 50, factor 0.2,
+With the dataclass defaults (the ``paper`` recipe; the command line's default recipe is ``cpu``): lr 1e-4, batch 128, AdamW, ReduceLROnPlateau (patience 50, factor 0.2,
 min lr 1e-6), early stop 50; training loss bootstrapped (largest 1/4 of per-pixel squared errors),
 validation loss the reconstruction sum; alpha 0.1. Works on CPU, CUDA (bf16 autocast, pinned memory, workers, non-blocking copies) and under
 ``torchrun`` (DDP; see :mod:`cvampose.train.distributed`). After training, the best model's latents of

@@ -1,0 +1,40 @@
+"""The demo's stages: the thread count pins the training stages (so a summary can be reproduced to the bit),
+and the summary records the count each training stage ran with."""
+
+import json
+from pathlib import Path
+
+from cvampose import cli
+from cvampose.demo import DemoSettings, _threads_used, demo_stages
+
+
+def _argv(stages, name):
+    return next(s.argv for s in stages if s.name == name)
+
+
+def test_threads_pin_only_the_training_stages(tmp_path):
+    free = demo_stages(tmp_path, DemoSettings())
+    pinned = demo_stages(tmp_path, DemoSettings(threads=1))
+    for name in ("train-cvae", "train-heads"):
+        assert "--threads" not in _argv(free, name)
+        assert _argv(pinned, name)[-2:] == ["--threads", "1"]
+    for a, b in zip(free, pinned):
+        if a.name not in ("train-cvae", "train-heads"):
+            assert a.argv == b.argv
+
+
+def test_threads_used_are_read_from_the_run_configs(tmp_path):
+    run = tmp_path / "run"
+    (run / "heads").mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps({"train": {"threads": 2}}))
+    assert _threads_used(run) == {"train-cvae": 2, "train-heads": None}  # heads not trained yet
+    (run / "heads" / "config.json").write_text(json.dumps({"train": {"threads": 1}}))
+    assert _threads_used(Path(run)) == {"train-cvae": 2, "train-heads": 1}
+
+
+def test_a_bad_thread_count_is_one_line(tmp_path, capsys):
+    assert cli.main(["demo", "--out", str(tmp_path / "d"), "--threads", "0"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "--threads" in err
+    assert not (tmp_path / "d" / "summary.json").exists()
+
