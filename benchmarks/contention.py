@@ -7,7 +7,8 @@ Each (policy, load) cell runs in its own process (the OpenMP wait policy is read
 ``--repeats`` times; the JSON gives every repeat, the median and the spread (max − min) / median. The busy
 process is a pure-Python spin loop at ``nice 19``, the kind of neighbour a laptop always has.
 ``train_compact_contended_ratio`` = crops/s beside the busy process ÷ idle, for the ``auto`` policy (the default
-of ``cvampose train``).
+of ``cvampose train``). The step runs at the demo's dtype (bf16 only where native) and so does the matmul
+behind the FLOP floor; each cell records the hypervisor's steal share, a VM's noise that no policy fixes.
 """
 
 from __future__ import annotations
@@ -34,7 +35,9 @@ sys.path.insert(0, {src!r})
 from cvampose.threads import configure_threads
 threads = configure_threads({threads})  # before torch loads OpenMP: the CLI's order
 import torch
+from cvampose.hardware import native_bf16
 from cvampose.models import build_cvae, elbo_loss
+bf16 = native_bf16("cpu")  # the demo's dtype on this machine (recipe cpu: bf16 where native)
 torch.manual_seed(0)
 model = build_cvae("compact", 8).train()
 opt = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=0.01)
@@ -42,7 +45,7 @@ g = torch.Generator().manual_seed(0)
 x = torch.rand({batch}, 3, 64, 64, generator=g); y = torch.nn.functional.one_hot(torch.randint(0, 8, ({batch},), generator=g), 8).float()
 def step():
     opt.zero_grad(set_to_none=True)
-    with torch.autocast("cpu", dtype=torch.bfloat16):
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
         recon, mu, logvar = model(x, y)
     elbo_loss(recon, x, mu, logvar, alpha=0.1, bootstrap=1.0)["loss"].backward()
     opt.step()
@@ -50,7 +53,8 @@ step(); step()
 t0 = time.perf_counter(); n = 0
 while n < {steps} or time.perf_counter() - t0 < {seconds}:
     step(); n += 1
-print(json.dumps({{"crops_per_s": n * {batch} / (time.perf_counter() - t0), "threads": torch.get_num_threads()}}))
+print(json.dumps({{"crops_per_s": n * {batch} / (time.perf_counter() - t0), "threads": torch.get_num_threads(),
+                  "bf16": bf16}}))
 """
 
 
@@ -72,33 +76,51 @@ def run_cell(policy: str, contended: bool, batch: int, steps: int, seconds: floa
     try:
         if busy is not None:
             time.sleep(1.0)  # let the neighbour get going (and the load average see it)
+        before = _cpu_ticks()
         out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+        after = _cpu_ticks()
     finally:
         if busy is not None:
             busy.kill()
             busy.wait()
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    total = sum(after) - sum(before)
+    result["steal"] = (after[7] - before[7]) / total if total > 0 and len(after) > 7 else None
+    return result
+
+
+def _cpu_ticks() -> list[int]:
+    """The machine's /proc/stat CPU ticks (user, nice, system, idle, iowait, irq, softirq, steal, ...): the
+    steal share says how much of a cell the hypervisor took (a VM's noise no thread policy can fix)."""
+    try:
+        with open("/proc/stat") as f:
+            return [int(v) for v in f.readline().split()[1:]]
+    except OSError:
+        return [0] * 8
 
 
 def flop_floor(batch: int) -> dict:
-    """The compact net's training FLOP per crop (forward × 3 for forward + backward) and the bf16 matmul
-    rate of this CPU, measured now."""
+    """The compact net's training FLOP per crop (forward × 3 for forward + backward) and the matmul rate of
+    this CPU at the demo's dtype (bf16 where native, else fp32), measured now."""
     import torch
 
     sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "src"))
+    from cvampose.hardware import native_bf16
     from cvampose.models import build_cvae
     from cvampose.models.flops import count_flops
+
+    dtype = torch.bfloat16 if native_bf16("cpu") else torch.float32
 
     model = build_cvae("compact", 8).eval()
     x = torch.rand(1, 3, 64, 64)
     y = torch.nn.functional.one_hot(torch.zeros(1, dtype=torch.long), 8).float()
     fwd = count_flops(lambda a, b: model(a, b)[0], x, y)
-    a, b = torch.rand(2048, 2048).bfloat16(), torch.rand(2048, 2048).bfloat16()
+    a, b = torch.rand(2048, 2048).to(dtype), torch.rand(2048, 2048).to(dtype)
     a @ b
     best = min(_timed(lambda: a @ b) for _ in range(3))
     rate = 2 * 2048**3 / best
-    return {"train_gflop_per_crop": 3 * fwd / 1e9, "matmul_bf16_gflops": rate / 1e9,
-            "floor_crops_per_s": rate / (3 * fwd)}
+    return {"train_gflop_per_crop": 3 * fwd / 1e9, "dtype": str(dtype).replace("torch.", ""),
+            "matmul_gflops": rate / 1e9, "floor_crops_per_s": rate / (3 * fwd)}
 
 
 def _timed(fn) -> float:
@@ -124,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
             med = statistics.median(speeds)
             cells[f"{policy}_{'contended' if contended else 'idle'}"] = {
                 "crops_per_s": speeds, "median": med, "spread": (max(speeds) - min(speeds)) / med,
-                "threads": runs[0]["threads"]}
+                "threads": runs[0]["threads"], "bf16": runs[0]["bf16"], "steal": [r["steal"] for r in runs]}
     out: dict = {"batch": args.batch, "repeats": args.repeats, "cells": cells, **flop_floor(args.batch)}
     for policy in args.policies.split(","):
         idle, busy = cells[f"{policy}_idle"]["median"], cells[f"{policy}_contended"]["median"]

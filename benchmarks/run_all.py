@@ -1,15 +1,20 @@
 """Run every benchmark script and write one JSON with the headline figures (and each script's full output).
 
 Each script runs in its own process (so one's threads and caches do not colour another's timings) and
-prints one JSON object; this script picks the headline keys out of them.
+prints one JSON object; this script picks the headline keys out of them. With ``--repeats N`` (default 3)
+every script runs N times, in rounds (all scripts once, then again), so a slow drift of the machine touches
+every figure alike; each headline is the median of its N values, ``spread`` gives (max − min) / median per
+headline and ``steal`` the hypervisor's share of the CPU per round (a VM's noise; a figure whose spread is
+large or whose round had steal is not one to quote).
 
-Example: python benchmarks/run_all.py --out benchmarks/results.json [--quick]
+Example: python benchmarks/run_all.py --out benchmarks/results.json [--quick] [--repeats 3]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import subprocess
 import sys
 import time
@@ -82,34 +87,81 @@ def run_script(name: str, quick: bool) -> tuple[dict | None, str, float]:
         return None, "no JSON on stdout: " + text[-500:], seconds
 
 
+def _cpu_ticks() -> list[int]:
+    """/proc/stat's CPU ticks (user, nice, system, idle, iowait, irq, softirq, steal, ...); zeros elsewhere."""
+    try:
+        with open("/proc/stat") as f:
+            return [int(v) for v in f.readline().split()[1:]]
+    except OSError:
+        return [0] * 8
+
+
+def _steal_share(before: list[int], after: list[int]) -> float | None:
+    total = sum(after) - sum(before)
+    return round((after[7] - before[7]) / total, 3) if total > 0 and len(after) > 7 else None
+
+
+def _headlines(script: str, data: dict, errors: dict) -> dict[str, Any]:
+    """The headline values of one script's JSON (a missing key is recorded in ``errors``)."""
+    values: dict[str, Any] = {}
+    for key, extract in HEADLINES[script].items():
+        try:
+            values[key] = extract(data)
+        except (KeyError, TypeError):
+            errors[f"{script}:{key}"] = "key missing in the script's output"
+    return values
+
+
+def summarise(rounds: list[dict[str, Any]]) -> tuple[dict[str, Any], dict[str, float]]:
+    """(median of each headline over the rounds, its spread (max − min) / median); non-numbers: the first."""
+    medians: dict[str, Any] = {}
+    spreads: dict[str, float] = {}
+    for key in dict.fromkeys(k for r in rounds for k in r):
+        values = [r[key] for r in rounds if key in r]
+        if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+            med = statistics.median(values)
+            medians[key] = round(med, 3) if isinstance(med, float) else med
+            spreads[key] = round((max(values) - min(values)) / med, 3) if med else 0.0
+        else:
+            medians[key] = values[0]
+    return medians, spreads
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                  epilog="Example: python benchmarks/run_all.py --out benchmarks/results.json")
     ap.add_argument("--out", required=True, help="where to write the combined JSON")
     ap.add_argument("--quick", action="store_true", help="pass --quick to every script")
     ap.add_argument("--only", nargs="*", default=None, help="run only these scripts (e.g. render.py)")
+    ap.add_argument("--repeats", type=int, default=3, help="rounds over the scripts (median and spread)")
     args = ap.parse_args(argv)
+    if args.repeats < 1:
+        print("run_all: error: --repeats: must be >= 1", file=sys.stderr)
+        return 2
 
     from cvampose.fileio import write_json
 
-    result: dict[str, Any] = {"quick": args.quick, "scripts": {}, "errors": {}}
-    for script, keys in HEADLINES.items():
-        if args.only and script not in args.only:
-            continue
-        print(f"run_all: {script} ...", file=sys.stderr, flush=True)
-        data, err, seconds = run_script(script, args.quick)
-        if data is None:
-            result["errors"][script] = err
-            print(f"run_all: {script} failed:\n{err}", file=sys.stderr)
-            continue
-        result["scripts"][script] = {"seconds": round(seconds, 1), "output": data}
-        for key, extract in keys.items():
-            try:
-                value = extract(data)
-            except (KeyError, TypeError):
-                result["errors"][f"{script}:{key}"] = "key missing in the script's output"
+    scripts = [s for s in HEADLINES if not args.only or s in args.only]
+    result: dict[str, Any] = {"quick": args.quick, "repeats": args.repeats, "scripts": {}, "errors": {},
+                              "steal": []}
+    rounds: list[dict[str, Any]] = []
+    for r in range(args.repeats):
+        values: dict[str, Any] = {}
+        before = _cpu_ticks()
+        for script in scripts:
+            print(f"run_all: round {r + 1}/{args.repeats}: {script} ...", file=sys.stderr, flush=True)
+            data, err, seconds = run_script(script, args.quick)
+            if data is None:
+                result["errors"][f"{script} (round {r + 1})"] = err
+                print(f"run_all: {script} failed:\n{err}", file=sys.stderr)
                 continue
-            result[key] = round(value, 3) if isinstance(value, float) else value
+            result["scripts"].setdefault(script, []).append({"seconds": round(seconds, 1), "output": data})
+            values.update(_headlines(script, data, result["errors"]))
+        result["steal"].append(_steal_share(before, _cpu_ticks()))
+        rounds.append(values)
+    medians, spreads = summarise(rounds)
+    result.update(medians)
+    result["spread"] = spreads
     write_json(args.out, result)
     headline = {k: v for k, v in result.items() if k not in ("scripts", "errors")}
     print(json.dumps(headline, indent=2))
