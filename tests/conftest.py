@@ -9,6 +9,17 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 import pytest  # noqa: E402  (after the environment above, which torch reads when it loads)
 
 
+def load_benchmark(name: str):
+    """A script of ``benchmarks/`` (not a package) imported as a module, so tests can call its functions."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).parents[1] / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 @pytest.fixture
 def one_thread():
     """Tiny networks on a shared 2-core CPU: one torch thread avoids OpenMP spinning (much faster).

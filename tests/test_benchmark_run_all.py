@@ -1,16 +1,12 @@
 """benchmarks/run_all.py's summary of repeated rounds: each headline is the median, with its spread."""
 
-import importlib.util
-from pathlib import Path
-
 import pytest
+
+from conftest import load_benchmark
 
 
 def _run_all():
-    spec = importlib.util.spec_from_file_location("run_all", Path(__file__).parents[1] / "benchmarks" / "run_all.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("run_all")
 
 
 def test_headlines_are_medians_with_their_spread():

@@ -531,14 +531,11 @@ def test_oracle_ar_benchmark_attributes_a_wrong_rotation_to_the_rotation(ds, tmp
     """benchmarks/oracle_ar.py: with exact translations and turned rotations, only the variants with the GT
     rotation reach the GT ceiling; a wrong distance alone is fixed by the z_gt variant."""
     import dataclasses
-    import importlib.util
-    from pathlib import Path
 
+    from conftest import load_benchmark
     from cvampose.bop.results import write_results_csv
 
-    spec = importlib.util.spec_from_file_location("oracle_ar", Path(__file__).parents[1] / "benchmarks" / "oracle_ar.py")
-    oracle = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(oracle)
+    oracle = load_benchmark("oracle_ar")
     turned = [dataclasses.replace(e, R_m2c=e.R_m2c @ rot([1, 0, 0], 1.2)) for e in gt_estimates(ds)]
     csv_path = tmp_path / "turned_tiny-test.csv"
     write_results_csv(csv_path, turned)

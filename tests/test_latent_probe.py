@@ -2,19 +2,15 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
+from conftest import load_benchmark
+
 
 def _probe():
-    spec = importlib.util.spec_from_file_location("latent_probe", Path(__file__).parents[1] / "benchmarks" / "latent_probe.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("latent_probe")
 
 
 def test_angles_up_to_symmetry_and_nearest_neighbour_of_the_same_object():

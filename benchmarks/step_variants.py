@@ -1,0 +1,75 @@
+"""The compact training step in three forms on this machine: eager NCHW, channels_last and torch.compile.
+Prints JSON: crops/s (median of the timed steps), spread (max − min) / median and the first step's seconds
+(for torch.compile: the compilation, which a short training must win back).
+
+    python benchmarks/step_variants.py [--batch 128] [--steps 12] [--threads 2] [--variants eager,channels_last,compile]
+
+Each variant is timed in this one process, in turn, after two untimed steps, at the dtype the demo uses here
+(bf16 autocast only where the CPU has it natively).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+import torch
+
+
+def time_variant(variant: str, batch: int, steps: int, bf16: bool) -> dict:
+    """Seconds per step of one variant (forward, plain-sum ELBO, backward, AdamW step) as crops/s."""
+    from cvampose.models import build_cvae, elbo_loss
+
+    torch.manual_seed(0)
+    model = build_cvae("compact", 8).train()
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(batch, 3, 64, 64, generator=g)
+    target = x.flip(-1)
+    y = torch.nn.functional.one_hot(torch.randint(0, 8, (batch,), generator=g), 8).float()
+    if variant == "channels_last":
+        model = model.to(memory_format=torch.channels_last)
+        x, target = (a.contiguous(memory_format=torch.channels_last) for a in (x, target))
+    net = torch.compile(model) if variant == "compile" else model
+    times = []
+    for i in range(steps + 2):
+        t0 = time.perf_counter()
+        opt.zero_grad(set_to_none=True)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            recon, mu, logvar = net(x, y)
+        elbo_loss(recon, target, mu, logvar, alpha=0.1, bootstrap=1.0)["loss"].backward()
+        opt.step()
+        times.append(time.perf_counter() - t0)
+    timed = times[2:]
+    med = statistics.median(timed)
+    return {"crops_per_s": batch / med, "spread": (max(timed) - min(timed)) / med, "first_step_s": times[0]}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                 epilog="Example: python benchmarks/step_variants.py --variants eager,channels_last")
+    ap.add_argument("--batch", type=int, default=128, help="the demo's batch")
+    ap.add_argument("--steps", type=int, default=12)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--variants", default="eager,channels_last,compile")
+    args = ap.parse_args(argv)
+    from cvampose.hardware import native_bf16
+
+    torch.set_num_threads(args.threads)
+    bf16 = native_bf16("cpu")
+    out = {"batch": args.batch, "threads": args.threads, "bf16": bf16, "variants": {}}
+    for variant in args.variants.split(","):
+        if variant not in ("eager", "channels_last", "compile"):
+            ap.error(f"--variants: unknown variant {variant!r}")
+        out["variants"][variant] = time_variant(variant, args.batch, args.steps, bf16)
+    eager = out["variants"].get("eager")
+    if eager:
+        out["ratio_to_eager"] = {k: v["crops_per_s"] / eager["crops_per_s"] for k, v in out["variants"].items()}
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
