@@ -13,8 +13,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import subprocess
-import sys
 import tempfile
 from pathlib import Path
 
@@ -66,6 +64,7 @@ def main(argv: list[str] | None = None) -> int:
         return min(cands, key=lambda g: float(np.linalg.norm(g.t_m2c[:2] / g.t_m2c[2] - ray)))
 
     from cvampose.bop.results import write_results_csv
+    from cvampose.cli import main as cli  # in this process: one interpreter start instead of one per variant
 
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="oracle_ar_"))
     out.mkdir(parents=True, exist_ok=True)
@@ -83,8 +82,9 @@ def main(argv: list[str] | None = None) -> int:
         csv_path.parent.mkdir(parents=True, exist_ok=True)
         write_results_csv(csv_path, rows)
         eval_path = out / name / "eval.json"
-        subprocess.run([sys.executable, "-m", "cvampose", "evaluate", str(ds.root), str(csv_path), "--split",
-                        args.split, "--out", str(eval_path), "--quiet"], check=True, stdout=subprocess.DEVNULL)
+        code = cli(["evaluate", str(ds.root), str(csv_path), "--split", args.split, "--out", str(eval_path), "--quiet"])
+        if code != 0:
+            raise SystemExit(f"oracle_ar: evaluating variant {name} failed (exit {code})")
         scores = json.loads(eval_path.read_text())
         scores = scores.get("scores", scores)
         report[name] = {k: round(float(v), 4) for k, v in scores.items() if k.startswith("AR")}
