@@ -31,6 +31,10 @@ def test_config_file_and_explicit_flags(tmp_path, capsys):
     assert saved["train"]["lr"] == 0.001  # the flag beats the file
     assert saved["train"]["epochs"] == 2 and saved["train"]["batch_size"] == 8  # from the file
     assert saved["cvae"]["latent_dim"] == 4 and saved["crop_size"] == 16 and saved["objects"] == [1, 2]
+    # no --recipe typed: the run records the default recipe it was resolved under, with its version
+    from cvampose.recipes import DEFAULT_RECIPE, load_recipe
+
+    assert saved["recipe"] == {"name": DEFAULT_RECIPE, "version": load_recipe(DEFAULT_RECIPE).version}
 
     # latents of every split: (N, n) mu/logvar in store order, equal to the saved model's encoder in eval mode
     model = load_cvae(run, device="cpu")

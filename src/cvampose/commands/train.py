@@ -128,7 +128,9 @@ def run(args: argparse.Namespace) -> int:
         _auto_threads(settings)
         from cvampose.train.cvae import train_cvae
 
-        summary = train_cvae(settings, recipe=args.recipe)
+        from cvampose.recipes import load_recipe
+
+        summary = train_cvae(settings, recipe=load_recipe(args.recipe).identity())  # the default one too
         if not settings.quiet:
             print(f"cvae: {summary['epochs']} epochs ({summary['stop_reason']}), best val loss "
                   f"{summary['best_val_loss']:.6g} at epoch {summary['best_epoch']}; latents {summary['latents']}; "

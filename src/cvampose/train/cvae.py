@@ -252,7 +252,8 @@ def train_cvae(settings: CvaeTrainSettings, progress: bool = True, recipe: dict 
     """Train (or resume) a CVAE run as ``settings`` say; returns a summary dict (also ``RUN/cvae/summary.json``).
 
     Under torchrun every rank calls this; only rank 0 writes files. The trained (best) model is returned
-    under ``"model"`` (not JSON-saved). ``recipe`` (name and version) is recorded in ``RUN/config.json``.
+    under ``"model"`` (not JSON-saved). ``recipe`` (``{"name", "version"}`` of the recipe the settings were
+resolved under; None for a library call that built them itself) is recorded in ``RUN/config.json``.
     The validation loss is the reconstruction sum (``val_criterion="recon"``, published) or the ELBO.
     """
     from cvampose.models.cvae import Cvae
