@@ -12,10 +12,13 @@ OUT=${1:-$(mktemp -d -t cvampose-gpu-XXXXXX)}
 mkdir -p "$OUT"
 
 if python -c "import torch, sys; sys.exit(0 if torch.cuda.is_available() else 1)"; then
+  # the published method (recipe paper) on the published network
   DEVICE=cuda; PRESET=paper; SIZE=128; TRAIN_IMAGES=300; EPOCHS=12; BATCH=64; EXTRA=(--bf16 --workers 4)
+  RECIPE=paper; HEAD_EPOCHS=300
 else
   echo "gpu.sh: no CUDA device: running the CPU smoke version (CUDA parts skipped)" >&2
   DEVICE=cpu; PRESET=smoke; SIZE=16; TRAIN_IMAGES=0; EPOCHS=1; BATCH=32; EXTRA=()
+  RECIPE=cpu; HEAD_EPOCHS=20
 fi
 cvampose info
 
@@ -25,14 +28,14 @@ else
   cvampose synth "$OUT/data" --preset tiny --seed 1
 fi
 DET="$OUT/data/detections/synth-detector_test.json"
-cvampose preprocess "$OUT/data" --split train_pbr --out "$OUT/store" --size "$SIZE" --quiet
-cvampose preprocess "$OUT/data" --split test --detections "$DET" --out "$OUT/store" --size "$SIZE" --quiet
+cvampose preprocess "$OUT/data" --split train_pbr --out "$OUT/store" --size "$SIZE" --recipe "$RECIPE" --quiet
+cvampose preprocess "$OUT/data" --split test --detections "$DET" --out "$OUT/store" --size "$SIZE" --recipe "$RECIPE" --quiet
 
 start=$(date +%s.%N)
-cvampose train cvae --store "$OUT/store" --out "$OUT/run" --preset "$PRESET" --epochs "$EPOCHS" \
+cvampose train cvae --store "$OUT/store" --out "$OUT/run" --recipe "$RECIPE" --preset "$PRESET" --epochs "$EPOCHS" \
   --batch-size "$BATCH" --device "$DEVICE" "${EXTRA[@]}" --quiet
 train_s=$(python -c "import time; print(round(time.time() - $start, 1))")
-cvampose train heads --run "$OUT/run" --epochs 300 --device "$DEVICE" --quiet
+cvampose train heads --run "$OUT/run" --recipe "$RECIPE" --epochs "$HEAD_EPOCHS" --device "$DEVICE" --quiet
 cvampose predict --run "$OUT/run" --dataset "$OUT/data" --split test --detections "$DET" \
   --out "$OUT/run/results/cvam_data-test.csv" --device "$DEVICE" --quiet
 cvampose evaluate "$OUT/data" "$OUT/run/results/cvam_data-test.csv" --out "$OUT/run/eval/cvam.json" >/dev/null

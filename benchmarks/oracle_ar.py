@@ -11,7 +11,9 @@ Example: python benchmarks/oracle_ar.py demo_out/synlmo demo_out/run/results/cva
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import io
 import json
 import tempfile
 from pathlib import Path
@@ -82,7 +84,9 @@ def main(argv: list[str] | None = None) -> int:
         csv_path.parent.mkdir(parents=True, exist_ok=True)
         write_results_csv(csv_path, rows)
         eval_path = out / name / "eval.json"
-        code = cli(["evaluate", str(ds.root), str(csv_path), "--split", args.split, "--out", str(eval_path), "--quiet"])
+        with contextlib.redirect_stdout(io.StringIO()):  # its table would mix with this script's JSON
+            code = cli(["evaluate", str(ds.root), str(csv_path), "--split", args.split, "--out", str(eval_path),
+                        "--quiet"])
         if code != 0:
             raise SystemExit(f"oracle_ar: evaluating variant {name} failed (exit {code})")
         scores = json.loads(eval_path.read_text())

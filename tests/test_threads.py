@@ -6,22 +6,15 @@ import os
 import subprocess
 import sys
 
-from cvampose.threads import choose_threads, free_cores, prefer_passive_wait
+from cvampose.threads import available_cores, default_threads, prefer_passive_wait
 
 
-def test_one_thread_per_free_core_never_below_one():
-    assert choose_threads(cores=2, free=2.0) == 2
-    assert choose_threads(cores=2, free=1.9) == 2
-    assert choose_threads(cores=2, free=1.0) == 1  # one busy neighbour on two cores
-    assert choose_threads(cores=2, free=0.05) == 1
-    assert choose_threads(cores=8, free=5.7) == 6
-    assert choose_threads(cores=4, free=9.0) == 4  # never more than the available cores
-    assert choose_threads(cores=3, free=None) == 3  # unknown load: every core
+def test_default_is_every_available_core_whatever_the_load():
+    import os
 
-
-def test_free_cores_is_a_share_of_the_machine():
-    free = free_cores(0.05)
-    assert free is None or 0.0 <= free <= (os.cpu_count() or 1) + 1e-9
+    assert default_threads() == available_cores() >= 1
+    if hasattr(os, "sched_getaffinity"):
+        assert available_cores() == len(os.sched_getaffinity(0))
 
 
 def test_passive_wait_is_set_before_torch_loads_and_a_users_choice_is_kept():

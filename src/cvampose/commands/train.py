@@ -92,12 +92,12 @@ def resolve_heads(args: argparse.Namespace):
 
 
 def _auto_threads(settings) -> None:
-    """Without --threads, a CPU run takes one thread per free core, measured now (:mod:`cvampose.threads`);
-    the count is recorded with the settings, so --resume continues with the same one."""
+    """Without --threads, a CPU run takes every available core (passive waits; :mod:`cvampose.threads`); the
+    count is recorded with the settings, so --resume continues with the same one."""
     if settings.threads is None and settings.device != "cuda":
-        from cvampose.threads import choose_threads, free_cores
+        from cvampose.threads import default_threads
 
-        settings.threads = choose_threads(free=free_cores())
+        settings.threads = default_threads()
 
 
 def _require(settings, names: tuple[str, ...]) -> None:
@@ -126,9 +126,8 @@ def run(args: argparse.Namespace) -> int:
             check_resume(base, settings, Path(settings.out) / "config.json")
         check_output_dir(settings.out, "--out", inputs=(settings.store,))
         _auto_threads(settings)
-        from cvampose.train.cvae import train_cvae
-
         from cvampose.recipes import load_recipe
+        from cvampose.train.cvae import train_cvae
 
         summary = train_cvae(settings, recipe=load_recipe(args.recipe).identity())  # the default one too
         if not settings.quiet:

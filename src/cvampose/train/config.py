@@ -68,8 +68,8 @@ class CvaeTrainSettings:
     jitter_scale: float = setting(0.0, "scale each training box's sides by exp(N(0, S)) (needs --context crops)",
                                   metavar="S")
     seed: int = setting(0, "random seed")
-    threads: int | None = setting(None, "torch CPU threads (none: one per core that is free at the start, so "
-                                  "that a busy neighbour process does not stall every layer)")
+    threads: int | None = setting(None, "torch CPU threads (none: every available core; with the passive OpenMP "
+                                  "waits the CLI sets, also the fastest beside a busy process)")
     quiet: bool = setting(False, "no progress bars or epoch lines")
 
     def resolved_epochs(self) -> int:
@@ -145,7 +145,7 @@ class HeadsTrainSettings:
                                      "40 with minibatches)")
     min_lr: float = setting(1e-6, "minimum learning rate")
     seed: int = setting(0, "random seed")
-    threads: int | None = setting(None, "torch CPU threads (none: one per core that is free at the start)")
+    threads: int | None = setting(None, "torch CPU threads (none: every available core)")
     quiet: bool = setting(False, "no progress bars or epoch lines")
 
     def resolved_patience(self) -> int:
