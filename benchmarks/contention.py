@@ -21,6 +21,8 @@ import subprocess
 import sys
 import time
 
+SRC = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "src")  # this checkout's package
+
 # policy -> (environment additions, --threads value or None)
 POLICIES = {
     "default": ({"OMP_WAIT_POLICY": ""}, "2"),       # torch's default: 2 threads, libgomp's spinning waits
@@ -70,33 +72,23 @@ def run_cell(policy: str, contended: bool, batch: int, steps: int, seconds: floa
             env[k] = v
         else:
             env.pop(k, None)
-    src = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "src")
-    code = _CHILD.format(src=src, threads=threads, batch=batch, steps=steps, seconds=seconds)
+    from cvampose.hardware import cpu_ticks, steal_share
+
+    code = _CHILD.format(src=SRC, threads=threads, batch=batch, steps=steps, seconds=seconds)
     busy = _busy() if contended else None
     try:
         if busy is not None:
             time.sleep(1.0)  # let the neighbour get going (and the load average see it)
-        before = _cpu_ticks()
+        before = cpu_ticks()
         out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
-        after = _cpu_ticks()
+        after = cpu_ticks()
     finally:
         if busy is not None:
             busy.kill()
             busy.wait()
     result = json.loads(out.stdout.strip().splitlines()[-1])
-    total = sum(after) - sum(before)
-    result["steal"] = (after[7] - before[7]) / total if total > 0 and len(after) > 7 else None
+    result["steal"] = steal_share(before, after)  # a VM's noise that no thread policy can fix
     return result
-
-
-def _cpu_ticks() -> list[int]:
-    """The machine's /proc/stat CPU ticks (user, nice, system, idle, iowait, irq, softirq, steal, ...): the
-    steal share says how much of a cell the hypervisor took (a VM's noise no thread policy can fix)."""
-    try:
-        with open("/proc/stat") as f:
-            return [int(v) for v in f.readline().split()[1:]]
-    except OSError:
-        return [0] * 8
 
 
 def flop_floor(batch: int) -> dict:
@@ -104,7 +96,6 @@ def flop_floor(batch: int) -> dict:
     this CPU at the demo's dtype (bf16 where native, else fp32), measured now."""
     import torch
 
-    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "src"))
     from cvampose.hardware import native_bf16
     from cvampose.models import build_cvae
     from cvampose.models.flops import count_flops
@@ -137,6 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--batch", type=int, default=128, help="the demo's batch")
     ap.add_argument("--policies", default=",".join(POLICIES))
     args = ap.parse_args(argv)
+    sys.path.insert(0, SRC)  # the parent reads cvampose too (steal, FLOPs), from the same checkout as the cells
     seconds = 3.0 if args.quick else 8.0
     cells: dict[str, dict] = {}
     for policy in args.policies.split(","):

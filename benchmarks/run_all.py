@@ -87,20 +87,6 @@ def run_script(name: str, quick: bool) -> tuple[dict | None, str, float]:
         return None, "no JSON on stdout: " + text[-500:], seconds
 
 
-def _cpu_ticks() -> list[int]:
-    """/proc/stat's CPU ticks (user, nice, system, idle, iowait, irq, softirq, steal, ...); zeros elsewhere."""
-    try:
-        with open("/proc/stat") as f:
-            return [int(v) for v in f.readline().split()[1:]]
-    except OSError:
-        return [0] * 8
-
-
-def _steal_share(before: list[int], after: list[int]) -> float | None:
-    total = sum(after) - sum(before)
-    return round((after[7] - before[7]) / total, 3) if total > 0 and len(after) > 7 else None
-
-
 def _headlines(script: str, data: dict, errors: dict) -> dict[str, Any]:
     """The headline values of one script's JSON (a missing key is recorded in ``errors``)."""
     values: dict[str, Any] = {}
@@ -140,6 +126,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
     from cvampose.fileio import write_json
+    from cvampose.hardware import cpu_ticks, steal_share
 
     scripts = [s for s in HEADLINES if not args.only or s in args.only]
     result: dict[str, Any] = {"quick": args.quick, "repeats": args.repeats, "scripts": {}, "errors": {},
@@ -147,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     rounds: list[dict[str, Any]] = []
     for r in range(args.repeats):
         values: dict[str, Any] = {}
-        before = _cpu_ticks()
+        before = cpu_ticks()
         for script in scripts:
             print(f"run_all: round {r + 1}/{args.repeats}: {script} ...", file=sys.stderr, flush=True)
             data, err, seconds = run_script(script, args.quick)
@@ -157,7 +144,8 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             result["scripts"].setdefault(script, []).append({"seconds": round(seconds, 1), "output": data})
             values.update(_headlines(script, data, result["errors"]))
-        result["steal"].append(_steal_share(before, _cpu_ticks()))
+        steal = steal_share(before, cpu_ticks())
+        result["steal"].append(None if steal is None else round(steal, 3))
         rounds.append(values)
     medians, spreads = summarise(rounds)
     result.update(medians)

@@ -1,4 +1,5 @@
-"""benchmarks/run_all.py's summary of repeated rounds: each headline is the median, with its spread."""
+"""benchmarks/run_all.py's summary of repeated rounds: each headline is the median, with its spread; and the
+steal share the benchmarks record (cvampose.hardware)."""
 
 import pytest
 
@@ -23,8 +24,13 @@ def test_a_key_missing_in_one_round_is_the_median_of_the_others():
     assert medians["x"] == pytest.approx(2.0) and spreads["x"] == pytest.approx(1.0)
 
 
-def test_steal_share_reads_the_eighth_column():
-    run_all = _run_all()
+def test_steal_share_reads_the_eighth_column(tmp_path):
+    from cvampose.hardware import cpu_ticks, steal_share
+
     before, after = [0] * 10, [10, 0, 10, 60, 0, 0, 0, 20, 0, 0]
-    assert run_all._steal_share(before, after) == pytest.approx(0.2)
-    assert run_all._steal_share(before, before) is None
+    assert steal_share(before, after) == pytest.approx(0.2)
+    assert steal_share(before, before) is None
+    stat = tmp_path / "stat"
+    stat.write_text("cpu  10 0 10 60 0 0 0 20 0 0\ncpu0 5 0 5 30 0 0 0 10 0 0\n")
+    assert cpu_ticks(stat) == after  # the machine line, not a core's
+    assert cpu_ticks(tmp_path / "missing") == [0] * 8

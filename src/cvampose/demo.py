@@ -31,9 +31,9 @@ class DemoSettings:
     train_images: int | None = 2500
     recipe: str = "cpu"
     seed: int = 0
-    # Torch threads of the training stages (None: each chooses from the load, see cvampose.threads). The
-    # figures depend on it in the last digits (a different thread count sums in another order), so a rerun
-    # that must match an earlier summary.json to the bit names the count that summary records.
+    # Torch threads of the training stages (None: every available core, see cvampose.threads). The figures
+    # depend on it in the last digits (another thread count sums in another order), so a rerun that must
+    # match an earlier summary.json to the bit names the count that summary records.
     threads: int | None = None
 
     @classmethod
@@ -118,7 +118,7 @@ def run_demo(out: str | Path, settings: DemoSettings) -> dict:
 
 
 def _threads_used(run: Path) -> dict[str, int | None]:
-    """The torch thread count each training stage ran with (recorded in its config; chosen from the load
+    """The torch thread count each training stage ran with (recorded in its config; every available core
     when the demo does not pin it): what a rerun passes as ``--threads`` to reproduce the figures."""
     found: dict[str, int | None] = {}
     for stage, path in (("train-cvae", run / "config.json"), ("train-heads", run / "heads" / "config.json")):

@@ -3,6 +3,8 @@
 On CPUs without bf16 instructions (no AMX, no AVX512_BF16: e.g. Skylake/Cascade Lake Xeons) torch emulates
 bf16 and autocast makes the compact preset's training step ~1.4x *slower* than fp32 (measured here: 79 vs
 113 crops/s), while on AMX CPUs it is several times faster; so the demo autocasts only where it is native.
+On a VM the hypervisor can take part of the CPU (steal): :func:`cpu_ticks` and :func:`steal_share` say how
+much, so that the benchmarks can tell a slow figure from a stolen one.
 """
 
 from __future__ import annotations
@@ -32,3 +34,20 @@ def native_bf16(device: str = "cpu", flags: set[str] | None = None) -> bool:
         return bool(torch.cuda.is_available() and torch.cuda.is_bf16_supported())
     flags = cpu_flags() if flags is None else flags
     return any(f in flags for f in BF16_CPU_FLAGS)
+
+
+def cpu_ticks(stat: str | Path = "/proc/stat") -> list[int]:
+    """The machine's CPU ticks so far (user, nice, system, idle, iowait, irq, softirq, steal, ...); zeros
+    where the file is missing (non-Linux)."""
+    try:
+        with open(stat) as f:
+            return [int(v) for v in f.readline().split()[1:]]
+    except OSError:
+        return [0] * 8
+
+
+def steal_share(before: list[int], after: list[int]) -> float | None:
+    """The hypervisor's share of all CPU ticks between two :func:`cpu_ticks` readings (None: nothing
+    elapsed, or no steal column)."""
+    total = sum(after) - sum(before)
+    return (after[7] - before[7]) / total if total > 0 and len(after) > 7 else None

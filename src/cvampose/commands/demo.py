@@ -19,18 +19,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="demo_out", help="output folder (default: demo_out)")
     p.add_argument("--quick", action="store_true", help="a tiny version in under 2 minutes (smoke test)")
     p.add_argument("--threads", type=int, metavar="N",
-                   help="torch threads of the training stages (default: chosen from the load at each stage's "
-                   "start and recorded in summary.json as threads_used; pass that N to reproduce a summary)")
+                   help="torch threads of the training stages (default: every available core; recorded in "
+                   "summary.json as threads_used: pass that N to reproduce a summary on another machine)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from cvampose.checks import check_output_dir
+    from cvampose.checks import check_output_dir, integer
     from cvampose.demo import main_demo
 
     check_output_dir(args.out, "--out")
-    if args.threads is not None and args.threads < 1:
-        from cvampose.errors import CvamInputError
-
-        raise CvamInputError(None, "--threads", f"must be >= 1, got {args.threads}")
+    integer(args.threads, "--threads", low=1, allow_none=True)
     return main_demo(args.out, args.quick, args.threads)

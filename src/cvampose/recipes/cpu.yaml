@@ -1,5 +1,6 @@
-# The default recipe of the command line, and what `cvampose demo` uses: the compact preset on 2 CPU cores in about 20 minutes. Every value below was
-# chosen on the validation split of the synthetic dataset (README, "Demo diagnosis"), never on test targets.
+# The command line's default recipe, and what `cvampose demo` uses: the compact preset on 2 CPU cores in
+# about 20 minutes. Every value below was chosen on the validation split of the synthetic dataset (README,
+# "Demo diagnosis"), never on test targets.
 # Bump `version` when a value changes: run folders record the recipe's name and version.
 name: cpu
 version: 1

@@ -1,7 +1,7 @@
 """``cvampose train cvae``: the label-embedded CVAE on a crop store, paper schedule (DESIGN.md 3, 6).
 
-With the dataclass defaults (the ``paper`` recipe; the command line's default recipe is ``cpu``): lr 1e-4, batch 128, AdamW, ReduceLROnPlateau (patience 50, factor 0.2,
-min lr 1e-6), early stop 50; training loss bootstrapped (largest 1/4 of per-pixel squared errors),
+With the dataclass defaults (the ``paper`` recipe; the command line's default recipe is ``cpu``): lr 1e-4,
+batch 128, AdamW, ReduceLROnPlateau (patience 50, factor 0.2, min lr 1e-6), early stop 50; training loss bootstrapped (largest 1/4 of per-pixel squared errors),
 validation loss the reconstruction sum; alpha 0.1. Works on CPU, CUDA (bf16 autocast, pinned memory, workers, non-blocking copies) and under
 ``torchrun`` (DDP; see :mod:`cvampose.train.distributed`). After training, the best model's latents of
 every store split are written to ``RUN/latents/``.
@@ -253,7 +253,7 @@ def train_cvae(settings: CvaeTrainSettings, progress: bool = True, recipe: dict 
 
     Under torchrun every rank calls this; only rank 0 writes files. The trained (best) model is returned
     under ``"model"`` (not JSON-saved). ``recipe`` (``{"name", "version"}`` of the recipe the settings were
-resolved under; None for a library call that built them itself) is recorded in ``RUN/config.json``.
+    resolved under; None for a library call that built them itself) is recorded in ``RUN/config.json``.
     The validation loss is the reconstruction sum (``val_criterion="recon"``, published) or the ELBO.
     """
     from cvampose.models.cvae import Cvae
