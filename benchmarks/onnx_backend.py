@@ -138,12 +138,11 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="cvampose-onnx-bench-") as tmp:
         out[args.preset] = bench(args.preset, args.labels, [int(b) for b in args.batches.split(",")], threads,
                                  args.repeats, Path(tmp))
-    text = json.dumps(out, indent=2)
-    print(text)
+    print(json.dumps(out, indent=2))
     if args.out:
-        from cvampose.fileio import write_text
+        from cvampose.fileio import write_json
 
-        write_text(args.out, text + "\n")
+        write_json(args.out, out)  # the same text, written atomically
     return 0
 
 

@@ -164,12 +164,11 @@ def main(argv: list[str] | None = None) -> int:
         compact_infer_ms_per_image_8=c["fast_ms_per_image_8"],
         compact_infer_ms_per_image_8_eager=c["eager_ms_per_image_8"],
     )
-    text = json.dumps(out, indent=2)
-    print(text)
+    print(json.dumps(out, indent=2))
     if args.out:
-        from cvampose.fileio import write_text
+        from cvampose.fileio import write_json
 
-        write_text(args.out, text + "\n")
+        write_json(args.out, out)  # the same text, written atomically
     return 0
 
 
