@@ -78,6 +78,13 @@ def _run_store_root(run: Path, cfg: dict) -> Path:
     return store
 
 
+def gt_pose_rows(R: np.ndarray, t: np.ndarray, centre: np.ndarray, bbox: np.ndarray, label: np.ndarray) -> np.ndarray:
+    """(N,) bool: the store rows the heads (and the pose-aware CVAE) can learn from: a finite GT rotation,
+    translation, projected centre and box, and a known object."""
+    return (np.isfinite(R).all((1, 2)) & np.isfinite(t).all(1) & np.isfinite(centre).all(1)
+            & np.isfinite(bbox).all(1) & (label >= 0))
+
+
 def _split_tensors(run: Path, store_root: Path, split: str, coding, num_labels: int, device) -> dict[str, torch.Tensor]:
     """Everything the heads need for one split, as device tensors (rows with a full GT only)."""
     from cvampose.data.store import CropStore
@@ -91,8 +98,7 @@ def _split_tensors(run: Path, store_root: Path, split: str, coding, num_labels: 
     bbox, K = meta["bbox"][idx].astype(np.float64), meta["K"][idx].astype(np.float64)
     R, t, centre = meta["R"][idx].astype(np.float64), meta["t"][idx].astype(np.float64), meta["centre"][idx].astype(np.float64)
     label = meta["label"][idx].astype(np.int64)
-    ok = (np.isfinite(R).all((1, 2)) & np.isfinite(t).all(1) & np.isfinite(centre).all(1)
-          & np.isfinite(bbox).all(1) & (label >= 0))
+    ok = gt_pose_rows(R, t, centre, bbox, label)
     if not ok.any():
         raise CvamInputError(store_root / split, "meta.npz", "no crop with a ground-truth pose")
     mu = lat["mu"].float()[torch.from_numpy(ok)]

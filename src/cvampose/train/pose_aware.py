@@ -65,9 +65,9 @@ class PoseTargets:
     def fitted_on(cls, meta: dict[str, np.ndarray]) -> "PoseTargets":
         """Targets with the normalised coding fitted on a store's rows (its ``meta``) that have a GT pose."""
         from cvampose.models.coding import HeadCoding
+        from cvampose.train.heads import gt_pose_rows
 
-        ok = (np.isfinite(meta["R"]).all((1, 2)) & np.isfinite(meta["t"]).all(1)
-              & np.isfinite(meta["centre"]).all(1) & (meta["label"] >= 0))
+        ok = gt_pose_rows(meta["R"], meta["t"], meta["centre"], meta["bbox"], meta["label"])
         coding = HeadCoding(mode="normalized", rotation="allocentric")
         coding.fit(meta["bbox"][ok], meta["K"][ok], meta["centre"][ok], meta["t"][ok])
         return cls(coding)
