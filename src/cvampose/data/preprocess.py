@@ -291,7 +291,7 @@ def _detections_by_target(dataset, dets, det_path: Path, plan: _Plan) -> dict[tu
                                              "(a detection file of another dataset or split?)")
     if foreign:
         plan.skipped["image_not_in_split"] = foreign
-        log.warning("cvampose preprocess: warning: %d of %d detections in %s refer to images not in %s (skipped)",
+        log.warning("%d of %d detections in %s refer to images not in %s (skipped)",
                     foreign, len(dets), det_path, dataset.split)
     return by_key
 

@@ -68,7 +68,7 @@ def _section(page: _Page, name: str, fn, *args) -> Any:
         raise
     except Exception as exc:  # noqa: BLE001 - the report must still be written
         first = (str(exc).splitlines() or [""])[0][:200]
-        log.warning("cvampose report: warning: %s failed: %s: %s", name, type(exc).__name__, first)
+        log.warning("report section %s failed: %s: %s", name, type(exc).__name__, first)
         log.debug("%s failed", name, exc_info=True)
         page.miss(f"{name} ({type(exc).__name__}: {first})")
         return None

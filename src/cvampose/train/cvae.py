@@ -195,7 +195,7 @@ def _prepare_run_folder(settings: CvaeTrainSettings, run: Path, cfg, is_main: bo
             raise CvamInputError(run / "config.json", "cvae",
                                  "the saved network differs from the requested one; resume with the same preset/flags")
     elif is_main and (run / "cvae" / "state.safetensors").is_file() and not settings.resume:
-        log.warning("cvampose train cvae: %s holds an earlier training; starting afresh (use --resume to continue)",
+        log.warning("%s holds an earlier training; starting afresh (use --resume to continue)",
                     run)
         for name in ("state.safetensors", "state.json", "last.safetensors", "model.safetensors", "metrics.csv"):
             (run / "cvae" / name).unlink(missing_ok=True)
