@@ -181,3 +181,19 @@ def _axis_angle(axis, angle: float):
     a = np.asarray(axis, float) / np.linalg.norm(axis)
     S = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
     return np.eye(3) + np.sin(angle) * S + (1 - np.cos(angle)) * S @ S
+
+
+@_pytest.fixture(scope="session")
+def quick_demo(tmp_path_factory):
+    """``(DEMO_DIR, stdout)`` of one ``cvampose demo --quick`` run, shared by the end-to-end and ablation tests
+    (the ablation reuses a finished demo's stages, as a user's does). Tests add to the folder, never change it."""
+    import contextlib
+    import io
+
+    from cvampose import cli
+
+    out = tmp_path_factory.mktemp("quick") / "demo"
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        assert cli.main(["demo", "--out", str(out), "--quick"]) == 0
+    return out, printed.getvalue()

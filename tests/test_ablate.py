@@ -22,8 +22,8 @@ def test_variants_with_the_same_cvae_share_one_training():
     assert alpha.evals["alpha=0.1"] == Path("/tmp/never-written/run/eval/cvam.json")
 
 
-def test_quick_label_embedding_ablation_writes_table(tmp_path, capsys):
-    demo = tmp_path / "demo"
+def test_quick_label_embedding_ablation_writes_table(quick_demo, capsys):
+    demo, _ = quick_demo  # the demo's stages are skipped: only the variants that differ from it run
     assert cli.main(["ablate", "label-embedding", "--demo-dir", str(demo), "--quick"]) == 0
     result = json.loads((demo / "ablations" / "label-embedding.json").read_text())
     assert set(result["variants"]) == {"original CVAE", "MLPs without labels", "Ours"}

@@ -7,8 +7,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from cvampose.data.crop import crop_and_resize
-from cvampose.data.jitter import BoxJitter, box_error_stats, clamp_to_context, context_box, cut_windows
+from cvampose.data.crop import context_box, crop_and_resize
+from cvampose.data.jitter import BoxJitter, box_error_stats, clamp_to_context, cut_windows
 
 
 def _image(seed: int = 0) -> np.ndarray:

@@ -251,7 +251,7 @@ def test_context_training_crops_cut_back_to_the_plain_crops(dataset, tmp_path):
     un-jittered window of each train crop is the plain crop of its box, and crop targets follow the input."""
     import dataclasses
 
-    from cvampose.data.jitter import context_box
+    from cvampose.data.crop import context_box
     from cvampose.data.loader import CropDataset
 
     cfg = dataclasses.replace(CFG, context=1.5, target_view="crop")

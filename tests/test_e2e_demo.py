@@ -10,9 +10,8 @@ from cvampose.demo import METRIC_KEYS
 pytestmark = pytest.mark.slow
 
 
-def test_quick_demo_runs_every_stage_and_resumes(tmp_path, capsys):
-    out = tmp_path / "demo"
-    assert cli.main(["demo", "--out", str(out), "--quick"]) == 0
+def test_quick_demo_runs_every_stage_and_resumes(quick_demo, capsys):
+    out, printed = quick_demo
     summary = json.loads((out / "summary.json").read_text())
     for method in ("cvam", "lut"):
         for key in METRIC_KEYS:
@@ -23,10 +22,10 @@ def test_quick_demo_runs_every_stage_and_resumes(tmp_path, capsys):
         assert s["AR"] == pytest.approx((s["AR_VSD"] + s["AR_MSSD"] + s["AR_MSPD"]) / 3, abs=1e-6)
     assert set(summary["stage_seconds"]) >= {"synth", "train-cvae", "train-heads", "predict-cvam", "report"}
     assert (out / "run" / "report" / "report.md").stat().st_size > 0
-    printed = capsys.readouterr().out
     assert "CVAM-Pose" in printed and "LUT" in printed
 
     # a rerun skips every finished stage
+    capsys.readouterr()
     assert cli.main(["demo", "--out", str(out), "--quick"]) == 0
     err = capsys.readouterr().err
     assert err.count("skipped") == len(summary["stage_seconds"])

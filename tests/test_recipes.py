@@ -107,7 +107,8 @@ DEMO_BEFORE = {
                     "quiet": False},
 }
 QUICK_BEFORE = {"preprocess-train": {"size": 16}, "train-cvae": {"preset": "smoke", "epochs": 2},
-                "train-heads": {"epochs": 200}}
+                "train-heads": {"epochs": 50, "rotation_hidden": "128,64,32,16",
+                                "translation_hidden": "128,64,32,16,8,4"}}
 
 
 def _stage_settings(stage) -> dict:

@@ -60,6 +60,19 @@ MAX_BOX_FACTOR = 4.0
 a crop allocates: a 1e7 px box would need terabytes)."""
 
 
+def context_box(bbox_xywh, context: float) -> np.ndarray:
+    """[x, y, w, h] of the square of ``context`` × max(w, h) centred on the box (continuous px): the stored
+    area of a context crop (``cvampose preprocess --context``, :mod:`cvampose.data.jitter`)."""
+    x, y, w, h = (float(v) for v in np.asarray(bbox_xywh, dtype=np.float64).reshape(4))
+    side = context * max(w, h)
+    return np.array([x + w / 2 - side / 2, y + h / 2 - side / 2, side, side])
+
+
+def context_size(size: int, context: float) -> int:
+    """Side in px of a stored context crop for a network input of ``size`` px."""
+    return int(round(size * context))
+
+
 def check_box(bbox_xywh, image_wh: tuple[int, int]) -> None:
     """Raise :class:`CropError` unless the box is finite, has positive size, is neither tiny (longer side <
     :data:`MIN_BOX_SIDE`) nor huge (> :data:`MAX_BOX_FACTOR` x the image) and overlaps the image

@@ -2,7 +2,7 @@
 randomly shifted and scaled box (GDR-Net's dynamic zoom-in, with the spread matched to the detector).
 
 ``cvampose preprocess --context F`` stores each *training* crop as the square of F × the box side around the
-box centre, at round(F × size) px (:func:`context_box`); val and test crops stay plain crops of their box.
+box centre, at round(F × size) px (:func:`cvampose.data.crop.context_box`); val and test crops stay plain crops of their box.
 :func:`cut_windows` resamples the network's ``size`` px input from it (bilinear) for a given box: the box's own
 pixel-snapped square when there is no jitter, exactly what :func:`cvampose.data.crop.crop_and_resize` cuts;
 with :class:`BoxJitter` the box centre moves by N(0, shift·w), N(0, shift·h) and each side is scaled by
@@ -19,19 +19,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from cvampose.data.crop import square_bounds
-
-
-def context_box(bbox_xywh, context: float) -> np.ndarray:
-    """[x, y, w, h] of the square of ``context`` × max(w, h) centred on the box (continuous px)."""
-    x, y, w, h = (float(v) for v in np.asarray(bbox_xywh, dtype=np.float64).reshape(4))
-    side = context * max(w, h)
-    return np.array([x + w / 2 - side / 2, y + h / 2 - side / 2, side, side])
-
-
-def context_size(size: int, context: float) -> int:
-    """Side in px of a stored context crop for a network input of ``size`` px."""
-    return int(round(size * context))
+from cvampose.data.crop import context_box, square_bounds
 
 
 @dataclass(frozen=True)
@@ -118,4 +106,4 @@ def box_error_stats(det_bbox: np.ndarray, gt_bbox: np.ndarray) -> dict[str, floa
             "robust_scale_std": float(1.4826 * np.median(np.abs(scale - np.median(scale))))}
 
 
-__all__ = ["BoxJitter", "box_error_stats", "clamp_to_context", "context_box", "context_size", "cut_windows"]
+__all__ = ["BoxJitter", "box_error_stats", "clamp_to_context", "cut_windows"]

@@ -486,7 +486,7 @@ def _work(task) -> tuple[list[tuple[str, int, str | None]], tuple[int, int] | No
     for s, slot, bbox, obj_id, pose in items:
         context = _split_context(cfg, s)
         if context > 1.0:
-            from cvampose.data.jitter import context_box, context_size
+            from cvampose.data.crop import context_box, context_size
 
             box, side = context_box(bbox, context), context_size(cfg["size"], context)
         else:
@@ -585,7 +585,7 @@ def _split_context(config: PreprocessConfig | dict, split: str) -> float:
 def _stored_sizes(config: PreprocessConfig, split: str) -> tuple[int, int]:
     """(input side, target side) in px of a split's stored crops: context crops for a ``train`` split with
     ``context`` > 1, and pixel-aligned (``crop``) targets over the same squares."""
-    from cvampose.data.jitter import context_size
+    from cvampose.data.crop import context_size
 
     side = context_size(config.size, _split_context(config, split))
     return side, side if config.target_view == "crop" else int(config.size)

@@ -1,14 +1,16 @@
 # `cvampose demo --quick` and the end-to-end tests: the cpu recipe at toy size (seconds, not results).
 name: quick
-version: 1
+version: 2
 base: cpu
 description: >
   The cpu recipe on the tiny synthetic dataset in seconds: 16 px crops, the smoke preset for 2 epochs,
-  heads for 200 epochs. For checking that the pipeline runs, not for accuracy.
+  the published head widths for 50 epochs. For checking that the pipeline runs, not for accuracy.
 preprocess:
   size: 16                 # the smoke preset's input
 train_cvae:
   preset: smoke
   epochs: 2
 train_heads:
-  epochs: 200
+  epochs: 50
+  rotation_hidden: 128,64,32,16        # the published widths: a tenth of the cpu recipe's work per step
+  translation_hidden: 128,64,32,16,8,4
