@@ -11,7 +11,9 @@ set -euo pipefail
 OUT=${1:-$(mktemp -d -t cvampose-gpu-XXXXXX)}
 mkdir -p "$OUT"
 
-if python -c "import torch, sys; sys.exit(0 if torch.cuda.is_available() else 1)"; then
+INFO=$(cvampose info --json)   # versions, device, threads: part of the record, and says whether CUDA is here
+echo "$INFO" >&2
+if [ "$(python3 -c 'import json, sys; print(json.load(sys.stdin)["device"])' <<<"$INFO")" = cuda ]; then
   # the published method (recipe paper) on the published network
   DEVICE=cuda; PRESET=paper; SIZE=128; TRAIN_IMAGES=300; EPOCHS=12; BATCH=64; EXTRA=(--bf16 --workers 4)
   RECIPE=paper; HEAD_EPOCHS=300
@@ -20,7 +22,6 @@ else
   DEVICE=cpu; PRESET=smoke; SIZE=16; TRAIN_IMAGES=0; EPOCHS=1; BATCH=32; EXTRA=()
   RECIPE=cpu; HEAD_EPOCHS=20
 fi
-cvampose info
 
 if [ "$TRAIN_IMAGES" -gt 0 ]; then
   cvampose synth "$OUT/data" --preset demo --train-images "$TRAIN_IMAGES" --test-images 20 --seed 1

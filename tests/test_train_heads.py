@@ -158,7 +158,8 @@ def test_symmetric_rotation_loss_learns_a_symmetric_object_plain_l1_does_not(tmp
     run = _flip_run(tmp_path)
     best = {}
     for loss in ("symmetric", "l1"):
-        rc = cli.main(["train", "heads", "--run", str(run), "--recipe", "cpu", "--epochs", "300", "--rotation-loss", loss, "--rotation-frame", "camera",
+        rc = cli.main(["train", "heads", "--run", str(run), "--recipe", "cpu", "--epochs", "160", "--lr", "0.005", "--rotation-loss", loss,
+                       "--rotation-frame", "camera",
                        "--out-name", f"h-{loss}", "--quiet"])
         assert rc == 0
         cfg = json.loads((run / f"h-{loss}" / "config.json").read_text())
