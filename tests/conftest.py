@@ -2,11 +2,25 @@
 
 import os
 
-os.environ.setdefault("OMP_NUM_THREADS", "2")
+# pytest-xdist runs one worker per core (pyproject addopts): one torch thread each fills the cores without
+# oversubscribing them; a serial run (-n 0) keeps two. Waiting threads sleep, as the CLI's do (threads.py).
+os.environ.setdefault("OMP_NUM_THREADS", "1" if os.environ.get("PYTEST_XDIST_WORKER") else "2")
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 
 import pytest  # noqa: E402  (after the environment above, which torch reads when it loads)
+
+
+def pytest_collection_modifyitems(config, items):
+    """For pytest-xdist's ``--dist loadgroup`` (pyproject addopts): each module runs on one worker, so its
+    module fixtures are built once; the modules that share the session's quick demo run together; modules
+    with slow tests go first, so no long test starts last and leaves the other core idle."""
+    for item in items:
+        group = "quick_demo" if "quick_demo" in getattr(item, "fixturenames", ()) else item.module.__name__
+        item.add_marker(pytest.mark.xdist_group(group))
+    slow_modules = {item.module.__name__ for item in items if item.get_closest_marker("slow")}
+    items.sort(key=lambda item: item.module.__name__ not in slow_modules)  # stable: order within a module kept
 
 
 def load_benchmark(name: str):

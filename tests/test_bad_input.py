@@ -617,6 +617,7 @@ def _sweep_cases(tiny: dict, ds: Path, rng):
             yield run / name, f"{name} cut at {cut}", data[:cut], pred, "model.safetensors", out
 
 
+@pytest.mark.slow
 def test_sweep_of_mutations_never_tracebacks(tiny, tmp_path, capsys):
     ds = tmp_path / "ds"  # a copy without model files: inspect then reads only the JSON (fast)
     shutil.copytree(tiny["ds"], ds, ignore=shutil.ignore_patterns("*.ply"))

@@ -1,4 +1,4 @@
-"""Thread choice on a shared CPU: one thread per free core, the passive OpenMP wait set before torch loads."""
+"""Thread choice on a shared CPU: every core (or OMP_NUM_THREADS), the passive OpenMP wait set before torch loads."""
 
 from __future__ import annotations
 
@@ -9,12 +9,16 @@ import sys
 from cvampose.threads import available_cores, default_threads, prefer_passive_wait
 
 
-def test_default_is_every_available_core_whatever_the_load():
-    import os
-
+def test_default_is_every_available_core_unless_omp_num_threads_says(monkeypatch):
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
     assert default_threads() == available_cores() >= 1
     if hasattr(os, "sched_getaffinity"):
         assert available_cores() == len(os.sched_getaffinity(0))
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    assert default_threads() == 3  # the user's choice, whatever the cores
+    for junk in ("0", "-2", "two", ""):  # not a thread count: ignored
+        monkeypatch.setenv("OMP_NUM_THREADS", junk)
+        assert default_threads() == available_cores()
 
 
 def test_passive_wait_is_set_before_torch_loads_and_a_users_choice_is_kept():

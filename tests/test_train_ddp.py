@@ -36,6 +36,7 @@ def _worker(rank: int, world: int, port: int, store: str, out: str, dump: str) -
     save_module(os.path.join(dump, f"rank{rank}.safetensors"), summary["model"])
 
 
+@pytest.mark.slow
 def test_two_process_ddp_ranks_end_identical(tmp_path):
     store = make_store(tmp_path / "store")
     out, dump = tmp_path / "run", tmp_path / "dump"

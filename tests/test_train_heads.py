@@ -56,9 +56,11 @@ def _rows(path):
         return list(csv.DictReader(f))
 
 
+@pytest.mark.slow
 def test_heads_learn_rotation_and_save_loadable_heads(tmp_path):
     run = _toy_run(tmp_path)
-    assert cli.main(["train", "heads", "--run", str(run), "--recipe", "cpu", "--epochs", "300", "--quiet"]) == 0
+    assert cli.main(["train", "heads", "--run", str(run), "--recipe", "cpu", "--epochs", "60", "--lr", "0.01",
+                     "--quiet"]) == 0
     rows = [r for r in _rows(run / "heads" / "metrics.csv") if r["head"] == "rotation"]
     first, best = float(rows[0]["val_deg"]), min(float(r["val_deg"]) for r in rows)
     assert first > 60 and best < first / 4, (first, best)  # rotation error drops from ~chance
@@ -154,12 +156,14 @@ def _flip_run(root):
     return run
 
 
+@pytest.mark.slow
 def test_symmetric_rotation_loss_learns_a_symmetric_object_plain_l1_does_not(tmp_path):
     run = _flip_run(tmp_path)
     best = {}
     for loss in ("symmetric", "l1"):
-        rc = cli.main(["train", "heads", "--run", str(run), "--recipe", "cpu", "--epochs", "160", "--lr", "0.005", "--rotation-loss", loss,
-                       "--rotation-frame", "camera",
+        # the translation heads do not matter here: narrow ones keep the test short
+        rc = cli.main(["train", "heads", "--run", str(run), "--recipe", "cpu", "--epochs", "160", "--lr", "0.005",
+                       "--rotation-loss", loss, "--rotation-frame", "camera", "--translation-hidden", "16,8",
                        "--out-name", f"h-{loss}", "--quiet"])
         assert rc == 0
         cfg = json.loads((run / f"h-{loss}" / "config.json").read_text())

@@ -12,7 +12,8 @@ crops/s for the compact preset, while 1 thread kept 302). Two remedies, both app
   110 crops/s beside a ``nice 19`` spinner (0.81 of idle) where 1 thread gave 81 and 2 spinning threads 90;
   the earlier policy, one thread fewer per busy core, took 1 thread there (0.63 of idle).
 
-``--threads N`` overrides the count.
+``--threads N`` overrides the count; without it, a positive ``OMP_NUM_THREADS`` in the environment is taken
+as the user's choice (as torch itself does), e.g. one thread per process beside other jobs.
 """
 
 from __future__ import annotations
@@ -38,7 +39,11 @@ def available_cores() -> int:
 
 
 def default_threads() -> int:
-    """The thread count of a run without ``--threads``: every available core (see the module docstring)."""
+    """The thread count of a run without ``--threads``: ``OMP_NUM_THREADS`` where the user set it to a
+    positive integer, else every available core (see the module docstring)."""
+    chosen = os.environ.get("OMP_NUM_THREADS", "").strip()
+    if chosen.isdigit() and int(chosen) >= 1:
+        return int(chosen)
     return available_cores()
 
 
