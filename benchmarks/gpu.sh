@@ -20,7 +20,7 @@ if [ "$(python3 -c 'import json, sys; print(json.load(sys.stdin)["device"])' <<<
 else
   echo "gpu.sh: no CUDA device: running the CPU smoke version (CUDA parts skipped)" >&2
   DEVICE=cpu; PRESET=smoke; SIZE=16; TRAIN_IMAGES=0; EPOCHS=1; BATCH=32; EXTRA=()
-  RECIPE=cpu; HEAD_EPOCHS=20
+  RECIPE=cpu; HEAD_EPOCHS=5
 fi
 
 if [ "$TRAIN_IMAGES" -gt 0 ]; then

@@ -12,6 +12,7 @@ exactly one line.
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib
 import logging
 import sys
@@ -51,6 +52,13 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+@functools.lru_cache(maxsize=1)
+def _shared_parser() -> argparse.ArgumentParser:
+    """:func:`build_parser`, built once per process: argparse keeps no state between ``parse_args`` calls,
+    and in-process callers (the demo's stages, the test suite) run hundreds of commands."""
+    return build_parser()
+
+
 class _StderrHandler(logging.StreamHandler):
     """A handler writing to whatever ``sys.stderr`` is at the time of each message."""
 
@@ -80,8 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     from cvampose.threads import prefer_passive_wait
 
     prefer_passive_wait()  # before anything loads torch's OpenMP runtime
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    args = _shared_parser().parse_args(argv)
     _show_log_messages()
     notes = _NoteCollector()
     logger = logging.getLogger("cvampose")
