@@ -128,3 +128,16 @@ def test_report_states_missing_pieces(tmp_path):
 def test_report_missing_run_is_input_error(tmp_path, capsys):
     assert main(["report", str(tmp_path / "nope")]) == 2
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+def test_reconstruction_mosaic_puts_each_crop_in_its_tile():
+    from cvampose.eval.plots import reconstruction_mosaic
+
+    rng = np.random.default_rng(3)
+    a, b = (rng.integers(0, 200, (3, 5, 5, 3), dtype=np.uint8) for _ in range(2))
+    m = reconstruction_mosaic([a, b], gap=2)
+    assert m.shape == (3 * 7 - 2, 2 * 7 - 2, 3) and m.dtype == np.uint8
+    for i in range(3):
+        np.testing.assert_array_equal(m[7 * i:7 * i + 5, 0:5], a[i])  # row i, column 0: input i
+        np.testing.assert_array_equal(m[7 * i:7 * i + 5, 7:12], b[i])  # row i, column 1: output i
+    assert (m[5:7] == 255).all() and (m[:, 5:7] == 255).all()  # white gaps between tiles

@@ -9,7 +9,7 @@ import numpy as np
 
 from cvampose.fileio import atomic_path
 
-__all__ = ["plot_mspd_recall_boxes", "plot_centre_error_boxes", "plot_reconstruction_grid"]
+__all__ = ["plot_mspd_recall_boxes", "plot_centre_error_boxes", "plot_reconstruction_grid", "reconstruction_mosaic"]
 
 _COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red")
 
@@ -85,6 +85,19 @@ def plot_centre_error_boxes(per_method: Mapping[str, Mapping[int, dict]], path: 
                           path)
 
 
+def reconstruction_mosaic(columns: Sequence[np.ndarray], gap: int = 2) -> np.ndarray:
+    """(N, S, S, 3) uint8 image sets side by side as one uint8 picture: row i holds sample i of each set,
+    tiles ``gap`` white pixels apart (one image for matplotlib to draw instead of N × columns axes)."""
+    sets = [np.asarray(c, np.uint8) for c in columns]
+    n, S = len(sets[0]), sets[0].shape[1]
+    step = S + gap
+    mosaic = np.full((n * step - gap, len(sets) * step - gap, 3), 255, np.uint8)
+    for j, images in enumerate(sets):
+        for i in range(n):
+            mosaic[i * step:i * step + S, j * step:j * step + S] = images[i]
+    return mosaic
+
+
 def plot_reconstruction_grid(
     inputs: np.ndarray,
     outputs: np.ndarray,
@@ -94,20 +107,17 @@ def plot_reconstruction_grid(
 ) -> Path:
     """One row per sample: input crop | CVAE output | clean target (N, S, S, 3) uint8; targets may be None."""
     plt = _plt()
-    n = len(inputs)
-    cols = 3 if targets is not None else 2
-    fig, axes = plt.subplots(n, cols, figsize=(2.0 * cols, 2.0 * n), squeeze=False)
-    names = ["input", "output", "clean target"][:cols]
-    for i in range(n):
-        imgs = [inputs[i], outputs[i]] + ([targets[i]] if targets is not None else [])
-        for j, im in enumerate(imgs):
-            ax = axes[i][j]
-            ax.imshow(np.asarray(im, np.uint8))
-            ax.set_xticks([])
-            ax.set_yticks([])
-            if i == 0:
-                ax.set_title(names[j], fontsize=9)
-            if j == 0 and row_titles is not None:
-                ax.set_ylabel(row_titles[i], fontsize=8)
-    fig.tight_layout()
+    columns = [inputs, outputs] + ([targets] if targets is not None else [])
+    names = ["input", "output", "clean target"][:len(columns)]
+    n, S = len(inputs), np.asarray(inputs).shape[1]
+    mosaic = reconstruction_mosaic(columns)
+    fig, ax = plt.subplots(figsize=(2.0 * len(columns), 2.0 * n))
+    ax.imshow(mosaic, interpolation="nearest")
+    ax.set_axis_off()
+    step = mosaic.shape[1] / len(columns)
+    for j, name in enumerate(names):
+        ax.text((j + 0.5) * step, -S * 0.06, name, ha="center", va="bottom", fontsize=9)
+    for i, title in enumerate(row_titles or []):
+        ax.text(-S * 0.06, (i + 0.5) * mosaic.shape[0] / n, title, ha="right", va="center", rotation=90,
+                fontsize=8)
     return _save(fig, path)
