@@ -29,10 +29,10 @@ def _build(root: Path) -> dict[str, Path]:
          "--target-supersample", "1", "--workers", "1", "--quiet"],
         ["preprocess", str(ds), "--split", "test", "--detections", str(det), "--out", str(store), "--size", "16",
          "--workers", "1", "--quiet"],
-        ["train", "cvae", "--store", str(store), "--out", str(run), "--preset", "smoke", "--epochs", "1",
+        ["train", "cvae", str(store), "--out", str(run), "--preset", "smoke", "--epochs", "1",
          "--threads", "1", "--quiet"],
-        ["train", "heads", "--run", str(run), "--epochs", "1", "--threads", "1", "--quiet"],
-        ["predict", "--run", str(run), "--dataset", str(ds), "--detections", str(det), "--out", str(run) + "/results/",
+        ["train", "heads", str(run), "--epochs", "1", "--threads", "1", "--quiet"],
+        ["predict", str(run), str(ds), "--detections", str(det), "--out", str(run) + "/results/",
          "--quiet"],
     ]
     for argv in steps:
@@ -72,7 +72,7 @@ def copy(tiny: dict, key: str, tmp_path: Path) -> Path:
 
 def predict_argv(run, ds, out, method="cvam", det=None) -> list:
     det = det or Path(ds) / "detections" / "synth-detector_test.json"
-    return ["predict", "--run", run, "--dataset", ds, "--detections", det, "--out", out, "--method", method, "--quiet"]
+    return ["predict", run, ds, "--detections", det, "--out", out, "--method", method, "--quiet"]
 
 
 def _rows(csv: Path) -> list[str]:
@@ -100,8 +100,8 @@ def test_output_paths_are_checked_before_the_work(tiny, tmp_path, capsys):
     fails(capsys, ["evaluate", ds, csv, "--out", ds / "eval.json", "--quiet"], "--out", "input folder")
     fails(capsys, ["preprocess", ds, "--out", a_file, "--size", "16", "--quiet"], "--out", "is a file")
     fails(capsys, ["preprocess", ds, "--out", ds / "store", "--size", "16", "--quiet"], "--out", "input folder")
-    fails(capsys, ["synth", a_file / "ds", "--preset", "tiny", "--quiet"], "OUT_DIR")
-    fails(capsys, ["train", "cvae", "--store", tiny["store"], "--out", a_file, "--preset", "smoke"], "--out")
+    fails(capsys, ["synth", a_file / "ds", "--preset", "tiny", "--quiet"], "DATASET")
+    fails(capsys, ["train", "cvae", tiny["store"], "--out", a_file, "--preset", "smoke"], "--out")
     fails(capsys, ["report", run, "--out", a_file, "--quiet"], "--out")
     fails(capsys, ["demo", "--out", a_file], "--out")
     fails(capsys, ["ablate", "alpha", "--demo-dir", a_file], "--demo-dir")
@@ -222,7 +222,7 @@ def test_store_files_from_outside(tiny, tmp_path, capsys):
         store = tmp_path / f"store{i}"
         shutil.copytree(tiny["store"], store)
         damage(store)
-        fails(capsys, ["train", "cvae", "--store", store, "--out", tmp_path / f"run{i}", "--preset", "smoke",
+        fails(capsys, ["train", "cvae", store, "--out", tmp_path / f"run{i}", "--preset", "smoke",
                        "--quiet"], *names)
         assert not (tmp_path / f"run{i}" / "config.json").exists()
 
@@ -240,7 +240,7 @@ def test_resume_state_that_is_not_json(tiny, tmp_path, capsys):
     run = copy(tiny, "run", tmp_path)
     state = run / "cvae" / "state.safetensors"
     save_file(load_file(str(state)), str(state), metadata={"state": "{not json"})
-    fails(capsys, ["train", "cvae", "--store", tiny["store"], "--out", run, "--resume", "--epochs", "2", "--quiet"],
+    fails(capsys, ["train", "cvae", tiny["store"], "--out", run, "--resume", "--epochs", "2", "--quiet"],
           "state.safetensors", "state")
 
 
@@ -253,14 +253,14 @@ def test_resume_state_that_is_not_json(tiny, tmp_path, capsys):
                                          ("--device", "tpu")])
 def test_cvae_flags_refused_before_anything_is_written(tiny, tmp_path, capsys, flag, value):
     out = tmp_path / "run"
-    fails(capsys, ["train", "cvae", "--store", tiny["store"], "--out", out, "--preset", "smoke", flag, value,
+    fails(capsys, ["train", "cvae", tiny["store"], "--out", out, "--preset", "smoke", flag, value,
                    "--quiet"], flag)
     assert not out.exists()
 
 
 def test_other_flags(tiny, tmp_path, capsys):
-    fails(capsys, ["train", "heads", "--run", tiny["run"], "--lr", "inf", "--out-name", "h2"], "--lr")
-    fails(capsys, ["train", "heads", "--run", tiny["run"], "--seed", "-3", "--out-name", "h2"], "--seed")
+    fails(capsys, ["train", "heads", tiny["run"], "--lr", "inf", "--heads", "h2"], "--lr")
+    fails(capsys, ["train", "heads", tiny["run"], "--seed", "-3", "--heads", "h2"], "--seed")
     assert not (tiny["run"] / "h2").exists()
     fails(capsys, predict_argv(tiny["run"], tiny["ds"], tmp_path / "x.csv") + ["--device", "tpu"], "--device")
     fails(capsys, predict_argv(tiny["run"], tiny["ds"], tmp_path / "x.csv") + ["--score-min", "nan"], "--score-min")
@@ -367,7 +367,7 @@ def test_resume_with_changed_settings_is_refused(tiny, tmp_path, capsys, flags, 
 
 def test_resume_with_another_store_is_refused(tiny, tmp_path, capsys):
     run, store = copy(tiny, "run", tmp_path), copy(tiny, "store", tmp_path)
-    fails(capsys, ["train", "cvae", "--out", run, "--store", store, "--resume", "--quiet"], "train.store")
+    fails(capsys, ["train", "cvae", store, "--out", run, "--resume", "--quiet"], "config.json", "store")
 
 
 def test_preprocess_rebuilds_after_its_input_changed_and_locks_the_store(tiny, tmp_path, capsys):
@@ -448,13 +448,13 @@ def test_report_stops_on_broken_inputs_without_a_page(tiny, tmp_path, capsys):
     from safetensors.torch import load_file, save_file
 
     run = copy(tiny, "run", tmp_path)
-    fails(capsys, ["report", run, "--dataset", tmp_path / "nope", "--quiet"], "nope", "--dataset")
+    fails(capsys, ["report", run, tmp_path / "nope", "--quiet"], "nope", "DATASET")
     assert not (run / "report" / "report.md").exists()
     path = run / "cvae" / "model.safetensors"
     tensors = load_file(str(path))
     save_file({k: torch.full_like(v, float("nan")) if v.is_floating_point() else v for k, v in tensors.items()},
               str(path))
-    fails(capsys, ["report", run, "--dataset", tiny["ds"], "--quiet"], "model.safetensors")
+    fails(capsys, ["report", run, tiny["ds"], "--quiet"], "model.safetensors")
     assert not (run / "report" / "report.md").exists()
 
 
@@ -473,7 +473,7 @@ def test_stores_that_disagree(tiny, tmp_path, capsys):
     assert main(["preprocess", str(ds), "--split", "test", "--detections", str(det), "--out", str(store),
                  "--objects", "1,5,6", "--overwrite", *common]) == 0
     capsys.readouterr()
-    fails(capsys, ["train", "cvae", "--store", store, "--out", tmp_path / "run", "--preset", "smoke", "--quiet"],
+    fails(capsys, ["train", "cvae", store, "--out", tmp_path / "run", "--preset", "smoke", "--quiet"],
           "test", "manifest.json", "objects")
     assert not (tmp_path / "run" / "config.json").exists()
 
@@ -596,7 +596,7 @@ def _sweep_cases(tiny: dict, ds: Path, rng):
     csv_out = root / "sweep_eval.json"
     for what, data in _csv_mutations(tiny["csv"], rng, 80):
         yield tiny["csv"], what, data, ["evaluate", ds, tiny["csv"], "--quiet", "--out", csv_out], "csv", csv_out
-    train_argv = ["train", "cvae", "--store", store, "--out", root / "sweep_run", "--preset", "smoke", "--quiet"]
+    train_argv = ["train", "cvae", store, "--out", root / "sweep_run", "--preset", "smoke", "--quiet"]
     used = ("objects", "size", "count")
     for split in ("train", "val"):
         path = store / split / "manifest.json"

@@ -98,7 +98,7 @@ def test_predict_runs_and_names_the_csv(shaped_datasets, kind, tmp_path, capsys)
     run = make_run(tmp_path / "run", tmp_path / "store")
     out = tmp_path / "results"
     out.mkdir()
-    argv = ["predict", "--run", str(run), "--dataset", str(root), "--detections",
+    argv = ["predict", str(run), str(root), "--detections",
             str(root / "detections" / "synth-detector_test.json"), "--out", str(out) + "/", "--quiet", "--device", "cpu"]
     assert cli.main(argv) == 0
     csv = out / f"cvam_{kind}-test.csv"
@@ -174,7 +174,7 @@ def test_predict_paper_protocol_keeps_the_first_confident_detection(shaped_datas
     det = root / "detections" / "synth-detector_test.json"
     run = make_run(tmp_path / "run", tmp_path / "store")
     csv = tmp_path / "paper.csv"
-    assert cli.main(["predict", "--run", str(run), "--dataset", str(root), "--detections", str(det), "--out", str(csv),
+    assert cli.main(["predict", str(run), str(root), "--detections", str(det), "--out", str(csv),
                      "--quiet", "--device", "cpu", "--protocol", "paper"]) == 0
     rows = read_results_csv(csv)
     ds = BopDataset(root, "test")

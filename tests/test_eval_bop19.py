@@ -501,9 +501,13 @@ def test_cli_header_only_csv_scores_zero(dataset_root, tmp_path, capsys):
     csv = tmp_path / "empty_synth-test.csv"
     csv.write_text("scene_id,im_id,obj_id,score,R,t,time\n")
     out = tmp_path / "eval.json"
-    assert cli.main(["evaluate", str(dataset_root), str(csv), "--out", str(out), "--quiet", "--protocol", "paper"]) == 0
+    assert cli.main(["evaluate", str(dataset_root), str(csv), "--out", str(out), "--quiet", "--workers", "1"]) == 0
     data = json.loads(out.read_text())
-    assert data["AR"] == 0.0 and data["n_estimates"] == 0 and data["protocol"] == "paper"
+    assert data["AR"] == 0.0 and data["n_estimates"] == 0 and data["n_targets"] == 6 and data["protocol"] == "bop"
+    out.unlink()
+    # the paper protocol keeps the targets with a row: none here, so there is nothing to score (issue 22)
+    assert cli.main(["evaluate", str(dataset_root), str(csv), "--out", str(out), "--quiet", "--protocol", "paper"]) == 2
+    assert "no target kept" in capsys.readouterr().err and not out.exists()
 
 
 @pytest.mark.parametrize(

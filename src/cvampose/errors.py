@@ -18,6 +18,9 @@ class CvamInputError(Exception):
         parts = [p for p in (self.path, field, problem) if p]
         super().__init__(": ".join(parts))
 
+    def __reduce__(self):  # rebuilt intact in another process (a worker's error reaches the parent)
+        return type(self), (self.path, self.field, self.problem)
+
 
 class TrainingDiverged(RuntimeError):
     """A training's loss became non-finite: no input was malformed, the run needs other settings.
@@ -25,6 +28,9 @@ class TrainingDiverged(RuntimeError):
     The CLI prints it as one line and exits with code 3."""
 
     def __init__(self, epoch: int, what: str = "train"):
-        self.epoch = epoch
+        self.epoch, self.what = epoch, what
         super().__init__(f"{what}: training diverged (non-finite loss at epoch {epoch}); lower --lr or set "
                          "--grad-clip")
+
+    def __reduce__(self):
+        return type(self), (self.epoch, self.what)

@@ -75,6 +75,32 @@ def sources_of(run_dir: str | Path, heads: str = "heads") -> dict[str, str]:
     return {name: _sha256(p) for name, p in files.items()}
 
 
+def _is_own_description(path: Path) -> bool:
+    try:
+        return read_json(path).get("format") == FORMAT
+    except CvamInputError:
+        return False
+
+
+def check_export_output(run_dir: str | Path, out: Path, flag: str = "--out") -> None:
+    """Refuse, before any work, an export that would replace an input or a file it did not write: ``out`` or
+    its ``.json`` equal to (or inside) the run's own files, its store or the dataset the store was cut from
+    (:func:`cvampose.checks.run_inputs`), and an existing ``.json`` / ``.onnx`` pair that is not an earlier
+    export (``--out DATA/models/models_info.onnx`` would replace the dataset's models_info.json)."""
+    from cvampose.checks import check_output_file, run_inputs
+
+    companion = out.with_suffix(".json")
+    check_output_file(out, flag, inputs=run_inputs(run_dir, with_export=False), companions=(companion,))
+    if out.parent.resolve() == (Path(run_dir) / "export").resolve():
+        return  # the run's own export folder: a damaged earlier export there is replaced (ensure_export)
+    if companion.exists() and not _is_own_description(companion):
+        raise CvamInputError(out, flag, f"writes {companion.name} beside it, which exists and is not an export "
+                             "description (cvampose export would replace it); choose another --out name")
+    if out.exists() and not _is_own_description(companion):
+        raise CvamInputError(out, flag, "exists and was not written by cvampose export (no description "
+                             f"{companion.name} beside it); choose another --out name")
+
+
 _FEATURES = {
     "normalized": "f = [(x + w/2 - K[0,2]) / K[0,0], (y + h/2 - K[1,2]) / K[1,1], w / K[0,0], h / K[1,1]] "
                   "for bbox_xywh = [x, y, w, h] px",
@@ -145,8 +171,10 @@ def _export_graph(graph: torch.nn.Module, args: tuple, path: Path) -> None:
         raise CvamInputError(None, "export", f"needs the {exc.name!r} package: pip install 'cvampose[onnx]'") from None
 
 
-def export_onnx(run_dir: str | Path, out_path: str | Path, heads: str = "heads") -> dict[str, Any]:
-    """Export ``RUN`` (best CVAE encoder + ``RUN/<heads>``) to ``out_path`` (.onnx) and ``out_path`` .json.
+def export_onnx(run_dir: str | Path, out_path: str | Path, heads: str = "heads",
+                device: str | torch.device | None = "cpu") -> dict[str, Any]:
+    """Export ``RUN`` (best CVAE encoder + ``RUN/<heads>``) to ``out_path`` (.onnx) and ``out_path`` .json,
+    traced on ``device`` (``--device``: cpu, cuda, cuda:N; :func:`cvampose.devices.resolve_device`).
 
     Both files are written atomically (graph first, description last). Returns the description.
     """
@@ -158,11 +186,12 @@ def export_onnx(run_dir: str | Path, out_path: str | Path, heads: str = "heads")
     out = Path(out_path)
     if out.suffix.lower() != ".onnx":
         raise CvamInputError(out, None, "the output file must end in .onnx")
+    check_export_output(run_dir, out)
     sources = sources_of(run_dir, heads)
-    pred = Predictor.from_run(run_dir, device="cpu", heads=heads)
+    pred = Predictor.from_run(run_dir, device=device, heads=heads)
     graph = PoseGraph(pred.cvae, pred.heads).eval()
     s, L = pred.crop_size, len(pred.objects)
-    args = (torch.rand(2, 3, s, s), torch.eye(L)[torch.arange(2) % L], torch.randn(2, 4))
+    args = tuple(a.to(pred.device) for a in (torch.rand(2, 3, s, s), torch.eye(L)[torch.arange(2) % L], torch.randn(2, 4)))
     with atomic_path(out) as tmp, warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
         _export_graph(graph, args, tmp)
@@ -190,10 +219,16 @@ class OnnxPoseSession:
         ort = _ort()
         self.path = Path(onnx_path)
         self.meta = read_description(self.path)
+        check_graph_file(self.path, self.meta)
         opts = ort.SessionOptions()
         if threads:
             opts.intra_op_num_threads = int(threads)
-        self.session = ort.InferenceSession(str(self.path), opts, providers=["CPUExecutionProvider"])
+        try:
+            self.session = ort.InferenceSession(str(self.path), opts, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # noqa: BLE001 - onnxruntime's own exception types differ between releases
+            first = (str(exc).strip().splitlines() or [type(exc).__name__])[-1][:200]
+            raise CvamInputError(self.path, None, f"not a readable ONNX graph ({first})") from None
+        check_graph_signature(self.path, self.session, self.meta)
         self.coding = HeadCoding.from_dict(self.meta["coding"])
         self.objects = [int(o) for o in self.meta["objects"]]
 
@@ -222,6 +257,47 @@ class OnnxPoseSession:
         return R, np.asarray(c, np.float64), np.asarray(t, np.float64)
 
 
+def check_graph_file(onnx_path: Path, meta: dict[str, Any]) -> None:
+    """Refuse a graph file that is not the one its description was written for: its SHA-256 against the
+    description's ``onnx_sha256`` (a truncated file, random bytes, another run's graph or an older export put
+    under this ``.json``), before ONNX Runtime reads a byte of it."""
+    want = meta.get("onnx_sha256")
+    if not isinstance(want, str):
+        raise CvamInputError(onnx_path.with_suffix(".json"), "onnx_sha256", "missing: export the run again")
+    if _sha256(onnx_path) != want:
+        raise CvamInputError(onnx_path, None, f"is not the graph {onnx_path.with_suffix('.json').name} describes "
+                             "(its SHA-256 differs: damaged, replaced or from another export); export it again")
+
+
+def check_graph_signature(onnx_path: Path, session: Any, meta: dict[str, Any]) -> None:
+    """Refuse a graph whose inputs and outputs are not the exported ones for its description: names
+    (crops, labels, box_features -> rot6d, centre, distance) and shapes (crop size, object count)."""
+    s, L = int(meta["input_size"]), len(meta["objects"])
+    want_in = {"crops": [3, s, s], "labels": [L], "box_features": [4]}
+    want_out = {"rot6d": [6], "centre": [2], "distance": [1]}
+    for kind, got, want in (("inputs", session.get_inputs(), want_in), ("outputs", session.get_outputs(), want_out)):
+        names = [a.name for a in got]
+        if names != list(want):
+            raise CvamInputError(onnx_path, kind, f"{names}, expected {list(want)} (not a cvampose export)")
+        for a in got:
+            tail = list(a.shape[1:])
+            if len(a.shape) != len(want[a.name]) + 1 or tail != want[a.name]:
+                raise CvamInputError(onnx_path, f"{kind}.{a.name}", f"shape {list(a.shape)}, but its description "
+                                     f"says [batch, {', '.join(map(str, want[a.name]))}] ({s} px crops, {L} objects)")
+
+
+def check_description_matches_run(run_dir: str | Path, json_path: Path, meta: dict[str, Any]) -> None:
+    """Refuse a description made for other objects or another crop size than the run's ``config.json``."""
+    try:
+        cfg = read_json(Path(run_dir) / "config.json")
+    except CvamInputError:
+        return  # the run's own reader reports it
+    for key, run_key in (("objects", "objects"), ("input_size", "crop_size")):
+        if run_key in cfg and meta.get(key) != cfg[run_key]:
+            raise CvamInputError(json_path, key, f"{meta.get(key)!r}, but the run {run_dir} has {run_key} "
+                                 f"{cfg[run_key]!r}: a graph of another run; export this run")
+
+
 def read_description(onnx_path: str | Path) -> dict[str, Any]:
     """``FILE.json`` of an exported ``FILE.onnx``; a missing or foreign file is a CvamInputError."""
     onnx_path = Path(onnx_path)
@@ -236,6 +312,14 @@ def read_description(onnx_path: str | Path) -> dict[str, Any]:
     for key in ("coding", "objects", "input_size", "sources"):
         if key not in meta:
             raise CvamInputError(jpath, key, "missing")
+    objects, size = meta["objects"], meta["input_size"]
+    if not isinstance(objects, list) or not objects or not all(type(o) is int for o in objects):
+        raise CvamInputError(jpath, "objects", f"expected a non-empty list of object ids, got {objects!r:.80}")
+    if type(size) is not int or size < 1:
+        raise CvamInputError(jpath, "input_size", f"expected a positive integer, got {size!r:.80}")
+    if not isinstance(meta["coding"], dict) or not isinstance(meta["sources"], dict):
+        raise CvamInputError(jpath, "coding" if not isinstance(meta["coding"], dict) else "sources",
+                             "expected a JSON object")
     return meta
 
 
@@ -245,13 +329,16 @@ def ensure_export(run_dir: str | Path, heads: str = "heads", onnx_path: str | Pa
     sources = sources_of(run_dir, heads)
     if onnx_path is not None:
         meta = read_description(onnx_path)
+        check_description_matches_run(run_dir, Path(onnx_path).with_suffix(".json"), meta)
         if meta.get("sources") != sources:
             raise CvamInputError(Path(onnx_path).with_suffix(".json"), "sources",
                                  f"exported from other weights than {run_dir}/{heads}: export it again")
         return Path(onnx_path)
     path = Path(run_dir) / "export" / f"{heads}.onnx"
     try:
-        fresh = read_description(path).get("sources") == sources
+        meta = read_description(path)
+        check_graph_file(path, meta)  # the run's own export, damaged or replaced: exported again
+        fresh = meta.get("sources") == sources
     except CvamInputError:
         fresh = False
     if not fresh:
@@ -260,22 +347,22 @@ def ensure_export(run_dir: str | Path, heads: str = "heads", onnx_path: str | Pa
 
 
 def parity_check(run_dir: str | Path, onnx_path: str | Path, heads: str = "heads", n: int = 4,
-                 seed: int = 0) -> float | None:
-    """Largest absolute difference between the ONNX graph (ONNX Runtime) and PyTorch on ``n`` random crops,
-    labels and box features, over all three outputs; None when ONNX Runtime is not installed."""
+                 seed: int = 0, device: str | torch.device | None = "cpu") -> float | None:
+    """Largest absolute difference between the ONNX graph (ONNX Runtime) and PyTorch on ``device`` on ``n``
+    random crops, labels and box features, over all three outputs; None when ONNX Runtime is not installed."""
     try:
         import onnxruntime  # noqa: F401
     except ImportError:
         return None
     from cvampose.predict import Predictor
 
-    pred = Predictor.from_run(run_dir, device="cpu", heads=heads)
+    pred = Predictor.from_run(run_dir, device=device, heads=heads)
     g = torch.Generator().manual_seed(seed)
     s, L = pred.crop_size, len(pred.objects)
     x = torch.rand(n, 3, s, s, generator=g)
     y = torch.eye(L)[torch.randint(0, L, (n,), generator=g)]
     f = torch.randn(n, 4, generator=g)
     with torch.inference_mode():
-        ref = PoseGraph(pred.cvae, pred.heads).eval()(x, y, f)
+        ref = PoseGraph(pred.cvae, pred.heads).eval()(*(a.to(pred.device) for a in (x, y, f)))
     got = OnnxPoseSession(onnx_path).run_codes(x.numpy(), y.numpy(), f.numpy())
-    return float(max(np.abs(a.numpy() - b).max() for a, b in zip(ref, got)))
+    return float(max(np.abs(a.cpu().numpy() - b).max() for a, b in zip(ref, got)))

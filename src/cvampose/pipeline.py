@@ -76,5 +76,8 @@ class StageFailed(RuntimeError):
     """A stage's command exited non-zero (its own error line has been printed already)."""
 
     def __init__(self, name: str, code: int, detail: str = ""):
-        self.name, self.code = name, code
+        self.name, self.code, self.detail = name, code, detail
         super().__init__(f"stage '{name}' failed (exit {code}){': ' + detail if detail else ''}")
+
+    def __reduce__(self):  # rebuilt intact in another process
+        return type(self), (self.name, self.code, self.detail)

@@ -163,5 +163,7 @@ def conventions_for(name: str) -> DatasetConventions:
 
 
 def name_from_root(root: PathLike) -> str:
-    """A dataset's name as the toolkit reads it: the folder's name (``/data/bop/tless`` -> ``tless``)."""
-    return Path(root).resolve().name
+    """A dataset's name as the toolkit reads it: the folder's name (``/data/bop/tless`` -> ``tless``), as the
+    user wrote it: a symlink ``tless`` to ``tless_base`` is ``tless`` (``.`` and ``..`` are made absolute
+    first, without following links)."""
+    return Path(os.path.abspath(root)).name

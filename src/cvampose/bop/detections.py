@@ -75,3 +75,23 @@ def group_by_image(detections: Iterable[Detection]) -> dict[tuple[int, int], lis
 
 
 __all__ = ["read_detections", "write_detections", "group_by_image"]
+
+
+def require_detections(detections: Sequence[Detection], path: PathLike, images: Iterable[tuple[int, int]] | None = None,
+                       obj_ids: Iterable[int] | None = None, what: str = "") -> list[Detection]:
+    """The detections, refused when there is nothing to estimate: an empty list, none on an image of
+    ``images`` ((scene, im) pairs of the split) or none of an object of ``obj_ids`` (one CvamInputError naming
+    ``path``; ``what`` says which selection left none, e.g. "with a score above 0.9 for a target")."""
+    if not detections:
+        raise CvamInputError(path, None, f"contains no detections{' ' + what if what else ''}")
+    if images is not None:
+        images = {(int(s), int(i)) for s, i in images}
+        if not any((int(d.scene_id), int(d.im_id)) in images for d in detections):
+            raise CvamInputError(path, None, "no detection refers to an image of the split (a detection file of "
+                                 "another dataset or split?)")
+    if obj_ids is not None:
+        known = {int(o) for o in obj_ids}
+        if not any(int(d.obj_id) in known for d in detections):
+            raise CvamInputError(path, None, f"none of its {len(detections)} detections is of an object "
+                                 f"{sorted(known)} of the run: there is nothing to estimate")
+    return list(detections)

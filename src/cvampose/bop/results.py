@@ -31,7 +31,29 @@ def results_filename(method: str, dataset: str, split: str) -> str:
     """``METHOD_DATASET-SPLIT.csv``; BOP forbids ``_`` inside METHOD, so it is replaced by ``-``."""
     if not method or not dataset or not split:
         raise CvamInputError(None, "results file name", "method, dataset and split must be non-empty")
+    check_results_dataset_name(dataset)
     return f"{method.replace('_', '-')}_{dataset}-{split}.csv"
+
+
+def check_results_dataset_name(dataset: str, what: str = "dataset name", path: PathLike | None = None) -> str:
+    """Refuse a dataset name the results-file convention cannot carry: ``_`` and ``-`` separate the parts of
+    ``METHOD_DATASET-SPLIT.csv``, so ``my-data`` would be read back as dataset ``my``, split ``data``."""
+    if "_" in dataset or "-" in dataset:
+        plain = re.sub(r"[-_]+", "", dataset) or "data"
+        raise CvamInputError(path, what, f"{dataset!r} cannot go into a results file name METHOD_DATASET-SPLIT.csv "
+                             f"('_' and '-' separate its parts, so it would be read back as another dataset and "
+                             f"split): pass --dataset-name without them (e.g. {plain})")
+    return dataset
+
+
+def check_results_name_matches(path: PathLike, folder_name: str) -> None:
+    """Refuse a results file named ``METHOD_FOLDER-SPLIT.csv`` for a dataset folder whose name holds ``-`` or
+    ``_``: the toolkit's reading of that name gives another dataset and split than the folder's."""
+    parts = results_name_parts(path)
+    if parts is None or parts.dataset == folder_name or ("_" not in folder_name and "-" not in folder_name):
+        return
+    if parts.result_name.startswith(f"{parts.method}_{folder_name}-"):
+        check_results_dataset_name(folder_name, "dataset folder name", path)
 
 
 def parse_results_filename(name: str) -> tuple[str, str, str]:

@@ -34,6 +34,9 @@ class CropError(ValueError):
         self.reason = reason
         super().__init__(message)
 
+    def __reduce__(self):  # rebuilt intact in another process
+        return type(self), (self.reason, str(self))
+
 
 def square_box(bbox_xywh) -> tuple[float, float, float]:
     """The square around ``bbox_xywh = [x, y, w, h]`` (px): ``(cx, cy, side)`` with ``cx = x + w/2``,

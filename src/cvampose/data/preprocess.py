@@ -113,7 +113,7 @@ def _preprocess_gt(
 
     plan = _plan_gt(dataset, objects, config)
     base = _manifest_base(dataset, split, objects, config, settings, __version__)
-    results = _execute(plan, dataset, out, config, workers, progress, with_targets=config.targets)
+    results = _execute(plan, dataset, out, config, workers, progress, with_targets=config.clean_targets)
     manifests = {}
     for s in (TRAIN, VAL):
         rows, keep, failed, writer = results[s]
@@ -525,8 +525,6 @@ def _render_target(obj_id: int, pose: tuple, bbox: np.ndarray, cfg: dict) -> np.
 def _execute(plan: _Plan, dataset, out: Path, config: PreprocessConfig, workers: int | None, progress: bool,
              with_targets: bool) -> dict[str, tuple]:
     """Preallocate each split, run the tasks (Pool over images), return (rows, keep, failed, writer)."""
-    import multiprocessing as mp
-
     from tqdm import tqdm
 
     if with_targets:  # import once here so forked workers inherit it (not once per worker)
@@ -567,10 +565,11 @@ def _execute(plan: _Plan, dataset, out: Path, config: PreprocessConfig, workers:
             consume(map(_work, plan.tasks))
             _W.clear()
         else:
-            ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+            from cvampose.workers import WorkerPool
+
             chunk = max(1, min(8, len(plan.tasks) // (n_workers * 8)))
-            with ctx.Pool(n_workers, initializer=_init_worker, initargs=init_args) as pool:
-                consume(pool.imap_unordered(_work, plan.tasks, chunksize=chunk))
+            with WorkerPool(n_workers, _init_worker, init_args) as pool:  # the first error stops every worker
+                consume(pool.imap(_work, plan.tasks, chunksize=chunk, ordered=False))
     finally:
         bar.close()
     return {s: (plan.rows[s], keep[s], failed[s], writers[s]) for s in plan.splits}
@@ -631,8 +630,8 @@ def _manifest_base(dataset, split, objects, config, settings, version) -> dict:
         "size": int(config.size),
         "border": config.border,
         "interpolation": config.interpolation,
-        "target_supersample": int(config.target_supersample) if config.targets else None,
-        "target_view": config.target_view if config.targets else None,
+        "target_supersample": int(config.target_supersample) if config.clean_targets else None,
+        "target_view": config.target_view if config.clean_targets else None,
         "source": {"dataset": str(Path(dataset.root).resolve()), "split": split},
         "tool_version": f"cvampose {version}",
         "settings": settings,

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import datetime as _dt
+import errno
 import os
 import shutil
 from pathlib import Path
@@ -59,6 +60,19 @@ def empty_meta(n: int) -> dict[str, np.ndarray]:
 def is_complete(split_dir: str | os.PathLike) -> bool:
     """True if ``split_dir`` holds a finished store (its manifest exists)."""
     return (Path(split_dir) / MANIFEST).is_file()
+
+
+def manifest_fingerprints(store_root: str | os.PathLike) -> dict[str, str]:
+    """``{split: SHA-1 of its manifest.json}`` of each finished split of a store. A rebuilt split (other
+    crops, even with the same counts) has another one: its manifest records when and from what it was made."""
+    import hashlib
+
+    out = {}
+    for split in ("train", "val", "test"):
+        path = Path(store_root) / split / MANIFEST
+        with contextlib.suppress(OSError):
+            out[split] = hashlib.sha1(path.read_bytes()).hexdigest()
+    return out
 
 
 def read_manifest(split_dir: str | os.PathLike) -> dict | None:
@@ -231,8 +245,8 @@ def store_lock(store_root: str | os.PathLike) -> Iterator[None]:
         try:
             fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            raise CvamInputError(root, None, "another `cvampose preprocess` is writing this store; wait for it "
-                                 "to finish or choose another --out") from None
+            raise CvamInputError(root, None, "another `cvampose preprocess` is writing this store, or a training "
+                                 "is reading it; wait for it to finish or choose another --out") from None
         try:
             yield
         finally:
@@ -257,12 +271,10 @@ class StoreWriter:
         self.n, self.size, self.with_targets = int(n), int(size), bool(with_targets)
         self.sides = {INPUTS: int(input_size or size), TARGETS: int(target_size or size)}
         clear_split(self.path)
-        self.path.mkdir(parents=True, exist_ok=True)
         names = [INPUTS, TARGETS] if with_targets else [INPUTS]
         for name in names:
             shape = (self.n, self.sides[name], self.sides[name], 3)
-            mm = np.lib.format.open_memmap(self.path / _PARTIAL[name], mode="w+", dtype=np.uint8, shape=shape)
-            del mm  # zero-filled file on disk; workers reopen it
+            preallocate_npy(self.path / _PARTIAL[name], shape, final=self.path / name)  # workers reopen it
 
     def partial_paths(self) -> tuple[Path, Path | None]:
         """Paths of the preallocated (inputs, targets) files that workers write into."""
@@ -283,7 +295,8 @@ class StoreWriter:
             else:  # compact: copy kept rows in chunks into a fresh file
                 arr = np.load(src, mmap_mode="r")
                 with atomic_path(self.path / name) as tmp:
-                    out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.uint8, shape=(n_out,) + arr.shape[1:])
+                    preallocate_npy(tmp, (n_out,) + arr.shape[1:], final=self.path / name)
+                    out = np.load(tmp, mmap_mode="r+")
                     rows = np.flatnonzero(keep)
                     for s in range(0, n_out, 4096):
                         out[s : s + 4096] = arr[rows[s : s + 4096]]
@@ -311,6 +324,40 @@ class StoreWriter:
         manifest.setdefault("format_version", FORMAT_VERSION)
         manifest.setdefault("created", _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"))
         write_json(self.path / MANIFEST, manifest)
+
+
+def preallocate_npy(path: Path, shape: tuple[int, ...], final: Path | None = None) -> None:
+    """A zero-filled uint8 ``.npy`` of ``shape`` at ``path`` whose disk blocks are allocated now.
+
+    A memmap over a sparse file gets its blocks only when a page is first written; on a full disk that write
+    kills the process with SIGBUS (no message, no cleanup). Allocating up front (``posix_fallocate``, or a
+    free-space check where the file system cannot) turns a shortage into one CvamInputError naming ``final``
+    (the file being made), before any work, and removes the partial file."""
+    from cvampose.fileio import write_error
+
+    final = final or path
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        mm = np.lib.format.open_memmap(path, mode="w+", dtype=np.uint8, shape=tuple(int(d) for d in shape))
+        del mm
+        size = path.stat().st_size
+        try:
+            fd = os.open(path, os.O_RDWR)
+            try:
+                os.posix_fallocate(fd, 0, size)
+            finally:
+                os.close(fd)
+        except (AttributeError, OSError) as exc:  # no posix_fallocate here (macOS), or the file system refuses it
+            code = getattr(exc, "errno", None)
+            if code is not None and code not in (errno.EOPNOTSUPP, errno.EINVAL, getattr(errno, "ENOTSUP", -1),
+                                                 errno.ENOSYS):
+                raise
+            if shutil.disk_usage(path.parent).free < size:
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC)) from None
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            path.unlink()
+        raise write_error(final, exc) from None
 
 
 def open_slots(inputs_path: Path, targets_path: Path | None) -> tuple[np.ndarray, np.ndarray | None]:

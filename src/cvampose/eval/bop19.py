@@ -24,7 +24,6 @@ mean over objects).
 from __future__ import annotations
 
 import math
-import multiprocessing
 import os
 from dataclasses import dataclass
 from typing import Any, Sequence
@@ -340,6 +339,10 @@ def evaluate_bop19(
         raise CvamInputError(None, "protocol", f"unknown protocol {protocol!r}; choose one of {', '.join(PROTOCOLS)}")
     if targets is None:
         targets = dataset.test_targets(targets_filename)
+    if not len(targets):
+        raise CvamInputError(None, "targets", "the targets list is empty: there is nothing to score (an AR over "
+                             "zero targets is no score)")
+    require_ground_truth(dataset, {int(t.scene_id) for t in targets}, visibility=protocol == "bop")
     if protocol == "paper":
         from cvampose.eval.paper import evaluate_paper
 
@@ -379,8 +382,28 @@ def evaluate_bop19(
             records += [_target_record(rec_ctx, job, res, group, gerr, j, int(assigned[j]))
                         for j in range(len(gt_idx)) if g_valid[j]]
 
+    if not obj_n:
+        raise CvamInputError(None, "targets", f"none of the {len(targets)} targets has a GT instance in the split's "
+                             "annotations: there is nothing to score (an AR over zero targets is no score)")
     return _bop_result(obj_tp, obj_n, records, n_kept, len(estimates), protocol, vsd_delta, width,
                        max_sym_disc_step)
+
+
+def require_ground_truth(dataset, scene_ids, visibility: bool = True) -> None:
+    """Refuse, before any work, to evaluate scenes whose ``scene_gt.json`` (and, with ``visibility``,
+    ``scene_gt_info.json``) is not there (a BOP-challenge test split hides its GT): one CvamInputError naming
+    the first missing file."""
+    from cvampose.bop import layout
+
+    for scene_id in sorted(scene_ids):
+        needed = [(layout.scene_gt_path(dataset.root, dataset.split, scene_id), "the GT poses")]
+        if visibility:
+            needed.append((layout.scene_gt_info_path(dataset.root, dataset.split, scene_id), "the GT visibilities"))
+        for path, what in needed:
+            if not path.is_file():
+                dataset.scene_cameras(scene_id)  # an unknown scene is named as such
+                raise CvamInputError(path, None, f"not there: evaluating needs {what} of the split (a test split "
+                                     "with its GT hidden, as in the BOP challenge, is scored by the BOP server)")
 
 
 def _bop_result(obj_tp: dict, obj_n: dict, records: list[dict], n_kept: int, n_total: int, protocol: str,
@@ -424,11 +447,11 @@ def _run_jobs(dataset, jobs: list[_ImageJob], workers: int, progress: bool, vsd_
     if workers <= 1:
         ctx = _ErrorContext(dataset, vsd_delta, step)
         return [_image_errors(ctx, job) for job in tqdm(jobs, **bar)]
-    # fork where the platform has it: no re-import of the caller's __main__, no start-up cost
-    method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
-    mp = multiprocessing.get_context(method)
+    from cvampose.workers import WorkerPool
+
     chunk = max(1, min(8, len(jobs) // (4 * workers)))
-    with mp.Pool(workers, initializer=_init_worker, initargs=(str(dataset.root), str(dataset.split), dataset.name, vsd_delta, step)) as pool:
+    init_args = (str(dataset.root), str(dataset.split), dataset.name, vsd_delta, step)
+    with WorkerPool(workers, _init_worker, init_args) as pool:  # the first worker error stops every worker
         return list(tqdm(pool.imap(_worker_run, jobs, chunksize=chunk), **bar))
 
 

@@ -13,11 +13,12 @@ from typing import Any, Sequence
 import numpy as np
 
 __all__ = ["silhouette", "outline", "draw_pose_overlay", "annotate_overlay", "EST_COLOR", "GT_COLOR",
-           "TAG_COLOR"]
+           "TAG_COLOR", "HYP_COLOR"]
 
 EST_COLOR = (0, 255, 0)  # estimates: green
 GT_COLOR = (255, 0, 255)  # ground truth: magenta
 TAG_COLOR = (255, 255, 255)  # object-id tags and panel text: white
+HYP_COLOR = (255, 200, 0)  # the other pose hypotheses of an estimate (predict --hypotheses): amber, thin
 _FONT_SCALE = 0.45
 _LINE_PX = 18
 _PANEL_MIN_WIDTH = 560
@@ -53,18 +54,20 @@ def draw_pose_overlay(
     gts: Sequence[tuple[Any, np.ndarray, np.ndarray]] = (),
     thickness: int = 2,
     dim: float = 0.6,
+    hypotheses: Sequence[tuple[Any, np.ndarray, np.ndarray]] = (),
 ) -> np.ndarray:
-    """The test image (dimmed by ``dim``) with GT outlines (magenta) and estimated outlines (green) on top.
+    """The test image (dimmed by ``dim``) with GT outlines (magenta) and estimated outlines (green) on top;
+    ``hypotheses`` (other likely poses of the estimates) are drawn first, thin, in amber.
 
-    ``estimates`` / ``gts``: (RenderModel, R (3,3), t (3,) mm) triples. Returns H×W×3 uint8.
+    ``estimates`` / ``gts`` / ``hypotheses``: (RenderModel, R (3,3), t (3,) mm) triples. Returns H×W×3 uint8.
     """
     rgb = np.asarray(rgb)
     h, w = rgb.shape[:2]
     out = (rgb.astype(np.float32) * dim).astype(np.uint8)
-    for items, color in ((gts, GT_COLOR), (estimates, EST_COLOR)):
+    for items, color, px in ((hypotheses, HYP_COLOR, 1), (gts, GT_COLOR, thickness), (estimates, EST_COLOR, thickness)):
         for model, R, t in items:
             if _drawable(R, t):
-                out[outline(silhouette(model, R, t, K, w, h), thickness)] = color
+                out[outline(silhouette(model, R, t, K, w, h), px)] = color
     return out
 
 

@@ -29,6 +29,7 @@ from typing import Sequence
 import numpy as np
 
 from cvampose.bop.records import Detection, PoseEstimate, TestTarget
+from cvampose.errors import CvamInputError
 from cvampose.eval import pose_error as pe
 
 SCORE_ABOVE = 0.9  # the authors keep detections with score > 0.9
@@ -139,6 +140,11 @@ def evaluate_paper(
     ctx = _ErrorContext(dataset, vsd_delta, max_sym_disc_step)
     rows = best_rows(estimates)
     keys = kept_targets(targets, estimates, detections)
+    if not keys:
+        why = (f"no detection scoring > {SCORE_ABOVE} for any of the {len(targets)} targets" if detections is not None
+               else f"no results row for any of the {len(targets)} targets")
+        raise CvamInputError(None, "--protocol paper", f"no target kept ({why}): there is nothing to score (an AR "
+                             "over zero targets is no score)")
     records: list[dict] = []
     for scene_id, im_id, obj_id in tqdm(keys, desc="evaluate (paper)", unit="target", disable=not progress):
         ann = dataset.annotations(scene_id, im_id)
@@ -154,6 +160,9 @@ def evaluate_paper(
         for r in recs:
             r["est_index"] = i
         records += recs
+    if not records:
+        raise CvamInputError(None, "--protocol paper", f"none of the {len(keys)} kept targets has a GT instance in "
+                             "the split's annotations: there is nothing to score")
     return _summarise(dataset, records, len({k for k in keys if k in rows}), len(estimates), vsd_delta,
                       max_sym_disc_step)
 

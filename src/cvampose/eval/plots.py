@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
+import functools
+import logging
+import warnings
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -12,6 +16,33 @@ from cvampose.fileio import atomic_path
 __all__ = ["plot_mspd_recall_boxes", "plot_centre_error_boxes", "plot_reconstruction_grid", "reconstruction_mosaic"]
 
 _COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red")
+
+log = logging.getLogger(__name__)
+
+
+@contextlib.contextmanager
+def library_warnings_as_notes(what: str) -> Iterator[None]:
+    """Warnings raised by libraries (matplotlib, numpy) while drawing become one logged line of ours each
+    (the CLI prints them as notes once the command has succeeded), never a library's multi-line warning on
+    stderr with its source path."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        yield
+    seen = set()
+    for w in caught:
+        msg = str(w.message).splitlines()[0] if str(w.message) else type(w.message).__name__
+        if msg not in seen:
+            seen.add(msg)
+            log.warning("%s: %s", what, msg)
+
+
+def _quiet(fn):
+    """A figure function whose library warnings are :func:`library_warnings_as_notes`."""
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        with library_warnings_as_notes(f"figure {fn.__name__}"):
+            return fn(*args, **kwargs)
+    return wrapper
 
 
 def _plt():
@@ -38,6 +69,7 @@ def _grouped_boxes(per_method: Mapping[str, Mapping[int, dict]], key: str, ylabe
     methods = list(per_method)
     fig, ax = plt.subplots(figsize=(max(6.0, 0.9 * len(bins) * max(1, len(methods))), 4.0))
     width = 0.8 / max(1, len(methods))
+    drawn: list[str] = []
     for m, name in enumerate(methods):
         data = [per_method[name][b][key] if b in per_method[name] else [] for b in bins]
         pos = [i + (m - (len(methods) - 1) / 2) * width for i in range(len(bins))]
@@ -50,6 +82,7 @@ def _grouped_boxes(per_method: Mapping[str, Mapping[int, dict]], key: str, ylabe
             patch.set_facecolor(_COLORS[m % len(_COLORS)])
             patch.set_alpha(0.6)
         ax.plot([], [], color=_COLORS[m % len(_COLORS)], lw=8, alpha=0.6, label=name)
+        drawn.append(name)
     labels = []
     for b in bins:
         n = max((per_method[nm][b]["n"] for nm in methods if b in per_method[nm]), default=0)
@@ -62,11 +95,14 @@ def _grouped_boxes(per_method: Mapping[str, Mapping[int, dict]], key: str, ylabe
     if ylim:
         ax.set_ylim(*ylim)
     ax.grid(axis="y", alpha=0.3)
-    if methods:
+    if drawn:  # a method without data has no box and so no legend entry (an empty legend is not drawn)
         ax.legend(loc="best")
+    else:
+        ax.text(0.5, 0.5, "no data (no GT-matched estimates)", ha="center", va="center", transform=ax.transAxes)
     return _save(fig, path)
 
 
+@_quiet
 def plot_mspd_recall_boxes(per_method: Mapping[str, Mapping[int, dict]], path: str | Path) -> Path:
     """Box plot of MSPD recall (over thresholds 1..50 px) per 10 % visibility bin, methods side by side.
 
@@ -76,6 +112,7 @@ def plot_mspd_recall_boxes(per_method: Mapping[str, Mapping[int, dict]], path: s
                           "MSPD recall vs visibility", path, ylim=(-0.02, 1.02))
 
 
+@_quiet
 def plot_centre_error_boxes(per_method: Mapping[str, Mapping[int, dict]], path: str | Path) -> Path:
     """Box plot of the projected-centre error (px, Euclidean) per 10 % visibility bin, methods side by side.
 
@@ -98,6 +135,7 @@ def reconstruction_mosaic(columns: Sequence[np.ndarray], gap: int = 2) -> np.nda
     return mosaic
 
 
+@_quiet
 def plot_reconstruction_grid(
     inputs: np.ndarray,
     outputs: np.ndarray,

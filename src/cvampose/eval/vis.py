@@ -124,30 +124,41 @@ def _line(p: dict) -> str:
 
 
 def render_image(objects: ObjectCache, rgb: np.ndarray, ann: Any, estimates: Sequence[Any],
-                 title: str = "") -> tuple[np.ndarray, list[dict]]:
-    """The annotated overlay (uint8, image at the top left, panel below) of one image and its pairs."""
+                 title: str = "", hypotheses: dict | None = None) -> tuple[np.ndarray, list[dict]]:
+    """The annotated overlay (uint8, image at the top left, panel below) of one image and its pairs; with
+    ``hypotheses`` (:func:`cvampose.hypotheses.read_hypotheses`) each drawn estimate's other hypotheses too, and their
+    probabilities on its panel line."""
     from cvampose.eval.overlay import annotate_overlay, draw_pose_overlay
+    from cvampose.hypotheses import estimate_key
 
     K = ann.camera.K
     pairs = pair_estimates(objects, ann, estimates)
     model = objects.render_model
     est = [(model(int(p["est"].obj_id)), p["est"].R_m2c, p["est"].t_m2c) for p in pairs]
     gts = [(model(int(p["gt"].obj_id)), p["gt"].R_m2c, p["gt"].t_m2c) for p in pairs if p["gt"] is not None]
-    overlay = draw_pose_overlay(rgb, K, est, gts)
+    hyps, lines = [], [_line(p) for p in pairs]
+    for i, p in enumerate(pairs):
+        found = (hypotheses or {}).get(estimate_key(p["est"]), []) if hypotheses else []
+        hyps += [(model(int(p["est"].obj_id)), h["R"], h["t"]) for h in found[1:]]
+        if found:
+            lines[i] += "  p " + " ".join(f"{h['probability']:.2f}" for h in found)
+        p["line"] = lines[i]
+    overlay = draw_pose_overlay(rgb, K, est, gts, hypotheses=hyps)
     tags = [(m, R, t, str(int(p["est"].obj_id))) for (m, R, t), p in zip(est, pairs)]
-    return annotate_overlay(overlay, K, tags, [_line(p) for p in pairs], title), pairs
+    return annotate_overlay(overlay, K, tags, lines, title), pairs
 
 
 def _index_html(csv_name: str, rows: list[tuple[str, tuple[int, int], list[dict]]]) -> str:
     parts = ["<!DOCTYPE html>", "<html><head><meta charset='utf-8'>",
              f"<title>cvampose vis: {html.escape(csv_name)}</title></head><body>",
              f"<h1>{html.escape(csv_name)}</h1>",
-             "<p>Green: estimated pose (model outline); magenta: ground truth. MSSD / MSPD up to symmetry "
+             "<p>Green: estimated pose (model outline); magenta: ground truth; amber (thin): the estimate's other "
+             "pose hypotheses, p their probabilities. MSSD / MSPD up to symmetry "
              "(BOP19), dR the smallest rotation error over the symmetries, dt = |t_e - t_g|.</p>"]
     for png, (scene, im), pairs in rows:
         parts.append(f"<h2>scene {scene} image {im}</h2><img src='{html.escape(png)}' alt='scene {scene} "
                      f"image {im}'><ul>")
-        parts += [f"<li>{html.escape(_line(p))}</li>" for p in pairs]
+        parts += [f"<li>{html.escape(p.get('line') or _line(p))}</li>" for p in pairs]
         parts.append("</ul>")
     parts.append("</body></html>")
     return "\n".join(parts) + "\n"
@@ -160,9 +171,25 @@ def _group_by_image(estimates: Sequence[Any]) -> dict[tuple[int, int], list[Any]
     return per
 
 
+def _retire_previous_vis(out: Path, prefix: str) -> None:
+    """Before drawing into ``out``: remove an earlier run's ``index.html`` and its drawings (the files named
+    ``PREFIX_SCENE_IMAGE.png`` exactly, as only this function writes them), so the folder never shows an index
+    or images mixing two runs, not even after a crash (no index then, rather than one that looks complete).
+    Other files are left alone."""
+    import re
+
+    if not out.is_dir():
+        return
+    (out / "index.html").unlink(missing_ok=True)
+    pattern = re.compile(rf"{re.escape(prefix)}_\d{{6}}_\d{{6}}\.png")
+    for path in out.iterdir():
+        if pattern.fullmatch(path.name) and path.is_file() and not path.is_symlink():
+            path.unlink()
+
+
 def write_vis(dataset: Any, estimates: Sequence[Any], out_dir: str | Path, n: int = 10,
               scene: int | None = None, image: int | None = None, csv_name: str = "results",
-              prefix: str = "vis", progress: bool = True) -> dict:
+              prefix: str = "vis", progress: bool = True, hypotheses: dict | None = None) -> dict:
     """Draw the selected images (:func:`select_images`) into ``OUT/PREFIX_SCENE_IMAGE.png`` and write
     ``OUT/index.html``; returns ``{"images": [...], "index": path, "pngs": [...]}``."""
     from tqdm import tqdm
@@ -184,12 +211,13 @@ def write_vis(dataset: Any, estimates: Sequence[Any], out_dir: str | Path, n: in
         field = "--image" if image is not None else "--scene" if scene is not None else "rows"
         raise CvamInputError(csv_name, field, "no estimates for the requested image(s)")
     out = Path(out_dir)
+    _retire_previous_vis(out, prefix)
     objects = ObjectCache(dataset)
     rows, pngs = [], []
     for key in tqdm(keys, desc="vis", unit="img", disable=not progress):
         ann = dataset.annotations(*key)
         img, pairs = render_image(objects, read_rgb(dataset.rgb_path(*key)), ann, per[key],
-                                  f"{csv_name}: scene {key[0]} image {key[1]}")
+                                  f"{csv_name}: scene {key[0]} image {key[1]}", hypotheses)
         name = f"{prefix}_{key[0]:06d}_{key[1]:06d}.png"
         write_rgb(out / name, img)
         rows.append((name, key, pairs))

@@ -472,14 +472,14 @@ def _check_existing(root: Path, fingerprint: dict) -> None:
     if not path.is_file():
         if root.is_dir() and any(root.iterdir()):
             raise CvamInputError(root, None, f"the folder is not empty and has no {CONFIG_NAME}: not made by "
-                                 "cvampose synth, so nothing is written there (choose a new or empty OUT_DIR)")
+                                 "cvampose synth, so nothing is written there (choose a new or empty DATASET folder)")
         return
     old = read_json(path, kind=None)
     if old != fingerprint:
         diff = sorted(k for k in fingerprint["config"] if old.get("config", {}).get(k) != fingerprint["config"][k])
         what = f"settings {', '.join(diff)}" if diff else "objects"
         raise CvamInputError(
-            path, None, f"this folder was generated with different {what}; use a new OUT_DIR or the same flags"
+            path, None, f"this folder was generated with different {what}; use a new DATASET folder or the same flags"
         )
 
 
@@ -509,7 +509,7 @@ def generate_dataset(
     config.validate()
     root = Path(out_dir)
     if root.exists() and not root.is_dir():
-        raise CvamInputError(root, None, "OUT_DIR exists and is not a folder")
+        raise CvamInputError(root, None, "DATASET exists and is not a folder")
     objects = user_object_set(models_dir) if models_dir is not None else procedural_object_set()
     fingerprint = _fingerprint(config, objects)
     _check_existing(root, fingerprint)
@@ -567,12 +567,11 @@ def _render_tasks(tasks: list, root: Path, config: SynthConfig, objects, workers
             cv2.setNumThreads(threads)
             _WORKER.clear()
         return
-    import multiprocessing as mp
+    from cvampose.workers import WorkerPool
 
-    ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
     chunk = max(1, min(8, len(tasks) // (workers * 4)))
-    with ctx.Pool(workers, initializer=_init_worker_safe, initargs=(str(root), config, objects.models)) as pool:
-        for out in pool.imap_unordered(_render_task, tasks, chunksize=chunk):
+    with WorkerPool(workers, _init_worker_safe, (str(root), config, objects.models)) as pool:
+        for out in pool.imap(_render_task, tasks, chunksize=chunk, ordered=False):
             collect(*out)
 
 

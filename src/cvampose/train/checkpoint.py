@@ -8,8 +8,10 @@ Run folder: ``RUN/config.json``, ``RUN/cvae/model.safetensors`` (best by validat
 from __future__ import annotations
 
 import dataclasses
+import errno
 import math
 import os
+import re
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +21,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from cvampose.checks import check_finite_tensors
+from cvampose.devices import resolve_device
 from cvampose.errors import CvamInputError
 from cvampose.fileio import atomic_path, read_json
 
@@ -28,9 +31,17 @@ def _cpu_tensors(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
 
 
 def save_tensors(path: str | os.PathLike, tensors: dict[str, torch.Tensor], metadata: dict[str, str] | None = None) -> None:
-    """Write a dict of tensors as safetensors, atomically (tmp file + rename)."""
+    """Write a dict of tensors as safetensors, atomically (tmp file + rename); a failed write (a full disk)
+    is one CvamInputError naming ``path`` and leaves no file (:func:`cvampose.fileio.atomic_path`)."""
+    from safetensors import SafetensorError
+
     with atomic_path(path) as tmp:
-        save_file(_cpu_tensors(tensors), str(tmp), metadata=metadata)
+        try:
+            save_file(_cpu_tensors(tensors), str(tmp), metadata=metadata)
+        except SafetensorError as exc:  # the Rust writer's I/O error, "... (os error 28) ...": an OSError here
+            m = re.search(r"os error (\d+)", str(exc))
+            code = int(m.group(1)) if m else errno.EIO
+            raise OSError(code, os.strerror(code)) from None
 
 
 def load_tensors(path: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[dict[str, torch.Tensor], dict[str, str]]:
@@ -158,12 +169,6 @@ def check_made_from(recorded: Any, source: str | os.PathLike, path: Path, field:
                              f"(it was retrained since); {remedy}")
 
 
-def _device(device: str | torch.device | None) -> torch.device:
-    if device is None:
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(device)
-
-
 def load_cvae(run_dir: str | os.PathLike, device: str | torch.device | None = None):
     """The best CVAE of a run (``RUN/cvae/model.safetensors``), rebuilt from ``RUN/config.json``; eval mode."""
     from cvampose.models import Cvae, CvaeConfig
@@ -174,7 +179,7 @@ def load_cvae(run_dir: str | os.PathLike, device: str | torch.device | None = No
     if "cvae" not in cfg:
         raise CvamInputError(cfg_path, "cvae", "missing: not a cvampose run folder")
     model = Cvae(_dataclass_from_dict(CvaeConfig, cfg["cvae"], cfg_path, "cvae"))
-    model.to(_device(device))
+    model.to(resolve_device(device))
     load_module_weights(run_dir / "cvae" / "model.safetensors", model, prefix="cvae." if "pose_heads" in cfg else "")
     return model.eval()
 
@@ -209,9 +214,9 @@ def load_heads(run_dir: str | os.PathLike, device: str | torch.device | None = N
         if key not in cfg:
             raise CvamInputError(cfg_path, key, "missing: not a heads config written by `cvampose train heads`")
     check_made_from(cfg.get("cvae_sha1"), run_dir / "cvae" / "model.safetensors", cfg_path, "cvae_sha1",
-                    f"rerun `cvampose train heads --run {run_dir}`")
+                    f"rerun `cvampose train heads {run_dir} --heads {name}`")
     heads = PoseHeads(_dataclass_from_dict(HeadsConfig, cfg["heads"], cfg_path, "heads"))
-    heads.to(_device(device))
+    heads.to(resolve_device(device))
     load_module_weights(run_dir / name / "model.safetensors", heads)
     try:
         coding = coding_from_dict(cfg["coding"])

@@ -68,6 +68,31 @@ def extract_latents(model, store_root: str | os.PathLike, run_dir: str | os.Path
     return counts
 
 
+def check_store_unchanged(run_dir: str | os.PathLike, split: str) -> None:
+    """Refuse a run whose crop store split was rebuilt since the CVAE was trained on it: ``RUN/config.json``
+    records the SHA-1 of each split's manifest (``store_manifests``); the latents of a rebuilt split describe
+    other crops (even with the same counts). Runs without the record, or whose store cannot be found, pass
+    (their readers report what is missing)."""
+    from cvampose.data.store import manifest_fingerprints
+    from cvampose.fileio import read_json
+
+    run_dir = Path(run_dir)
+    try:
+        cfg = read_json(run_dir / "config.json")
+    except CvamInputError:
+        return
+    recorded, store = cfg.get("store_manifests"), cfg.get("store")
+    if not isinstance(recorded, dict) or split not in recorded or not isinstance(store, str) or not store:
+        return
+    store = Path(store) if Path(store).is_absolute() else run_dir / store
+    now = manifest_fingerprints(store).get(split)
+    if now is not None and now != recorded[split]:
+        raise CvamInputError(store / split / "manifest.json", None,
+                             f"the store was rebuilt since the run {run_dir} was trained on it (config.json "
+                             f"store_manifests.{split} differs): the run's latents describe other crops; train "
+                             "the CVAE again on this store, or use the store it was trained on")
+
+
 def load_latents(run_dir: str | os.PathLike, split: str) -> dict[str, torch.Tensor]:
     """``RUN/latents/<split>.safetensors`` as a dict (mu, logvar, index); missing file → CvamInputError."""
     path = Path(run_dir) / "latents" / f"{split}.safetensors"
@@ -76,6 +101,7 @@ def load_latents(run_dir: str | os.PathLike, split: str) -> dict[str, torch.Tens
     tensors, metadata = load_tensors(path)
     check_made_from(metadata.get("cvae_sha1"), Path(run_dir) / "cvae" / "model.safetensors", path, "cvae_sha1",
                     f"rerun `cvampose train cvae --out {run_dir} --resume` to extract them again")
+    check_store_unchanged(run_dir, split)
     for key in ("mu", "logvar", "index"):
         if key not in tensors:
             raise CvamInputError(path, key, "missing tensor")

@@ -1,0 +1,116 @@
+"""Process pools that never hang on a worker's error: every pool of the package goes through :class:`WorkerPool`.
+
+A ``multiprocessing.Pool`` hangs for good when a worker's exception cannot be rebuilt in the parent (its
+result thread dies while unpickling it), when a worker dies of an interrupt (its task is never answered), or
+when an initializer raises (the pool respawns workers forever). Here a worker's initializer never raises (its
+error is kept and raised by the first task), a task's exception is checked to survive pickling (else it
+travels as a ``RuntimeError`` with its type and message), workers leave Ctrl-C to the parent (an interrupt that reaches
+a task anyway becomes a ``KeyboardInterrupt`` in the parent), and the pool is terminated on the first error,
+which the parent re-raises as it was (a :class:`~cvampose.errors.CvamInputError` is then one line of the CLI, exit 2).
+"""
+
+from __future__ import annotations
+
+import functools
+import multiprocessing
+import pickle
+import signal
+from typing import Any, Callable, Iterable, Iterator
+
+_INIT_ERROR: BaseException | None = None
+
+
+class WorkerInterrupted(Exception):
+    """A worker process was interrupted (SIGINT): the parent raises ``KeyboardInterrupt`` instead."""
+
+
+def portable(exc: BaseException) -> BaseException:
+    """``exc`` if it survives a pickle round trip (so the parent gets it intact), else a ``RuntimeError``
+    holding its type and first line; an interrupt becomes :class:`WorkerInterrupted`."""
+    if isinstance(exc, KeyboardInterrupt):
+        return WorkerInterrupted("interrupted")
+    try:
+        back = pickle.loads(pickle.dumps(exc))
+        if type(back) is type(exc) and str(back) == str(exc):
+            return exc
+    except Exception:  # noqa: BLE001 - any failure to round-trip means: send plain data instead
+        pass
+    first = (str(exc).splitlines() or [""])[0]
+    return RuntimeError(f"{type(exc).__module__}.{type(exc).__qualname__} in a worker process: {first}")
+
+
+def _safe_init(initializer: Callable | None, initargs: tuple) -> None:
+    """Pool initializer that never raises: the error is kept and raised by the worker's first task."""
+    global _INIT_ERROR
+    _INIT_ERROR = None
+    # Ctrl-C reaches the whole process group: the parent alone answers it (terminating the pool, exit 130);
+    # a worker idle in the pool's queue would otherwise print a KeyboardInterrupt traceback of its own
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if initializer is None:
+        return
+    try:
+        initializer(*initargs)
+    except BaseException as exc:  # noqa: BLE001 - a raising initializer makes the pool respawn forever
+        _INIT_ERROR = portable(exc)
+
+
+def _safe_call(fn: Callable, task: Any) -> Any:
+    if _INIT_ERROR is not None:
+        raise _INIT_ERROR
+    try:
+        return fn(task)
+    except BaseException as exc:  # noqa: BLE001 - turned into something the parent can rebuild
+        raise portable(exc) from None
+
+
+def start_method() -> str:
+    """``fork`` where the platform has it (no re-import of the caller's ``__main__``, no start-up cost)."""
+    return "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+
+
+class WorkerPool:
+    """A process pool used as a context manager; :meth:`imap` yields ``fn(task)`` per task and raises the
+    first worker error (after terminating the pool). Leaving the ``with`` block, normally or not, terminates
+    and joins the workers, so nothing outlives the command.
+
+    ``fn`` and ``initializer`` must be module-level functions (they are sent to the workers by name).
+    """
+
+    def __init__(self, workers: int, initializer: Callable | None = None, initargs: tuple = ()):
+        self._pool = multiprocessing.get_context(start_method()).Pool(
+            int(workers), initializer=_safe_init, initargs=(initializer, tuple(initargs)))
+
+    def __enter__(self) -> "WorkerPool":
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Terminate and join the workers (idempotent)."""
+        if self._pool is not None:
+            pool, self._pool = self._pool, None
+            pool.terminate()
+            pool.join()
+
+    def imap(self, fn: Callable, tasks: Iterable, chunksize: int = 1, ordered: bool = True) -> Iterator:
+        """``fn(task)`` for each task (in task order, or as they finish with ``ordered=False``)."""
+        if self._pool is None:
+            raise RuntimeError("the worker pool is closed")
+        call = functools.partial(_safe_call, fn)
+        it = (self._pool.imap if ordered else self._pool.imap_unordered)(call, tasks, max(1, int(chunksize)))
+        try:
+            yield from it
+        except WorkerInterrupted:
+            self.close()
+            raise KeyboardInterrupt from None
+        except BaseException:
+            self.close()
+            raise
+
+
+def pool_map(fn: Callable, tasks: Iterable, workers: int, *, initializer: Callable | None = None,
+             initargs: tuple = (), chunksize: int = 1, ordered: bool = True) -> list:
+    """``[fn(task) for task in tasks]`` over ``workers`` processes (see :class:`WorkerPool`)."""
+    with WorkerPool(workers, initializer, initargs) as pool:
+        return list(pool.imap(fn, tasks, chunksize=chunksize, ordered=ordered))
