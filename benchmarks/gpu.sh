@@ -6,7 +6,7 @@
 # (the BOP CSV's `time`) and the inference benchmark on the GPU. Without CUDA the same steps run with the
 # smoke preset and tiny sizes (CUDA parts skipped), so CI executes this script too.
 #
-# Usage: bash benchmarks/gpu.sh [OUT_DIR]        (prints one JSON object at the end)
+# Usage: bash benchmarks/gpu.sh [OUT]        (prints one JSON object at the end)
 set -euo pipefail
 OUT=${1:-$(mktemp -d -t cvampose-gpu-XXXXXX)}
 mkdir -p "$OUT"
@@ -15,7 +15,7 @@ INFO=$(cvampose info --json)   # versions, device, threads: part of the record, 
 echo "$INFO" >&2
 if [ "$(python3 -c 'import json, sys; print(json.load(sys.stdin)["device"])' <<<"$INFO")" = cuda ]; then
   # the published method (recipe paper) on the published network
-  DEVICE=cuda; PRESET=paper; SIZE=128; TRAIN_IMAGES=300; EPOCHS=12; BATCH=64; EXTRA=(--bf16 --workers 4)
+  DEVICE=cuda; PRESET=paper; SIZE=128; TRAIN_IMAGES=300; EPOCHS=12; BATCH=64; EXTRA=(--bf16 --loader-workers 4)
   RECIPE=paper; HEAD_EPOCHS=300
 else
   echo "gpu.sh: no CUDA device: running the CPU smoke version (CUDA parts skipped)" >&2
@@ -33,11 +33,11 @@ cvampose preprocess "$OUT/data" --split train_pbr --out "$OUT/store" --size "$SI
 cvampose preprocess "$OUT/data" --split test --detections "$DET" --out "$OUT/store" --size "$SIZE" --recipe "$RECIPE" --quiet
 
 start=$(date +%s.%N)
-cvampose train cvae --store "$OUT/store" --out "$OUT/run" --recipe "$RECIPE" --preset "$PRESET" --epochs "$EPOCHS" \
+cvampose train cvae "$OUT/store" --out "$OUT/run" --recipe "$RECIPE" --preset "$PRESET" --epochs "$EPOCHS" \
   --batch-size "$BATCH" --device "$DEVICE" "${EXTRA[@]}" --quiet
 train_s=$(python -c "import time; print(round(time.time() - $start, 1))")
-cvampose train heads --run "$OUT/run" --recipe "$RECIPE" --epochs "$HEAD_EPOCHS" --device "$DEVICE" --quiet
-cvampose predict --run "$OUT/run" --dataset "$OUT/data" --split test --detections "$DET" \
+cvampose train heads "$OUT/run" --recipe "$RECIPE" --epochs "$HEAD_EPOCHS" --device "$DEVICE" --quiet
+cvampose predict "$OUT/run" "$OUT/data" --split test --detections "$DET" \
   --out "$OUT/run/results/cvam_data-test.csv" --device "$DEVICE" --quiet
 cvampose evaluate "$OUT/data" "$OUT/run/results/cvam_data-test.csv" --out "$OUT/run/eval/cvam.json" >/dev/null
 

@@ -8,7 +8,7 @@ whether the encoder has learned it; random pairs give the chance level; with tra
 Angles are to the closest symmetric equivalent of the GT (symmetries from the source dataset's
 models_info, as the heads report them; ``--plain-angles``: without). Prints one JSON object.
 
-Example: python benchmarks/latent_probe.py --run demo_out/run --n 300
+Example: python benchmarks/latent_probe.py demo_out/run --n 300
 """
 
 from __future__ import annotations
@@ -79,8 +79,8 @@ def _summary(errs: np.ndarray) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
-                                 epilog="Example: python benchmarks/latent_probe.py --run demo_out/run --n 300")
-    ap.add_argument("--run", required=True, help="run folder with latents/ (cvampose train cvae)")
+                                 epilog="Example: python benchmarks/latent_probe.py demo_out/run --n 300")
+    ap.add_argument("run", metavar="RUN", help="run folder with latents/ (cvampose train cvae)")
     ap.add_argument("--n", type=int, default=300, help="validation crops probed (default 300)")
     ap.add_argument("--frame", choices=["allocentric", "camera"], default="allocentric",
                     help="compare rotations about the crops' viewing rays (default: what a crop shows) or R_m2c")

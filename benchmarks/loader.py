@@ -2,7 +2,7 @@
 (input and target, as the published code does), over the same crops. Prints one JSON object with
 samples/s of each and their ratio, measured in the same run (timings on a shared CPU are noisy).
 
-Usage: python benchmarks/loader.py [--quick] [--store STORE/train] [--batch-size 128] [--num-workers 0]
+Usage: python benchmarks/loader.py [STORE/train] [--quick] [--batch-size 128] [--loader-workers 0]
 """
 
 from __future__ import annotations
@@ -51,10 +51,11 @@ def synthetic_store(path: Path, n: int, size: int, seed: int = 0):
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], epilog="Example: python benchmarks/loader.py --quick")
     ap.add_argument("--quick", action="store_true", help="1,024 crops instead of 4,096")
-    ap.add_argument("--store", default=None, help="an existing store split with targets (default: synthetic)")
+    ap.add_argument("store", metavar="STORE_SPLIT", nargs="?", default=None,
+                    help="an existing store split with targets, e.g. STORE/train (default: synthetic)")
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--batch-size", type=int, default=128)
-    ap.add_argument("--num-workers", type=int, default=0)
+    ap.add_argument("--loader-workers", type=int, default=0, metavar="N", help="DataLoader worker processes (default 0)")
     ap.add_argument("--epochs", type=int, default=2)
     args = ap.parse_args(argv)
 
@@ -117,14 +118,14 @@ def main(argv: list[str] | None = None) -> int:
                 seen += batch["image"].shape[0]
         return seen / (time.perf_counter() - t0)
 
-    crop_loader = make_loader(CropDataset(store), args.batch_size, shuffle=True, seed=0, num_workers=args.num_workers)
+    crop_loader = make_loader(CropDataset(store), args.batch_size, shuffle=True, seed=0, num_workers=args.loader_workers)
     png_loader = torch.utils.data.DataLoader(PngDataset(), batch_size=args.batch_size, shuffle=True,
-                                             generator=torch.Generator().manual_seed(0), num_workers=args.num_workers)
+                                             generator=torch.Generator().manual_seed(0), num_workers=args.loader_workers)
     crop_rate = rate(crop_loader)
     png_rate = rate(png_loader)
     store_bytes = sum(p.stat().st_size for p in store.path.iterdir() if p.is_file())
     out = {
-        "crops": n, "size": store.size, "batch_size": args.batch_size, "num_workers": args.num_workers,
+        "crops": n, "size": store.size, "batch_size": args.batch_size, "loader_workers": args.loader_workers,
         "epochs": args.epochs, "torch_threads": torch.get_num_threads(),
         "crop_store_samples_per_s": round(crop_rate, 1),
         "png_per_sample_samples_per_s": round(png_rate, 1),

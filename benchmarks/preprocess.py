@@ -1,7 +1,7 @@
 """Benchmark `cvampose preprocess` on the demo-like synthetic dataset: crops/s with and without targets.
 
 Prints one JSON object. Timings on a shared machine are noisy; the with/without ratio is measured in the
-same run. Usage: python benchmarks/preprocess.py [--quick] [--dataset DIR] [--workers 2] [--size 128]
+same run. Usage: python benchmarks/preprocess.py [DATASET] [--quick] [--workers 2] [--size 128]
 """
 
 from __future__ import annotations
@@ -82,9 +82,10 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                  epilog="Example: python benchmarks/preprocess.py --quick")
     ap.add_argument("--quick", action="store_true", help="a small dataset (about 10 s)")
-    ap.add_argument("--dataset", default=None, help="an existing BOP dataset (default: generate the demo preset)")
+    ap.add_argument("dataset", metavar="DATASET", nargs="?", default=None,
+                    help="an existing BOP dataset (default: generate the demo preset)")
     ap.add_argument("--train-images", type=int, default=None, help="images to generate (default 40, quick 12)")
-    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--workers", type=int, default=2, metavar="N", help="processes (default 2)")
     ap.add_argument("--size", type=int, default=128)
     args = ap.parse_args(argv)
 
@@ -125,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, targets, ss in runs:
         # the settings the README's figures were measured with (padded crops, centred allocentric targets)
         cfg = PreprocessConfig(size=args.size, border="pad", interpolation="auto", target_view="allocentric",
-                               targets=targets, target_supersample=ss)
+                               clean_targets=targets, target_supersample=ss)
         store = work / f"store_{name}"
         c0 = _cpu_seconds()
         t0 = time.perf_counter()

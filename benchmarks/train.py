@@ -2,7 +2,7 @@
 forward+backward, and the paper encoder's eager forward ms per crop (with its FLOP floor on this machine,
 from a 2048³ matmul measured in the same run, and the ratio to that floor).
 
-    python benchmarks/train.py [--quick] [--device cpu|cuda] [--labels 8] [--bf16] [--threads N]
+    python benchmarks/train.py [--quick] [--device cpu|cuda|cuda:N] [--labels 8] [--bf16] [--threads N]
 
 Timings on a shared CPU are noisy; every figure is the median of the timed steps.
 """
@@ -93,16 +93,18 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                  epilog="Example: python benchmarks/train.py --quick")
     ap.add_argument("--quick", action="store_true", help="fewer steps")
-    ap.add_argument("--device", choices=["cpu", "cuda"], default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--device", default=None, metavar="DEV", help="cpu, cuda or cuda:N (default: cuda if available)")
     ap.add_argument("--labels", type=int, default=8)
     ap.add_argument("--bf16", action="store_true", help="bfloat16 autocast for the training steps")
     ap.add_argument("--compact-batch", type=int, default=32)
     ap.add_argument("--paper-batch", type=int, default=2)
     ap.add_argument("--threads", type=int, help="torch CPU threads (default: torch's)")
     args = ap.parse_args(argv)
+    from cvampose.devices import resolve_device
+
     if args.threads:
         torch.set_num_threads(args.threads)
-    device = torch.device(args.device)
+    device = resolve_device(args.device)
     compact_steps = 8 if args.quick else 30
     paper_steps = 2 if args.quick else 4
 

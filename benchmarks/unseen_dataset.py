@@ -93,13 +93,13 @@ def run_pipeline(out: Path, train_images: int, seed: int, cvae_flags: list[str],
                          "--quiet"])
     stage("preprocess-test", ["preprocess", str(data), "--split", "test", "--detections", str(det), "--out",
                               str(store), "--size", "64", "--quiet"])
-    stage("train-cvae", ["train", "cvae", "--store", str(store), "--out", str(run), "--preset", "compact",
+    stage("train-cvae", ["train", "cvae", str(store), "--out", str(run), "--preset", "compact",
                          "--epochs", "30", "--quiet", *cvae_flags])
-    stage("train-heads", ["train", "heads", "--run", str(run), "--quiet"])
+    stage("train-heads", ["train", "heads", str(run), "--quiet"])
     result: dict = {"train_images": train_images, "seed": seed, "cvae_flags": cvae_flags}
     for method in ("cvam", "lut"):
         csv = run / "results" / f"{method}_unseen-test.csv"
-        stage(f"predict-{method}", ["predict", "--run", str(run), "--dataset", str(data), "--split", "test",
+        stage(f"predict-{method}", ["predict", str(run), str(data), "--split", "test",
                                     "--detections", str(det), "--out", str(csv), "--method", method])
         ev = run / "eval" / f"{method}.json"
         stage(f"evaluate-{method}", ["evaluate", str(data), str(csv), "--split", "test", "--out", str(ev)])

@@ -221,8 +221,44 @@ def test_writers_refuse_nan(tmp_path):
     assert not (tmp_path / "x.json").exists()
 
 
-def test_unused_records_construct():
-    # SceneCamera/GtInfo/ObjectInfo are what the readers return; make sure the writer accepts built ones.
-    SceneCamera(K=np.eye(3))
-    GtInfo(np.zeros(4), np.zeros(4), 0, 0, 0, 0.0)
-    ObjectInfo(1, 1.0, np.zeros(3), np.ones(3))
+def test_writers_take_records_built_by_hand(tmp_path):
+    # SceneCamera/GtInfo/ObjectInfo are what the readers return; the writers take ones built by hand, write the
+    # BOP layout (optional keys only where set) and the readers give the same records back.
+    K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
+    cams = {0: SceneCamera(K=np.eye(3)), 3: SceneCamera(K=K, depth_scale=0.1, R_w2c=np.eye(3), t_w2c=np.array([0, 0, 10.5]))}
+    path = tmp_path / "scene_camera.json"
+    files.write_scene_camera(path, cams)
+    raw = json.loads(path.read_text())
+    assert set(raw) == {"0", "3"} and "cam_R_w2c" not in raw["0"] and raw["3"]["cam_t_w2c"] == [0.0, 0.0, 10.5]
+    back = files.read_scene_camera(path)
+    assert back[0].R_w2c is None and back[0].depth_scale == 1.0 and np.array_equal(back[0].K, np.eye(3))
+    assert np.array_equal(back[3].K, K) and back[3].depth_scale == 0.1 and np.array_equal(back[3].R_w2c, np.eye(3))
+
+    infos = {0: [GtInfo(np.zeros(4), np.zeros(4), 0, 0, 0, 0.0),
+                 GtInfo(np.array([274.0, 188, 51, 47]), np.array([275.0, 190, 40, 45]), 1883, 1883, 1540, 0.8178)]}
+    path = tmp_path / "scene_gt_info.json"
+    files.write_scene_gt_info(path, infos)
+    assert json.loads(path.read_text())["0"][1]["bbox_obj"] == [274, 188, 51, 47]  # boxes as ints
+    back = files.read_scene_gt_info(path)
+    for a, b in zip(back[0], infos[0]):
+        assert np.array_equal(a.bbox_obj, b.bbox_obj) and np.array_equal(a.bbox_visib, b.bbox_visib)
+        assert (a.px_count_all, a.px_count_valid, a.px_count_visib, a.visib_fract) == \
+               (b.px_count_all, b.px_count_valid, b.px_count_visib, b.visib_fract)
+
+    objects = {1: ObjectInfo(1, 1.0, np.zeros(3), np.ones(3)),
+               2: ObjectInfo(2, 50.0, np.array([-10.0, -10, -20]), np.array([20.0, 20, 40]),
+                             symmetries_continuous=((np.array([0.0, 0, 1]), np.zeros(3)),))}
+    path = tmp_path / "models_info.json"
+    files.write_models_info(path, objects)
+    raw = json.loads(path.read_text())
+    assert "symmetries_continuous" not in raw["1"] and "symmetries_discrete" not in raw["2"]
+    back = files.read_models_info(path)
+    for obj_id, o in objects.items():
+        b = back[obj_id]
+        assert (b.obj_id, b.diameter) == (o.obj_id, o.diameter) and b.is_symmetric == o.is_symmetric
+        assert np.array_equal(b.min_xyz, o.min_xyz) and np.array_equal(b.size_xyz, o.size_xyz)
+    (axis, offset), = back[2].symmetries_continuous
+    assert np.array_equal(axis, [0, 0, 1]) and np.array_equal(offset, [0, 0, 0])
+    again = tmp_path / "again.json"
+    files.write_models_info(again, back)
+    assert again.read_bytes() == path.read_bytes()  # deterministic: the records read back write the same bytes

@@ -34,5 +34,5 @@ def test_the_shared_parser_keeps_nothing_between_commands():
     again = parser.parse_args(["inspect", "D", "--detections", "c.json"])
     assert again.detections == ["c.json"] and first.detections == ["a.json", "b.json"]
     assert parser.parse_args(["inspect", "D"]).detections is None
-    lr = parser.parse_args(["train", "cvae", "--store", "S", "--out", "R", "--lr", "0.5"]).lr
-    assert lr == 0.5 and parser.parse_args(["train", "cvae", "--store", "S", "--out", "R"]).lr != 0.5
+    lr = parser.parse_args(["train", "cvae", "S", "--out", "R", "--lr", "0.5"]).lr
+    assert lr == 0.5 and parser.parse_args(["train", "cvae", "S", "--out", "R"]).lr != 0.5

@@ -121,7 +121,7 @@ def test_train_val_counts_skips_and_crops(dataset, tmp_path):
 
 
 def test_split_is_stratified_seeded_and_disjoint(dataset, tmp_path):
-    cfg = pad16(val_fraction=0.3, targets=False)
+    cfg = pad16(val_fraction=0.3, clean_targets=False)
     a = preprocess_gt(dataset, "train_pbr", tmp_path / "a", config=cfg, workers=1, progress=False)
     assert a["val"]["per_object"] == {"1": 3, "2": 3} and a["train"]["per_object"] == {"1": 7, "2": 7}
     preprocess_gt(dataset, "train_pbr", tmp_path / "b", config=cfg, workers=2, progress=False)
@@ -131,11 +131,11 @@ def test_split_is_stratified_seeded_and_disjoint(dataset, tmp_path):
     assert key(va) == key(vb) and key(ta) == key(tb)  # same seed -> same split, workers do not matter
     np.testing.assert_array_equal(ta.inputs, tb.inputs)
     assert not key(ta) & key(va)
-    assert ta.targets is None  # targets=False
+    assert ta.targets is None  # clean_targets=False
 
 
 def test_limit_per_object_and_objects_flag(dataset, tmp_path):
-    cfg = pad16(limit_per_object=4, targets=False)
+    cfg = pad16(limit_per_object=4, clean_targets=False)
     m = preprocess_gt(dataset, "train_pbr", tmp_path / "s", objects=[2], config=cfg, workers=1, progress=False)
     assert m["train"]["objects"] == [2]
     assert m["train"]["per_object"] == {"2": 3} and m["val"]["per_object"] == {"2": 1}
@@ -144,7 +144,7 @@ def test_limit_per_object_and_objects_flag(dataset, tmp_path):
 
 
 def test_rerun_skips_finished_and_restarts_partial(dataset, tmp_path):
-    cfg = pad16(targets=False)
+    cfg = pad16(clean_targets=False)
     out = tmp_path / "s"
     m1 = preprocess_gt(dataset, "train_pbr", out, config=cfg, workers=1, progress=False)
     mtime = (out / "train/manifest.json").stat().st_mtime_ns
@@ -213,7 +213,7 @@ def test_cli(dataset, tmp_path):
     from cvampose.cli import main
 
     rc = main(["preprocess", str(dataset), "--out", str(tmp_path / "s"), "--size", "16", "--quiet",
-               "--workers", "1", "--no-targets"])
+               "--workers", "1", "--no-clean-targets"])
     assert rc == 0 and CropStore(tmp_path / "s/train").manifest["size"] == 16
     assert main(["preprocess", str(dataset), "--out", str(tmp_path / "s"), "--objects", "1,x"]) == 2
     assert main(["preprocess", str(tmp_path / "nope"), "--out", str(tmp_path / "s")]) == 2
@@ -276,7 +276,7 @@ def test_crop_targets_with_clipped_crops_are_refused(dataset, tmp_path, capsys):
 
     with pytest.raises(CvamInputError, match="--border clip would misalign"):
         pad16(border="clip", target_view="crop").validate()
-    pad16(border="clip", target_view="crop", targets=False).validate()  # no targets: nothing to misalign
+    pad16(border="clip", target_view="crop", clean_targets=False).validate()  # no targets: nothing to misalign
     assert main(["preprocess", str(dataset), "--out", str(tmp_path / "s"), "--size", "16", "--quiet",
                  "--border", "clip", "--target-view", "crop"]) == 2
     err = capsys.readouterr().err.strip()

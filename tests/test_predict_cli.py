@@ -113,7 +113,7 @@ def test_predict_folder_naming_time_and_objects(setup, method):
 
     tmp, root, det, run = setup
     out = tmp / f"res_{method}"
-    rc = main(["predict", "--run", str(run), "--dataset", str(root), "--split", "test", "--detections", str(det),
+    rc = main(["predict", str(run), str(root), "--split", "test", "--detections", str(det),
                "--out", str(out) + "/", "--method", method, "--quiet"])
     assert rc == 0
     csv = out / f"{method}_tinyds-test.csv"
@@ -144,7 +144,7 @@ def test_predict_explicit_file_and_score_min(setup):
 
     tmp, root, det, run = setup
     out = tmp / "explicit.csv"
-    assert main(["predict", "--run", str(run), "--dataset", str(root), "--detections", str(det), "--out", str(out),
+    assert main(["predict", str(run), str(root), "--detections", str(det), "--out", str(out),
                  "--score-min", "0.5", "--quiet"]) == 0
     est = read_results_csv(out)
     assert len(est) == 3 and all(e.score == pytest.approx(0.9) for e in est)
@@ -152,7 +152,7 @@ def test_predict_explicit_file_and_score_min(setup):
 
 def test_predict_missing_heads_is_input_error(setup, capsys):
     tmp, root, det, run = setup
-    rc = main(["predict", "--run", str(run), "--dataset", str(root), "--detections", str(det),
+    rc = main(["predict", str(run), str(root), "--detections", str(det),
                "--out", str(tmp / "x.csv"), "--heads", "nope", "--quiet"])
     assert rc == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -164,7 +164,7 @@ def test_predict_backend_onnx_gives_the_torch_poses(setup, capsys):
     from cvampose.bop.results import read_results_csv
 
     tmp, root, det, run = setup
-    args = ["predict", "--run", str(run), "--dataset", str(root), "--detections", str(det), "--quiet"]
+    args = ["predict", str(run), str(root), "--detections", str(det), "--quiet"]
     assert main(args + ["--out", str(tmp / "torch.csv"), "--device", "cpu"]) == 0
     assert main(args + ["--out", str(tmp / "onnx.csv"), "--backend", "onnx"]) == 0
     assert "onnx on cpu" in capsys.readouterr().out

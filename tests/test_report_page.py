@@ -59,7 +59,7 @@ def run_with_results(tmp_path_factory):
 
 def test_report_page_pngs_and_hand_checked_mae(run_with_results):
     tmp, root, run, ds = run_with_results
-    assert main(["report", str(run), "--dataset", str(root), "--quiet"]) == 0
+    assert main(["report", str(run), str(root), "--quiet"]) == 0
     rep = run / "report"
     page = (rep / "report.md").read_text()
     for png in ("mspd_recall_vs_visibility.png", "centre_error_vs_visibility.png", "reconstructions_val.png"):
@@ -103,7 +103,7 @@ def test_report_uses_eval_target_records(run_with_results, tmp_path):
     ev["settings"] = {"image_width": 160}
     (run / "eval" / "cvam.json").write_text(json.dumps(ev))
     try:
-        assert main(["report", str(run), "--dataset", str(root), "--out", str(tmp_path / "r"), "--quiet"]) == 0
+        assert main(["report", str(run), str(root), "--out", str(tmp_path / "r"), "--quiet"]) == 0
     finally:
         (run / "eval" / "cvam.json").write_text(json.dumps(_fake_eval(0.6)))
     s = json.loads((tmp_path / "r" / "summary.json").read_text())

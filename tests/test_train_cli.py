@@ -23,9 +23,9 @@ def test_config_file_and_explicit_flags(tmp_path, capsys):
     store = make_store(tmp_path / "store")
     cfg = tmp_path / "cfg.json"
     cfg.write_text(json.dumps({"preset": "smoke", "epochs": 2, "lr": 0.5, "latent-dim": 4, "batch_size": 8,
-                               "augment": False, "store": str(store)}))
+                               "augment": False}))
     run = tmp_path / "run"
-    rc = cli.main(["train", "cvae", "--config", str(cfg), "--out", str(run), "--lr", "0.001", "--quiet"])
+    rc = cli.main(["train", "cvae", str(store), "--config", str(cfg), "--out", str(run), "--lr", "0.001", "--quiet"])
     assert rc == 0
     saved = json.loads((run / "config.json").read_text())
     assert saved["train"]["lr"] == 0.001  # the flag beats the file
@@ -53,7 +53,7 @@ def _cli(*args):
 
 
 def test_bad_store_is_one_line_exit_2(tmp_path):
-    r = _cli("train", "cvae", "--store", str(tmp_path / "nope"), "--out", str(tmp_path / "run"), "--preset", "smoke")
+    r = _cli("train", "cvae", str(tmp_path / "nope"), "--out", str(tmp_path / "run"), "--preset", "smoke")
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "nope" in lines[0] and "Traceback" not in r.stderr
@@ -61,19 +61,20 @@ def test_bad_store_is_one_line_exit_2(tmp_path):
 
 def test_user_mistakes_raise_clear_errors(tmp_path, capsys):
     store = make_store(tmp_path / "store", size=24, counts=(("train", 4), ("val", 2)))
-    assert cli.main(["train", "cvae", "--store", str(store), "--out", str(tmp_path / "r"), "--preset", "smoke"]) == 2
+    assert cli.main(["train", "cvae", str(store), "--out", str(tmp_path / "r"), "--preset", "smoke"]) == 2
     err = capsys.readouterr().err
     assert "24 px" in err and "16 px" in err and len(err.strip().splitlines()) == 1
 
     cfg = tmp_path / "bad.json"
     cfg.write_text(json.dumps({"epoch": 3}))
-    assert cli.main(["train", "cvae", "--config", str(cfg), "--store", str(store), "--out", str(tmp_path / "r")]) == 2
+    assert cli.main(["train", "cvae", str(store), "--config", str(cfg), "--out", str(tmp_path / "r")]) == 2
     assert "epoch" in capsys.readouterr().err
     cfg.write_text(json.dumps({"epochs": "three"}))
-    assert cli.main(["train", "cvae", "--config", str(cfg), "--store", str(store), "--out", str(tmp_path / "r")]) == 2
+    assert cli.main(["train", "cvae", str(store), "--config", str(cfg), "--out", str(tmp_path / "r")]) == 2
     assert "integer" in capsys.readouterr().err
-    assert cli.main(["train", "cvae", "--store", str(store)]) == 2  # no --out
-    assert cli.main(["train", "heads", "--run", str(tmp_path / "no-run")]) == 2
+    assert cli.main(["train", "cvae", str(store)]) == 2  # no --out
+    assert cli.main(["train", "cvae", "--out", str(tmp_path / "r")]) == 2  # no STORE (and nothing to resume)
+    assert cli.main(["train", "heads", str(tmp_path / "no-run")]) == 2
 
 
 def test_train_subcommands_have_examples():

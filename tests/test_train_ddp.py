@@ -30,9 +30,8 @@ def _worker(rank: int, world: int, port: int, store: str, out: str, dump: str) -
     from cvampose.train.config import CvaeTrainSettings
     from cvampose.train.cvae import train_cvae
 
-    s = CvaeTrainSettings(store=store, out=out, preset="smoke", epochs=2, batch_size=8, lr=2e-3, augment=False,
-                          quiet=True, device="cpu")
-    summary = train_cvae(s, progress=False)
+    s = CvaeTrainSettings(preset="smoke", epochs=2, batch_size=8, lr=2e-3, augment=False)
+    summary = train_cvae(s, store, out, device="cpu", progress=False)
     save_module(os.path.join(dump, f"rank{rank}.safetensors"), summary["model"])
 
 

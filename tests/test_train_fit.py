@@ -23,11 +23,11 @@ pytestmark = pytest.mark.usefixtures("one_thread")  # conftest.py
 SRC = Path(__file__).resolve().parents[1] / "src" / "cvampose" / "train"
 
 
-def _settings(store, out, **kw) -> CvaeTrainSettings:  # noqa: D103
-    base = dict(store=str(store), out=str(out), preset="smoke", epochs=4, batch_size=8, lr=2e-3,
-                augment=False, quiet=True)
+def _train(store, out, resume: bool = False, **kw) -> dict:
+    """train_cvae on a smoke configuration (``kw``: settings overrides), quietly."""
+    base = dict(preset="smoke", epochs=4, batch_size=8, lr=2e-3, augment=False)
     base.update(kw)
-    return CvaeTrainSettings(**base)
+    return train_cvae(CvaeTrainSettings(**base), store, out, resume=resume, progress=False)
 
 
 def _rows(path: Path) -> list[dict]:
@@ -37,7 +37,7 @@ def _rows(path: Path) -> list[dict]:
 
 def test_cvae_loss_decreases_and_metrics_csv(tmp_path):
     store = make_store(tmp_path / "store")
-    summary = train_cvae(_settings(store, tmp_path / "run", epochs=5), progress=False)
+    summary = _train(store, tmp_path / "run", epochs=5)
     rows = _rows(tmp_path / "run" / "cvae" / "metrics.csv")
     assert [int(r["epoch"]) for r in rows] == [1, 2, 3, 4, 5]
     for col in ("train_loss", "train_recon", "train_kl", "val_loss", "val_recon", "val_kl", "lr", "seconds",
@@ -53,7 +53,7 @@ def test_cvae_loss_decreases_and_metrics_csv(tmp_path):
 def test_resume_after_kill_repeats_the_uninterrupted_run(tmp_path, monkeypatch, schedule):
     """Augmentation on: its generator is derived from (seed, epoch), so the resumed run is bit-identical."""
     store = make_store(tmp_path / "store")
-    train_cvae(_settings(store, tmp_path / "full", augment=True, lr_schedule=schedule), progress=False)
+    _train(store, tmp_path / "full", augment=True, lr_schedule=schedule)
 
     real = fitmod._run_batches
     calls = {"n": 0}
@@ -66,11 +66,11 @@ def test_resume_after_kill_repeats_the_uninterrupted_run(tmp_path, monkeypatch, 
 
     monkeypatch.setattr(fitmod, "_run_batches", killing)
     with pytest.raises(KeyboardInterrupt):
-        train_cvae(_settings(store, tmp_path / "killed", augment=True, lr_schedule=schedule), progress=False)
+        _train(store, tmp_path / "killed", augment=True, lr_schedule=schedule)
     state = json.loads((tmp_path / "killed" / "cvae" / "state.json").read_text())
     assert state["epoch"] == 2  # lost only the epoch in progress
     monkeypatch.setattr(fitmod, "_run_batches", real)
-    train_cvae(_settings(store, tmp_path / "killed", augment=True, resume=True, lr_schedule=schedule), progress=False)
+    _train(store, tmp_path / "killed", augment=True, resume=True, lr_schedule=schedule)
 
     full = _rows(tmp_path / "full" / "cvae" / "metrics.csv")
     resumed = _rows(tmp_path / "killed" / "cvae" / "metrics.csv")
@@ -134,7 +134,7 @@ def test_no_pickle_loading_in_training_code():
 
 def test_bf16_autocast_trains_on_cpu(tmp_path):
     store = make_store(tmp_path / "store", counts=(("train", 8), ("val", 4)))
-    summary = train_cvae(_settings(store, tmp_path / "run", epochs=1, bf16=True), progress=False)
+    summary = _train(store, tmp_path / "run", epochs=1, bf16=True)
     assert summary["epochs"] == 1 and summary["best_val_loss"] < float("inf")
     assert summary["latents"] == {"train": 8, "val": 4}
 
@@ -187,7 +187,7 @@ def test_cosine_schedule_runs_lr_from_start_to_min_and_ignores_plateaus(tmp_path
 @pytest.mark.parametrize("criterion", ["recon", "elbo"])
 def test_validation_criterion_is_the_published_recon_sum_or_the_elbo(tmp_path, criterion):
     store = make_store(tmp_path / "store")
-    train_cvae(_settings(store, tmp_path / "run", epochs=1, val_criterion=criterion), progress=False)
+    _train(store, tmp_path / "run", epochs=1, val_criterion=criterion)
     row = _rows(tmp_path / "run" / "cvae" / "metrics.csv")[0]
     val, recon, kl = float(row["val_loss"]), float(row["val_recon"]), float(row["val_kl"])
     assert kl > 0
@@ -212,11 +212,11 @@ def test_a_non_finite_loss_is_training_diverged(tmp_path, capsys, monkeypatch):
         fit(model, batches, batches, loss, loss, FitConfig(max_epochs=3), tmp_path / "fit", progress=False,
             tensorboard=False)
 
-    def diverge(settings, recipe=None):
+    def diverge(*args, **kwargs):
         raise TrainingDiverged(7, "cvae")
 
     monkeypatch.setattr("cvampose.train.cvae.train_cvae", diverge)
     store = make_store(tmp_path / "store")
-    assert cli.main(["train", "cvae", "--store", str(store), "--out", str(tmp_path / "r"), "--threads", "1"]) == 3
+    assert cli.main(["train", "cvae", str(store), "--out", str(tmp_path / "r"), "--threads", "1"]) == 3
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "diverged" in err and "epoch 7" in err

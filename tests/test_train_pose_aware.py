@@ -18,9 +18,8 @@ from test_train_store import make_store
 pytestmark = pytest.mark.usefixtures("one_thread")  # conftest.py
 
 
-def _settings(store, out, **kw) -> CvaeTrainSettings:
-    base = dict(store=str(store), out=str(out), preset="smoke", epochs=3, batch_size=8, lr=2e-3,
-                augment=False, quiet=True)
+def _settings(**kw) -> CvaeTrainSettings:
+    base = dict(preset="smoke", epochs=3, batch_size=8, lr=2e-3, augment=False)
     base.update(kw)
     return CvaeTrainSettings(**base)
 
@@ -54,8 +53,8 @@ def test_weight_zero_is_the_plain_cvae_training_bit_for_bit(tmp_path):
     from cvampose.train.fit import FitConfig, epoch_generator, fit, seed_everything
 
     store = make_store(tmp_path / "store")
-    s = _settings(store, tmp_path / "run", pose_weight=0.0)
-    train_cvae(s, progress=False)
+    s = _settings(pose_weight=0.0)
+    train_cvae(s, store, tmp_path / "run", progress=False)
 
     from cvampose.data.store import CropStore
 
@@ -87,8 +86,8 @@ def test_pose_weight_trains_the_heads_moves_the_encoder_and_loads(tmp_path):
     from cvampose.train.checkpoint import load_cvae
 
     store = _posed_store(tmp_path / "store")
-    train_cvae(_settings(store, tmp_path / "plain", epochs=4), progress=False)
-    train_cvae(_settings(store, tmp_path / "posed", epochs=4, pose_weight=100.0), progress=False)
+    train_cvae(_settings(epochs=4), store, tmp_path / "plain", progress=False)
+    train_cvae(_settings(epochs=4, pose_weight=100.0), store, tmp_path / "posed", progress=False)
     with open(tmp_path / "posed" / "cvae" / "metrics.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     for col in ("train_pose", "val_pose", "val_deg", "val_px", "val_mm"):
@@ -107,5 +106,5 @@ def test_pose_weight_trains_the_heads_moves_the_encoder_and_loads(tmp_path):
     from cvampose.train.config import HeadsTrainSettings
     from cvampose.train.heads import train_heads
 
-    out = train_heads(HeadsTrainSettings(run=str(tmp_path / "posed"), epochs=2, quiet=True), progress=False)
+    out = train_heads(HeadsTrainSettings(epochs=2), tmp_path / "posed", progress=False)
     assert set(out["heads"]) == {"rotation", "centre", "distance"}

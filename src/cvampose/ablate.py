@@ -31,7 +31,7 @@ class Variant:
 ABLATIONS: dict[str, list[Variant]] = {
     "label-embedding": [
         Variant("original CVAE", cvae_flags=("--label-embedding", "input")),
-        Variant("MLPs without labels", heads_flags=("--no-labels", "--out-name", "heads-nolabels"),
+        Variant("MLPs without labels", heads_flags=("--no-labels", "--heads", "heads-nolabels"),
                 heads_name="heads-nolabels", is_default=True),
         Variant("Ours", is_default=True),
     ],
@@ -63,6 +63,8 @@ def plan_ablation(name: str, demo_dir: Path, epochs: int | None, settings: DemoS
     dataset, store = demo_dir / DATASET_NAME, demo_dir / "store"
     detections = dataset / "detections" / "synth-detector_test.json"
     root = demo_dir / "ablations" / name
+    torch_opts = ([] if settings.threads is None else ["--threads", str(settings.threads)]) + \
+        ([] if settings.device is None else ["--device", settings.device])
     for variant in ABLATIONS[name]:
         slug = variant.label.replace(" ", "-").replace("=", "").lower()
         reuse_demo = variant.is_default and epochs == demo_epochs
@@ -80,17 +82,18 @@ def plan_ablation(name: str, demo_dir: Path, epochs: int | None, settings: DemoS
             cvae_slug = "cvae-" + ("-".join(f.strip("-") for f in variant.cvae_flags) or "default")
             run = root / cvae_slug
             plan.stages.append(Stage(f"{name}/{cvae_slug}/train-cvae",
-                                     ["train", "cvae", "--store", str(store), "--out", str(run), "--recipe",
-                                      settings.recipe, "--epochs", str(epochs), *variant.cvae_flags],
+                                     ["train", "cvae", str(store), "--out", str(run), "--recipe",
+                                      settings.recipe, "--epochs", str(epochs), *variant.cvae_flags, *torch_opts],
                                      (run / "cvae" / "model.safetensors", run / "latents" / "train.safetensors")))
         heads_dir = run / variant.heads_name
         plan.stages.append(Stage(f"{name}/{slug}/train-heads",
-                                 ["train", "heads", "--run", str(run), "--recipe", settings.recipe,
-                                  *variant.heads_flags], (heads_dir / "model.safetensors",)))
+                                 ["train", "heads", str(run), "--recipe", settings.recipe,
+                                  *variant.heads_flags, *torch_opts], (heads_dir / "model.safetensors",)))
         csv = root / "results" / f"{slug}_{DATASET_NAME}-test.csv"
         plan.stages.append(Stage(f"{name}/{slug}/predict",
-                                 ["predict", "--run", str(run), "--dataset", str(dataset), "--split", "test",
-                                  "--detections", str(detections), "--out", str(csv), "--heads", variant.heads_name],
+                                 ["predict", str(run), str(dataset), "--split", "test",
+                                  "--detections", str(detections), "--out", str(csv), "--heads", variant.heads_name,
+                                  *torch_opts],
                                  (csv,)))
         plan.evals[variant.label] = root / "eval" / f"{slug}.json"
         plan.stages.append(Stage(f"{name}/{slug}/evaluate",
@@ -111,10 +114,26 @@ def ablation_table(name: str, evals: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
-def run_ablation(name: str, demo_dir: str | Path, epochs: int | None = None, quick: bool = False) -> dict:
-    """Run (or resume) ablation ``name``; write ``DEMO/ablations/NAME.md`` and ``.json``; return the numbers."""
+def _demo_size_settings(demo_dir: Path) -> DemoSettings:
+    """The demo settings of the size the demo folder holds (``demo_size.json``; 1x for a new folder), so
+    that the ablation reuses that demo's dataset and store rather than asking for another size's."""
+    from cvampose.demo import read_size_record
+    from cvampose.demo_sizes import QUICK
+
+    record = read_size_record(demo_dir)
+    return DemoSettings.for_size(record["size"]) if record and record["size"] != QUICK else DemoSettings()
+
+
+def run_ablation(name: str, demo_dir: str | Path, epochs: int | None = None, quick: bool = False,
+                 threads: int | None = None, device: str | None = None) -> dict:
+    """Run (or resume) ablation ``name``; write ``DEMO/ablations/NAME.md`` and ``.json``; return the numbers.
+    ``threads`` / ``device`` go to the stages that compute with torch, as the demo's ``--threads`` / ``--device``
+    (the demo's own stages are reused where the demo ran with the same ones)."""
+    from dataclasses import replace
+
     demo_dir = Path(demo_dir)
-    settings = DemoSettings.quick() if quick else DemoSettings()
+    settings = replace(DemoSettings.quick() if quick else _demo_size_settings(demo_dir), threads=threads,
+                       device=device)
     plan = plan_ablation(name, demo_dir, epochs, settings)
     runner = StageRunner(demo_dir / "stages.json")  # shared with the demo: its finished stages are skipped
     seconds = runner.run_all(plan.stages)

@@ -8,6 +8,11 @@ of recipe files (:func:`coerce_values`), and the saved ``RUN/config.json`` (:fun
 Precedence, lowest first: the dataclass defaults < the recipe (``--recipe``, :mod:`cvampose.recipes`) <
 a resumed run's saved settings < ``--config FILE`` < the flags typed on the command line
 (:func:`resolve_settings`). This module imports nothing heavy, so ``cvampose --help`` stays instant.
+
+Settings say how the method is trained, never where files go or how a run runs: store, run, output and
+heads folders, ``--resume``, ``--quiet``, ``--device``, ``--threads`` and worker counts are plain arguments
+of the commands. Settings files are read strictly: an unknown key or section, ``base:`` and nesting deeper
+than :data:`MAX_NESTING` are one-line CvamInputErrors.
 """
 
 from __future__ import annotations
@@ -37,9 +42,19 @@ TYPED_NONE = _TypedNone()
 
 
 def setting(default: Any, help: str, *, choices: tuple[str, ...] | None = None, metavar: str | None = None,
-            flag: bool = True) -> Any:
-    """A dataclass field carrying its help line (and choices); ``flag=False``: no command-line flag."""
-    return field(default=default, metadata={"help": help, "choices": choices, "metavar": metavar, "flag": flag})
+            flag: bool = True, lost: str | None = None) -> Any:
+    """A dataclass field carrying its help line (and choices); ``flag=False``: no command-line flag.
+    ``lost``: an experimental option that lost on validation, with the figure (``--help`` lists it under
+    :data:`EXPERIMENTAL_HEADING`)."""
+    return field(default=default, metadata={"help": help, "choices": choices, "metavar": metavar, "flag": flag,
+                                            "lost": lost})
+
+
+EXPERIMENTAL_HEADING = "experimental (lost on validation)"
+MAX_NESTING = 3
+"""Deepest nesting of collections a settings file may have: the top mapping, a recipe section, a value."""
+CONFIG_HEADER_KEYS = ("name", "version", "description")
+"""Keys of a recipe-like ``--config`` file besides its sections (what ``cvampose recipes show`` prints)."""
 
 
 @dataclass(frozen=True)
@@ -54,6 +69,7 @@ class SettingInfo:
     choices: tuple[str, ...] | None
     metavar: str | None
     flag: bool
+    lost: str | None = None
 
     @property
     def flag_name(self) -> str:
@@ -70,11 +86,12 @@ def setting_infos(cls: type) -> tuple[SettingInfo, ...]:
         base, optional = _base_type(hints[f.name])
         meta = f.metadata
         if base is bool and f.name.startswith("no_"):
-            raise TypeError(f"{cls.__name__}.{f.name}: name the positive form; the flag --no-X comes with it")
+            raise TypeError(f"{cls.__name__}.{f.name}: name the positive form; --no-X is generated where it "
+                            "changes the default")
         if "help" not in meta:
             raise TypeError(f"{cls.__name__}.{f.name} is not declared with cvampose.settings.setting()")
         infos.append(SettingInfo(f.name, base, optional, f.default, meta["help"], meta["choices"],
-                                 meta["metavar"], meta["flag"]))
+                                 meta["metavar"], meta["flag"], meta.get("lost")))
     return tuple(infos)
 
 
@@ -118,15 +135,18 @@ def _float_value(value: Any, path: str | Path | None, key: str) -> float:
         raise CvamInputError(path, key, f"must be a number, got {value!r}") from None
 
 
-def coerce_values(cls: type, values: Mapping[str, Any], path: str | Path | None) -> dict[str, Any]:
-    """``values`` keyed by setting name or flag name (``latent-dim``), each checked; unknown keys are errors."""
+def coerce_values(cls: type, values: Mapping[str, Any], path: str | Path | None,
+                  section: str | None = None) -> dict[str, Any]:
+    """``values`` keyed by setting name or flag name (``latent-dim``), each checked; unknown keys are errors
+    (named ``section.key`` when the values are a section of a file)."""
     known = {i.name: i for i in setting_infos(cls)}
     out: dict[str, Any] = {}
     for key, value in values.items():
         name = str(key).lstrip("-").replace("-", "_")
+        where = f"{section}.{key}" if section else str(key)
         if name not in known:
-            raise CvamInputError(path, str(key), f"unknown setting (known: {', '.join(sorted(known))})")
-        out[name] = coerce(known[name], value, path, str(key))
+            raise CvamInputError(path, where, f"unknown setting (known: {', '.join(sorted(known))})")
+        out[name] = coerce(known[name], value, path, where)
     return out
 
 
@@ -136,12 +156,31 @@ def read_settings_file(path: str | Path) -> dict[str, Any]:
     if path.suffix.lower() not in (".yaml", ".yml"):
         from cvampose.fileio import read_json  # (numpy: not on the path of `--help`)
 
-        obj = read_json(path)
+        obj = read_json(path, kind=None)
+        _check_nesting(obj, path)
     else:
         obj = _read_yaml(path)
     if not isinstance(obj, dict):
         raise CvamInputError(path, None, f"expected a mapping of settings at the top level, got {type(obj).__name__}")
     return obj
+
+
+def _too_deep(path: Path) -> CvamInputError:
+    return CvamInputError(path, None, f"nested deeper than a settings file needs (at most {MAX_NESTING} levels: "
+                          "the top mapping, a stage section, a value)")
+
+
+def _check_nesting(obj: Any, path: Path) -> None:
+    """Refuse collections nested deeper than :data:`MAX_NESTING` (walked without recursion)."""
+    stack = [(obj, 1)]
+    while stack:
+        item, depth = stack.pop()
+        children = item.values() if isinstance(item, dict) else item if isinstance(item, list) else None
+        if children is None:
+            continue
+        if depth > MAX_NESTING:
+            raise _too_deep(path)
+        stack.extend((child, depth + 1) for child in children)
 
 
 def _read_yaml(path: Path) -> Any:
@@ -154,6 +193,7 @@ def _read_yaml(path: Path) -> Any:
     except (OSError, UnicodeDecodeError) as exc:
         raise CvamInputError(path, None, f"cannot read ({exc})") from None
     try:
+        _check_yaml_events(text, path)  # before safe_load, whose recursion a deep file would exhaust
         return yaml.safe_load(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
@@ -161,34 +201,91 @@ def _read_yaml(path: Path) -> Any:
         raise CvamInputError(path, None, f"not valid YAML{where}") from None
 
 
+def _check_yaml_events(text: str, path: Path) -> None:
+    """Walk the YAML event stream (PyYAML's parser is not recursive): refuse nesting deeper than
+    :data:`MAX_NESTING` and anchors/aliases (a settings file needs neither), before anything is built."""
+    import yaml
+
+    depth = 0
+    for event in yaml.parse(text, Loader=yaml.SafeLoader):
+        if isinstance(event, (yaml.MappingStartEvent, yaml.SequenceStartEvent)):
+            depth += 1
+            if depth > MAX_NESTING:
+                raise _too_deep(path)
+        elif isinstance(event, (yaml.MappingEndEvent, yaml.SequenceEndEvent)):
+            depth -= 1
+        if isinstance(event, yaml.AliasEvent) or getattr(event, "anchor", None) is not None:
+            raise CvamInputError(path, None, "YAML anchors and aliases are not read in settings files")
+
+
 def config_file_values(path: str | Path, cls: type, section: str) -> dict[str, Any]:
     """The settings of ``cls`` in a ``--config`` file: its top level, or its ``section`` (``train_cvae``...)
-    when it is laid out like a recipe (so ``cvampose recipes show NAME > FILE`` gives a valid config)."""
-    from cvampose.recipes import SECTIONS
+    when it is laid out like a recipe (so ``cvampose recipes show NAME > FILE`` gives a valid config).
+
+    Strict: an unknown key, an unknown section (``train_cvea:``) or an unknown key in another stage's section
+    is a CvamInputError listing the known ones, and so is ``base:`` (only shipped recipes have a base: pass
+    it as ``--recipe NAME``, the file's values go over it)."""
+    from cvampose.recipes import SECTIONS, stage_classes
 
     obj = read_settings_file(path)
-    if any(k in SECTIONS for k in obj):
-        obj = obj.get(section) or {}
-        if not isinstance(obj, dict):
-            raise CvamInputError(path, section, "expected a mapping of settings")
-    return coerce_values(cls, obj, path)
+    if "base" in obj:
+        raise CvamInputError(path, "base", "a --config file has no base recipe: pass it as --recipe NAME "
+                             "(the file's values go over the recipe's)")
+    if not any(k in SECTIONS for k in obj):
+        return coerce_values(cls, obj, path)
+    known = CONFIG_HEADER_KEYS + SECTIONS
+    for key in obj:
+        if key not in known:
+            raise CvamInputError(path, str(key), f"unknown section (known: {', '.join(known)})")
+    classes = {**stage_classes(), section: cls}
+    values: dict[str, Any] = {}
+    for name in SECTIONS:
+        part = obj.get(name) or {}
+        if not isinstance(part, dict):
+            raise CvamInputError(path, name, "expected a mapping of settings")
+        checked = coerce_values(classes[name], part, path, section=name)  # every section: no typo ignored
+        if name == section:
+            values = checked
+    return values
 
 
 def add_setting_flags(parser: argparse.ArgumentParser, cls: type, section: str,
                       skip: tuple[str, ...] = ()) -> None:
-    """One flag per setting of ``cls`` (default None, so typed flags are told apart), help from the field."""
+    """One flag per setting of ``cls`` (default None, so typed flags are told apart), help from the field.
+
+    A bool gets only the switch that changes its default: ``--X`` where every recipe has it off,
+    ``--no-X`` where every recipe has it on, both where the recipes disagree. Settings declared with
+    ``lost=`` go under their own heading, :data:`EXPERIMENTAL_HEADING`, with the figure."""
     from cvampose.recipes import recipe_help_values
 
     shown = recipe_help_values(section)
+    experimental = None
     for info in setting_infos(cls):
         if not info.flag or info.name in skip:
             continue
         text = info.help + _defaults_text(info, shown)
+        target = parser
+        if info.lost:
+            if experimental is None:
+                experimental = parser.add_argument_group(EXPERIMENTAL_HEADING)
+            target, text = experimental, f"{text}; lost on validation: {info.lost}"
         if info.type is bool:
-            parser.add_argument(info.flag_name, action=argparse.BooleanOptionalAction, default=None, help=text)
+            _add_switch(target, info, {values.get(info.name, info.default) for values in shown.values()}, text)
             continue
         metavar = info.metavar or ("{" + ",".join(info.choices) + "}" if info.choices else None)
-        parser.add_argument(info.flag_name, type=_flag_parser(info), default=None, metavar=metavar, help=text)
+        target.add_argument(info.flag_name, type=_flag_parser(info), default=None, metavar=metavar, help=text)
+
+
+def _add_switch(parser: Any, info: SettingInfo, defaults: set[Any], text: str) -> None:
+    """The switch(es) of a bool setting whose recipes give it ``defaults`` (see :func:`add_setting_flags`)."""
+    negative = "--no-" + info.flag_name[2:]
+    if defaults == {False}:
+        parser.add_argument(info.flag_name, action="store_const", const=True, default=None, dest=info.name,
+                            help=text)
+    elif defaults == {True}:
+        parser.add_argument(negative, action="store_const", const=False, default=None, dest=info.name, help=text)
+    else:
+        parser.add_argument(info.flag_name, action=argparse.BooleanOptionalAction, default=None, help=text)
 
 
 def _defaults_text(info: SettingInfo, shown: Mapping[str, Mapping[str, Any]]) -> str:
@@ -275,8 +372,8 @@ def add_stage_arguments(parser: argparse.ArgumentParser, cls: type, section: str
                         help=f"named settings for every stage ({', '.join(recipe_names())}; default "
                         f"{DEFAULT_RECIPE}; `cvampose recipes show NAME`); --config and typed flags win over it")
     parser.add_argument("--config", metavar="FILE",
-                        help="JSON or YAML file of settings (keys: setting or flag names, or laid out like a "
-                        "recipe); typed flags win over it")
+                        help="JSON or YAML file of settings (keys: setting or flag names, or sections laid out like "
+                        "a recipe; an unknown key or section is an error); typed flags win over it")
     parser.add_argument("--print-config", action="store_true",
                         help="print the resolved settings (YAML, readable by --config) and exit")
     add_setting_flags(parser, cls, section, skip)

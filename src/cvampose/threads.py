@@ -18,8 +18,20 @@ as the user's choice (as torch itself does), e.g. one thread per process beside 
 
 from __future__ import annotations
 
+import argparse
 import os
 import sys
+from typing import Any
+
+from cvampose.errors import CvamInputError
+
+THREADS_HELP = ("CPU threads of torch and OpenCV in this process (default: every available core, or "
+                "OMP_NUM_THREADS where it is set; worker processes run one each)")
+
+
+def add_threads_argument(parser: argparse.ArgumentParser | Any, help: str = THREADS_HELP) -> None:
+    """``--threads N`` (default None: :func:`default_threads`), applied by :func:`configure_threads`."""
+    parser.add_argument("--threads", type=int, default=None, metavar="N", help=help)
 
 
 def prefer_passive_wait() -> bool:
@@ -47,12 +59,25 @@ def default_threads() -> int:
     return available_cores()
 
 
-def configure_threads(threads: int | None = None) -> int:
-    """Set torch's intra-op threads: ``threads`` if given, else :func:`default_threads`; returns the count in
-    force."""
+def configure_threads(threads: int | None = None, *, torch_threads: bool = True, opencv: bool = True) -> int:
+    """The one place a command's ``--threads`` is applied: ``threads`` (an integer >= 1, else a
+    CvamInputError naming ``--threads``) or :func:`default_threads`, set as torch's intra-op threads (with
+    ``torch_threads``, or whenever torch is loaded already) and OpenCV's (``opencv``); returns the count in
+    force, which a run records so that a rerun can pass it back."""
+    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
+        raise CvamInputError(None, "--threads", f"must be an integer >= 1, got {threads!r}")
     prefer_passive_wait()
-    import torch
-
     n = int(threads) if threads is not None else default_threads()
-    torch.set_num_threads(max(1, n))
-    return torch.get_num_threads()
+    if torch_threads or "torch" in sys.modules:
+        import torch
+
+        torch.set_num_threads(n)
+        n = torch.get_num_threads()
+    if opencv:
+        try:
+            import cv2
+        except ImportError:  # pragma: no cover - a dependency
+            pass
+        else:
+            cv2.setNumThreads(n)
+    return n

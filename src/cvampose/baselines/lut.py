@@ -132,7 +132,9 @@ class LutBaseline:
         meta = load_meta(meta_path, columns=("obj_id", "R", "t", "bbox", "K"))
         if index.max(initial=-1) >= len(meta["obj_id"]):
             raise CvamInputError(lat_path, "index", f"points past the training store ({len(meta['obj_id'])} rows)")
-        dev = torch.device(device) if device is not None else torch.device("cpu")
+        from cvampose.devices import resolve_device
+
+        dev = resolve_device(device) if device is not None else torch.device("cpu")
         return cls(
             codes=mu.to(dev),
             obj_ids=meta["obj_id"][index].astype(np.int64),

@@ -9,6 +9,9 @@ NAMES = ("label-embedding", "alpha", "latent-dim", "pose-weight")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
+    from cvampose.devices import add_device_argument
+    from cvampose.threads import add_threads_argument
+
     p = sub.add_parser(
         "ablate",
         help="run one of the paper's ablations (label embedding, alpha, latent size) on the demo data",
@@ -23,19 +26,26 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--demo-dir", default="demo_out", help="the demo's output folder (default: demo_out)")
     p.add_argument("--epochs", type=int, default=None, help="CVAE epochs per variant (default: the demo's)")
     p.add_argument("--quick", action="store_true", help="tiny data and the smoke preset (for tests)")
+    add_threads_argument(p, help="torch threads of the training and prediction stages (default: every available "
+                         "core), as `cvampose demo --threads`")
+    add_device_argument(p, help="compute device of the training and prediction stages: cpu, cuda or cuda:N "
+                        "(default: cuda if available, else cpu)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from cvampose.ablate import ablation_table, run_ablation
     from cvampose.checks import check_output_dir, integer
+    from cvampose.devices import resolve_device
     from cvampose.pipeline import StageFailed
 
     check_output_dir(args.demo_dir, "--demo-dir")
     integer(args.epochs, "--epochs", low=1, allow_none=True)
+    integer(args.threads, "--threads", low=1, allow_none=True)
+    resolve_device(args.device)
 
     try:
-        result = run_ablation(args.name, args.demo_dir, args.epochs, args.quick)
+        result = run_ablation(args.name, args.demo_dir, args.epochs, args.quick, args.threads, args.device)
     except StageFailed as exc:
         print(f"cvampose ablate: error: {exc}; rerun the same command to resume", file=sys.stderr)
         return 2

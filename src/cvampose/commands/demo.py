@@ -6,28 +6,60 @@ import argparse
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
+    from cvampose.demo_sizes import SIZE_NAMES, sizes_table
+    from cvampose.devices import add_device_argument
+    from cvampose.recipes import load_recipe
+    from cvampose.threads import add_threads_argument
+
+    epochs = load_recipe("cpu").resolved("train_cvae").resolved_epochs()
     p = sub.add_parser(
         "demo",
         help="synthesise, preprocess, train, predict, evaluate and report, end to end",
         description=(
-            "Generate the embedded synthetic BOP dataset, crop it, train the compact CVAE and the pose heads, "
-            "predict the test split with CVAM-Pose and the LUT baseline, evaluate both with the BOP19 protocol "
-            "and write the report. Finished stages are skipped on a rerun. Writes OUT/summary.json."
+            "Generate the embedded synthetic BOP dataset, crop it, train the compact CVAE and the pose heads,\n"
+            "predict the test split with CVAM-Pose and the LUT baseline, evaluate both with the BOP19 protocol\n"
+            "and write the report. Without --size it first measures this machine (~30 s), prints the predicted\n"
+            "minutes of every size and runs the largest that fits --minutes. The size is recorded in\n"
+            "OUT/demo_size.json before the first stage: a rerun resumes it, skipping the finished stages.\n"
+            "Writes OUT/summary.json (AR, size, calibration, predicted and actual minutes).\n\n"
+            "Sizes (each next one doubles the training images at the same epochs; the test split is the same):\n"
+            + sizes_table(epochs)
         ),
-        epilog="Example: cvampose demo --out demo_out      (about 20 minutes on 2 CPU cores; --quick: < 2 min)",
+        epilog=("Example: cvampose demo --out demo_out      (the largest size that fits 20 minutes here)\n"
+                "         cvampose demo --out demo_4x --size 4x\n"
+                "         cvampose demo --out demo_quick --quick   (a tiny version in under 2 minutes)"),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--out", default="demo_out", help="output folder (default: demo_out)")
-    p.add_argument("--quick", action="store_true", help="a tiny version in under 2 minutes (smoke test)")
-    p.add_argument("--threads", type=int, metavar="N",
-                   help="torch threads of the training stages (default: every available core; recorded in "
-                   "summary.json as threads_used: pass that N to reproduce a summary on another machine)")
+    p.add_argument("--size", default=None, metavar="SIZE",
+                   help=f"run this size ({', '.join(SIZE_NAMES)}) without choosing by --minutes")
+    p.add_argument("--minutes", type=float, default=20.0, metavar="M",
+                   help="choose the largest size predicted to finish within M minutes (default: 20)")
+    p.add_argument("--calibrate", action="store_true",
+                   help="with --size: measure the machine anyway, to print and record the predicted minutes")
+    p.add_argument("--quick", action="store_true", help="a tiny version in under 2 minutes (smoke test; no calibration)")
+    add_threads_argument(p, help="torch threads of the training and prediction stages (default: every available "
+                         "core; recorded in summary.json as threads_used: pass that N to reproduce a summary on "
+                         "another machine)")
+    add_device_argument(p, help="compute device of the training and prediction stages: cpu, cuda or cuda:N "
+                        "(default: cuda if available, else cpu)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from cvampose.checks import check_output_dir, integer
+    from cvampose.checks import check_output_dir, finite_number, integer
     from cvampose.demo import main_demo
+    from cvampose.demo_sizes import size_named
+    from cvampose.devices import resolve_device
+    from cvampose.errors import CvamInputError
 
     check_output_dir(args.out, "--out")
     integer(args.threads, "--threads", low=1, allow_none=True)
-    return main_demo(args.out, args.quick, args.threads)
+    resolve_device(args.device)
+    finite_number(args.minutes, "--minutes", low=0, low_open=True)
+    if args.size is not None:
+        if args.quick:
+            raise CvamInputError(None, "--size", "cannot be combined with --quick (the quick demo has one size)")
+        size_named(args.size)
+    return main_demo(args.out, args.quick, args.threads, args.device, size=args.size, minutes=args.minutes,
+                     calibrate=args.calibrate)

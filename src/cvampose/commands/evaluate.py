@@ -6,6 +6,8 @@ import argparse
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
+    from cvampose.threads import add_threads_argument
+
     p = sub.add_parser(
         "evaluate",
         help="BOP19 evaluation of a results CSV: AR_VSD, AR_MSSD, AR_MSPD, AR per object",
@@ -47,7 +49,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="bop (default, the BOP toolkit) or paper (the authors' scripts, see above)")
     p.add_argument("--detections", default=None, metavar="DET.json",
                    help="--protocol paper: the BOP'22 detections the targets were cropped from")
-    p.add_argument("--workers", type=int, default=None, help="processes (default: min(cpu count, 4))")
+    p.add_argument("--workers", type=int, default=None, metavar="N", help="processes (default: every available core)")
+    add_threads_argument(p)
     p.add_argument(
         "--targets",
         default=None,
@@ -69,11 +72,13 @@ def dataset_and_split(dataset_root: str, results: str, dataset_name: str | None,
     part, else the folder's name; ``split``, else the name's split part, else ``test``. A CSV whose dataset part
     contradicts ``dataset_name`` or a folder named like a known BOP dataset is a CvamInputError."""
     from cvampose.bop.conventions import DATASETS, name_from_root
-    from cvampose.bop.results import results_name_parts
+    from cvampose.bop.results import check_results_name_matches, results_name_parts
     from cvampose.errors import CvamInputError
 
     parts = results_name_parts(results)
     folder = name_from_root(dataset_root)
+    if dataset_name is None:
+        check_results_name_matches(results, folder)  # `cvam_my-data-test.csv` is not dataset `my`, split `data`
     claimed = dataset_name or (folder if folder in DATASETS else None)
     if parts is not None and claimed is not None and parts.dataset != claimed:
         source = "--dataset-name" if dataset_name else f"the folder {dataset_root}"
@@ -113,15 +118,20 @@ def run(args: argparse.Namespace) -> int:
     from cvampose.bop.detections import read_detections
     from cvampose.bop.files import read_test_targets
     from cvampose.bop.results import read_results_csv
-    from cvampose.checks import check_input_file, check_output_file
+    from cvampose.checks import check_input_file, check_output_dir, check_output_file
     from cvampose.errors import CvamInputError
     from cvampose.eval.bop19 import evaluate_bop19, format_table, validate_estimates
+    from cvampose.threads import available_cores, configure_threads
 
     if args.workers is not None and args.workers < 1:
         raise CvamInputError(None, "--workers", f"must be at least 1, got {args.workers}")
+    configure_threads(args.threads, torch_threads=False)
     check_input_file(args.results, "RESULTS", "results CSV")
+    inputs = (args.dataset, args.results, args.targets, args.detections)
     if args.out:
-        check_output_file(args.out, "--out", inputs=(args.dataset,))
+        check_output_file(args.out, "--out", inputs=inputs)
+    if args.eval_dir:
+        check_output_dir(args.eval_dir, "--eval-dir", inputs=inputs)
     if args.detections is not None and args.protocol != "paper":
         raise CvamInputError(args.detections, "--detections", "only the paper protocol reads detections")
     name, split = dataset_and_split(args.dataset, args.results, args.dataset_name, args.split)
@@ -139,7 +149,8 @@ def run(args: argparse.Namespace) -> int:
         if not Path(args.detections).is_file():
             raise CvamInputError(args.detections, None, "detection file not found")
         detections = read_detections(args.detections, known_obj_ids=dataset.obj_ids)
-    result = evaluate_bop19(dataset, estimates, protocol=args.protocol, workers=args.workers,
+    workers = args.workers if args.workers is not None else available_cores()
+    result = evaluate_bop19(dataset, estimates, protocol=args.protocol, workers=workers,
                             progress=not args.quiet, targets=targets, detections=detections)
     result.update(dataset=str(dataset.root), dataset_name=dataset.name, split=dataset.split,
                   results_file=str(args.results))

@@ -6,6 +6,9 @@ import argparse
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
+    from cvampose.devices import add_device_argument
+    from cvampose.threads import add_threads_argument
+
     p = sub.add_parser(
         "export",
         help="export the encoder + the three heads as one ONNX graph (FILE.onnx + FILE.json)",
@@ -18,23 +21,34 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
             "ONNX Runtime installed (pip install 'cvampose[onnx]') the export is checked against PyTorch on random "
             "crops and the largest difference is printed."
         ),
-        epilog="Example: cvampose export demo_out/run --out demo_out/cvam.onnx",
+        epilog="Example: cvampose export demo_out/run --out demo_out/cvam.onnx\n"
+               "         cvampose export RUN --out RUN_nolabels.onnx --heads heads-nolabels",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("run", help="run folder (config.json, cvae/, heads/)")
     p.add_argument("--out", required=True, help="the .onnx file to write (the .json goes next to it)")
-    p.add_argument("--heads", default="heads", help="heads folder inside the run (default: heads)")
+    p.add_argument("--heads", default="heads", metavar="NAME",
+                   help="the heads folder inside RUN, as `train heads --heads` wrote it (default: heads)")
+    add_device_argument(p, help="device the graph is traced and checked on: cpu, cuda or cuda:N (default: cpu; "
+                        "ONNX Runtime runs the graph on the CPU)")
+    add_threads_argument(p)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from cvampose.checks import heads_name
+    from cvampose.devices import resolve_device
     from cvampose.export import export_onnx, parity_check
+    from cvampose.threads import configure_threads
 
+    heads_name(args.heads)
+    device = resolve_device(args.device if args.device is not None else "cpu")
+    configure_threads(args.threads)
     out = Path(args.out)
-    desc = export_onnx(args.run, out, heads=args.heads)
-    diff = parity_check(args.run, out, heads=args.heads)
+    desc = export_onnx(args.run, out, heads=args.heads, device=device)
+    diff = parity_check(args.run, out, heads=args.heads, device=device)
     check = "ONNX Runtime not installed: not checked" if diff is None else f"max |ONNX - torch| = {diff:.2e}"
     print(f"{out} ({out.stat().st_size / 1e6:.1f} MB, {len(desc['objects'])} objects, input "
           f"{desc['input_size']} px, rotation {desc['rotation_frame']}; {check}) + {out.with_suffix('.json')}")

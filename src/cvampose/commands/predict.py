@@ -7,6 +7,9 @@ from pathlib import Path
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
+    from cvampose.devices import add_device_argument
+    from cvampose.threads import add_threads_argument
+
     p = sub.add_parser(
         "predict",
         help="estimate poses for a BOP split from 2D detections (BOP19 results CSV)",
@@ -18,13 +21,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
             "on are ignored; all others are kept, so the evaluation's top-inst_count rule selects."
         ),
         epilog=(
-            "Example: cvampose predict --run demo_out/run --dataset demo_out/synth --split test "
-            "--detections demo_out/synth/detections/synth-detector_test.json --out demo_out/run/results/"
+            "Example: cvampose predict demo_out/run demo_out/synlmo --split test "
+            "--detections demo_out/synlmo/detections/synth-detector_test.json --out demo_out/run/results/\n"
+            "         cvampose predict RUN DATA --detections DET.json --out RUN/results/ --heads heads-nolabels "
+            "--device cuda:0\n"
+            "         cvampose predict RUN DATA --detections DET.json --out RUN/results/ --hypotheses 5"
         ),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--run", required=True, help="run folder (config.json, cvae/, heads/, latents/)")
-    p.add_argument("--dataset", required=True, help="BOP dataset folder")
+    p.add_argument("run", metavar="RUN", help="run folder (config.json, cvae/, heads/, latents/)")
+    p.add_argument("dataset", metavar="DATASET", help="BOP dataset folder")
     p.add_argument("--split", default="test",
                    help="split to predict (default: test, the dataset's default test folder, e.g. test_primesense)")
     p.add_argument("--dataset-name", default=None,
@@ -34,12 +40,18 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="results CSV; a folder (existing, or ending with /) gets METHOD_DATASET-SPLIT.csv inside")
     p.add_argument("--method", choices=("cvam", "lut"), default="cvam",
                    help="cvam: the regression heads (default); lut: the AAE-style nearest-code baseline")
-    p.add_argument("--heads", default="heads", help="heads folder inside the run (default: heads)")
+    p.add_argument("--heads", default="heads", metavar="NAME",
+                   help="the heads folder inside RUN, as `train heads --heads` wrote it (default: heads)")
     p.add_argument("--score-min", type=float, default=None, help="drop detections scoring below this")
+    p.add_argument("--hypotheses", type=int, default=0, metavar="K",
+                   help="also write the K most likely poses of every estimate, with probabilities, to "
+                        "NAME_hypotheses.json beside the CSV (the rotation head's modes; --method cvam)")
     p.add_argument("--protocol", choices=("bop", "paper"), default="bop",
                    help="bop: every detection (default); paper: per target of test_targets_bop19.json only the "
                         "first detection in file order with score > 0.9, as the authors' detection_bop.py")
-    p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 ... (default: cuda if available)")
+    add_device_argument(p, help="compute device: cpu, cuda or cuda:N (default: cuda if available, else cpu; "
+                        "cpu with --backend onnx)")
+    add_threads_argument(p)
     p.add_argument("--backend", choices=("torch", "onnx"), default="torch",
                    help="torch (default) or onnx: encoder + heads as one ONNX graph under ONNX Runtime on the CPU "
                         "(needs pip install 'cvampose[onnx]'; exported to RUN/export/ on first use)")
@@ -63,17 +75,26 @@ def run(args: argparse.Namespace) -> int:
     import warnings
 
     from cvampose.bop.dataset import BopDataset
-    from cvampose.bop.detections import read_detections
+    from cvampose.bop.detections import read_detections, require_detections
     from cvampose.bop.results import write_results_csv
-    from cvampose.checks import check_output_file, device_name, finite_number
+    from cvampose.checks import check_output_file, finite_number, run_inputs
+    from cvampose.devices import resolve_device
     from cvampose.errors import CvamInputError
     from cvampose.predict import Predictor
+    from cvampose.threads import configure_threads
 
-    device_name(args.device)
+    resolve_device(args.device)  # refused before any work
+    configure_threads(args.threads)
     finite_number(args.score_min, "--score-min", allow_none=True)
     dataset = BopDataset(args.dataset, split=args.split, dataset_name=args.dataset_name)
     out = output_path(args.out, args.method, dataset.name, dataset.results_split)
-    check_output_file(out, "--out", inputs=(args.dataset,))
+    onnx = [args.onnx, Path(args.onnx).with_suffix(".json")] if args.onnx else []
+    check_output_file(out, "--out", inputs=(args.dataset, args.detections, *onnx, *run_inputs(args.run)))
+    if args.hypotheses:
+        from cvampose.hypotheses import hypotheses_path
+
+        check_output_file(hypotheses_path(out), "--hypotheses",
+                          inputs=(args.dataset, args.detections, *onnx, *run_inputs(args.run)))
     det_path = Path(args.detections)
     if not det_path.is_file():
         raise CvamInputError(det_path, None, "detection file not found")
@@ -82,24 +103,28 @@ def run(args: argparse.Namespace) -> int:
         from cvampose.eval.paper import first_confident_detections
 
         detections = [detections[i] for i in sorted(first_confident_detections(detections, dataset.test_targets()).values())]
-    if args.device is not None and args.device.startswith("cuda"):
-        import torch
-
-        if not torch.cuda.is_available():
-            raise CvamInputError(None, "--device", f"{args.device} requested but CUDA is not available")
+    require_detections(detections, det_path, dataset.images(),
+                       what="scoring > 0.9 for a target (--protocol paper)" if args.protocol == "paper" else "")
     device = "cpu" if args.backend == "onnx" and args.device is None else args.device
     predictor = Predictor.from_run(args.run, device=device, heads=args.heads, method=args.method,
                                    backend=args.backend, onnx_path=args.onnx)
+    require_detections(detections, det_path, obj_ids=predictor.label_of)
     n_known = sum(1 for d in detections if d.obj_id in predictor.label_of)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
+        hypotheses: list = []
         estimates = predictor.predict_many(dataset, detections, progress=not args.quiet,
-                                           score_min=args.score_min)
+                                           score_min=args.score_min, hypotheses=args.hypotheses,
+                                           hypotheses_out=hypotheses if args.hypotheses else None)
     for w in caught[:20]:
         print(f"cvampose predict: warning: {w.message}", file=sys.stderr)
     if len(caught) > 20:
         print(f"cvampose predict: warning: ... {len(caught) - 20} more skipped detections", file=sys.stderr)
     write_results_csv(out, estimates)
+    if args.hypotheses:
+        from cvampose.hypotheses import hypotheses_path, write_hypotheses
+
+        write_hypotheses(hypotheses_path(out), estimates, hypotheses)
     n_img = len({(e.scene_id, e.im_id) for e in estimates})
     mean_t = sum({(e.scene_id, e.im_id): e.time for e in estimates}.values()) / max(n_img, 1)
     print(f"{len(estimates)} estimates for {n_img} images from {n_known} detections of the run's objects "

@@ -9,6 +9,8 @@ import json
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "preprocess",
+        usage="%(prog)s DATASET --out STORE [--split S] [--detections FILE] [--workers N] [--threads N] "
+        "[--recipe NAME] [--config FILE] [--print-config] [options ...]",
         help="crop a BOP split into a packed crop store (train/val or test)",
         description=(
             "Crop every instance into SIZE x SIZE uint8 arrays (memory-mapped .npy), with a metadata table and a "
@@ -27,16 +29,18 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     from cvampose.data.config import PreprocessConfig
     from cvampose.settings import add_stage_arguments
+    from cvampose.threads import add_threads_argument
 
     p.add_argument("dataset", metavar="DATASET", nargs="?",
                    help="BOP dataset folder (with camera.json, models/, SPLIT/)")
     p.add_argument("--split", default="train_pbr", help="split folder to crop (default: train_pbr)")
     p.add_argument("--dataset-name", default=None,
                    help="BOP dataset name (lmo, tless, ycbv, itodd, ...; default: the folder's name)")
-    p.add_argument("--out", metavar="STORE", help="store folder (gets train/, val/ or test/)")
+    p.add_argument("--out", metavar="STORE", help="store folder to write (required; gets train/ and val/, or test/)")
     p.add_argument("--objects", default=None, help="comma-separated obj ids (label order = sorted); default: all")
     p.add_argument("--detections", default=None, metavar="FILE", help="BOP'22 detection JSON: build STORE/test")
-    p.add_argument("--workers", type=int, default=None, metavar="N", help="processes (default: all cores)")
+    p.add_argument("--workers", type=int, default=None, metavar="N", help="processes (default: every available core)")
+    add_threads_argument(p)
     p.add_argument("--overwrite", action="store_true", help="rebuild even if a finished store has these settings")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_stage_arguments(p, PreprocessConfig, "preprocess")
@@ -76,7 +80,9 @@ def run(args: argparse.Namespace) -> int:
     if args.detections is not None:
         check_input_file(args.detections, "--detections", "detection file")
     from cvampose.data.preprocess import preprocess_gt, preprocess_test
+    from cvampose.threads import configure_threads
 
+    configure_threads(args.threads, torch_threads=False)
     objects = _parse_objects(args.objects)
     common = dict(objects=objects, config=config, workers=args.workers, progress=not args.quiet,
                   overwrite=args.overwrite, dataset_name=args.dataset_name)

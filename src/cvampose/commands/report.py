@@ -6,6 +6,8 @@ import argparse
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
+    from cvampose.threads import add_threads_argument
+
     p = sub.add_parser(
         "report",
         help="write RUN/report/report.md with tables and figures (CVAM-Pose vs LUT)",
@@ -16,22 +18,28 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
             "run settings; plus summary.json with the tables' numbers. Reads RUN/eval/{cvam,lut}.json and "
             "RUN/results/*.csv; missing pieces are stated on the page."
         ),
-        epilog="Example: cvampose report demo_out/run --dataset demo_out/synth",
+        epilog="Example: cvampose report demo_out/run demo_out/synlmo\n"
+               "         cvampose report RUN   (the dataset the run's crop store was cut from)",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("run", help="run folder")
-    p.add_argument("--dataset", default=None, help="BOP dataset folder (default: the crop store's source dataset)")
+    p.add_argument("run", metavar="RUN", help="run folder")
+    p.add_argument("dataset", metavar="DATASET", nargs="?", default=None,
+                   help="BOP dataset folder (default: the crop store's source dataset)")
     p.add_argument("--split", default="test",
                    help="evaluated split (default: test, the dataset's default test folder, e.g. test_primesense)")
     p.add_argument("--dataset-name", default=None,
                    help="BOP dataset name (lmo, tless, ycbv, itodd, ...; default: the folder's name)")
     p.add_argument("--out", default=None, help="output folder (default: RUN/report)")
+    add_threads_argument(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from cvampose.eval.report import build_report
+    from cvampose.threads import configure_threads
 
+    configure_threads(args.threads)
     md = build_report(args.run, dataset=args.dataset, out_dir=args.out, split=args.split,
                       dataset_name=args.dataset_name, progress=not args.quiet)
     print(f"report: {md}")

@@ -8,6 +8,8 @@ import sys
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
+    from cvampose.threads import add_threads_argument
+
     p = sub.add_parser(
         "synth",
         help="generate the embedded synthetic BOP dataset (8 objects, occlusion, clutter, symmetries)",
@@ -24,7 +26,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         ),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("out_dir", metavar="OUT_DIR", help="dataset folder to write (or complete)")
+    p.add_argument("out_dir", metavar="DATASET", help="dataset folder to write (or complete)")
     p.add_argument("--preset", choices=("demo", "tiny"), default="demo",
                    help="sizes: demo (default: 5,000 train + 100 test images, ~230 CPU-seconds, about 2 min "
                         "on 2 free cores) or tiny (16 images, seconds, for tests)")
@@ -34,9 +36,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
     p.add_argument("--train-images", type=int, default=None, metavar="N", help="train_pbr images (preset's by default)")
     p.add_argument("--test-images", type=int, default=None, metavar="N", help="test images (preset's by default)")
-    p.add_argument("--workers", type=int, default=None, metavar="W", help="processes (default: CPU count)")
+    p.add_argument("--workers", type=int, default=None, metavar="N", help="processes (default: every available core)")
+    add_threads_argument(p)
     p.add_argument("--preview", nargs="?", const="", default=None, metavar="PNG",
-                   help="also write a contact sheet (default OUT_DIR/preview.png)")
+                   help="also write a contact sheet (default DATASET/preview.png)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the counts as JSON")
     p.set_defaults(func=run)
@@ -49,6 +52,7 @@ def run(args: argparse.Namespace) -> int:
     from cvampose.errors import CvamInputError
     from cvampose.synth.generate import SynthConfig, generate_dataset
     from cvampose.synth.preview import contact_sheet
+    from cvampose.threads import available_cores, configure_threads
 
     for name in ("train_images", "test_images"):
         v = getattr(args, name)
@@ -58,15 +62,17 @@ def run(args: argparse.Namespace) -> int:
         raise CvamInputError(None, "--workers", f"must be >= 1, got {args.workers}")
     if args.seed is not None and not 0 <= args.seed < 2**32:
         raise CvamInputError(None, "--seed", f"must be in 0..2**32-1, got {args.seed}")
-    check_output_dir(args.out_dir, "OUT_DIR", inputs=(args.models,))
+    check_output_dir(args.out_dir, "DATASET", inputs=(args.models,))
     png = None
     if args.preview is not None:
         png = Path(args.preview) if args.preview else Path(args.out_dir) / "preview.png"
         check_output_file(png, "--preview", inputs=(args.models,))
+    configure_threads(args.threads, torch_threads=False)
     config = SynthConfig.preset_config(
         args.preset, seed=args.seed, train_images=args.train_images, test_images=args.test_images
     )
-    counts = generate_dataset(args.out_dir, config, models_dir=args.models, workers=args.workers,
+    counts = generate_dataset(args.out_dir, config, models_dir=args.models,
+                              workers=args.workers if args.workers is not None else available_cores(),
                               progress=not args.quiet)
     if png is not None:
         counts["preview"] = str(contact_sheet(args.out_dir, png))

@@ -1,8 +1,10 @@
 """``cvampose train cvae|heads``: train the CVAE on a crop store, then the pose heads on its latents.
 
-The flags are generated from :class:`cvampose.train.config.CvaeTrainSettings` and
+The settings flags are generated from :class:`cvampose.train.config.CvaeTrainSettings` and
 :class:`~cvampose.train.config.HeadsTrainSettings` (see :mod:`cvampose.settings`); ``--recipe`` picks the
-values of a shipped recipe, ``--config`` those of a file, and typed flags win over both.
+values of a shipped recipe, ``--config`` those of a file, and typed flags win over both. Where files go and
+how the run runs (STORE, RUN, ``--out``, ``--heads``, ``--resume``, ``--device``, ``--threads``,
+``--loader-workers``, ``--quiet``) are plain arguments, not settings: no recipe names them.
 """
 
 from __future__ import annotations
@@ -10,20 +12,24 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-_CVAE_EXAMPLE = """Example: cvampose train cvae --store demo_out/store --out demo_out/run --epochs 30
-As published (GPU): cvampose train cvae --store STORE --out RUN --recipe paper --device cuda --bf16
+_CVAE_EXAMPLE = """Example: cvampose train cvae demo_out/store --out demo_out/run --epochs 30
+As published (GPU): cvampose train cvae STORE --out RUN --recipe paper --device cuda --bf16
+Continue a killed run: cvampose train cvae --out RUN --resume   (STORE: the run's own)
 
-Several processes: torchrun --nproc_per_node 2 -m cvampose train cvae --store STORE --out RUN
+Several processes: torchrun --nproc_per_node 2 -m cvampose train cvae STORE --out RUN
 (--batch-size is the global batch, split over the processes; only rank 0 writes files).
 A NUMBER flag whose default is none takes `none` too (e.g. --grad-clip none)."""
 
-_HEADS_EXAMPLE = ("Example: cvampose train heads --run demo_out/run   (the default recipe, cpu)\n"
-                  "As published: cvampose train heads --run RUN --recipe paper")
+_HEADS_EXAMPLE = ("Example: cvampose train heads demo_out/run   (the default recipe, cpu)\n"
+                  "As published: cvampose train heads RUN --recipe paper\n"
+                  "The label ablation beside the run's heads: cvampose train heads RUN --no-labels --heads heads-nolabels")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     """Register ``train cvae`` and ``train heads``."""
+    from cvampose.devices import add_device_argument
     from cvampose.settings import add_stage_arguments
+    from cvampose.threads import add_threads_argument
     from cvampose.train.config import CvaeTrainSettings, HeadsTrainSettings
 
     p = sub.add_parser(
@@ -31,11 +37,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="train the CVAE (train cvae) and then the pose heads (train heads)",
         description="Train the label-embedded CVAE on a crop store, then the rotation/centre/distance heads "
         "on its latent codes. Both follow the paper's schedule (AdamW, ReduceLROnPlateau, early stopping).",
-        epilog="Example: cvampose train cvae --store STORE --out RUN && cvampose train heads --run RUN",
+        epilog="Example: cvampose train cvae STORE --out RUN && cvampose train heads RUN",
     )
     tsub = p.add_subparsers(dest="what", metavar="WHAT", required=True)
     c = tsub.add_parser(
         "cvae",
+        usage="%(prog)s STORE --out RUN [--resume] [--device DEV] [--threads N] [--loader-workers N] [--quiet] "
+        "[--recipe NAME] [--config FILE] [--print-config] [settings ...]",
         help="train the CVAE and extract latents",
         description="Train the CVAE of a preset on STORE/train (validated on STORE/val) into the run folder RUN, "
         "then write the latent codes of every store split to RUN/latents/. The settings (recipe < --config < "
@@ -43,19 +51,52 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         epilog=_CVAE_EXAMPLE,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+    c.add_argument("store", metavar="STORE", nargs="?",
+                   help="crop store (with train/ and val/, optionally test/; with --resume: the run's by default)")
+    c.add_argument("--out", metavar="RUN", help="run folder to write (required)")
+    c.add_argument("--resume", action="store_true", help="continue the run in --out after a kill (same settings)")
+    add_device_argument(c)
+    add_threads_argument(c, help="torch CPU threads (default: every available core, or OMP_NUM_THREADS; with "
+                         "--resume: the run's); recorded in RUN/config.json")
+    c.add_argument("--loader-workers", type=int, default=None, metavar="N",
+                   help="DataLoader worker processes (default: 0, the batches are cut in this process; with "
+                   "--resume: the run's)")
+    c.add_argument("--quiet", action="store_true", help="no progress bars or epoch lines")
     add_stage_arguments(c, CvaeTrainSettings, "train_cvae")
     c.set_defaults(func=run)
     h = tsub.add_parser(
         "heads",
+        usage="%(prog)s RUN [--heads NAME] [--device DEV] [--threads N] [--quiet] [--recipe NAME] [--config FILE] "
+        "[--print-config] [settings ...]",
         help="train the rotation, centre and distance heads on a run's latents",
         description="Train the three label-embedded MLP heads on RUN/latents/train.safetensors, validated on the "
-        "val latents, with L1 losses (rotation: between matrices). Writes RUN/<out-name>/model.safetensors, "
-        "config.json and metrics.csv.",
+        "val latents, with L1 losses (rotation: between matrices). Writes RUN/HEADS/model.safetensors, "
+        "config.json and metrics.csv (HEADS: --heads, default heads).",
         epilog=_HEADS_EXAMPLE,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+    h.add_argument("run", metavar="RUN", nargs="?", help="run folder written by `cvampose train cvae` (required)")
+    h.add_argument("--heads", default="heads", metavar="NAME",
+                   help="the heads folder to write inside RUN (default: heads); predict, export read it by this name")
+    add_device_argument(h)
+    add_threads_argument(h, help="torch CPU threads (default: every available core, or OMP_NUM_THREADS); "
+                         "recorded in RUN/HEADS/config.json")
+    h.add_argument("--quiet", action="store_true", help="no progress bars or epoch lines")
     add_stage_arguments(h, HeadsTrainSettings, "train_heads")
     h.set_defaults(func=run)
+
+
+def _saved_run(args: argparse.Namespace) -> dict | None:
+    """With ``--resume --out RUN`` and RUN/config.json there: the run's record (store, ``train``, ...)."""
+    if not (args.resume and args.out and (Path(args.out) / "config.json").is_file()):
+        return None
+    from cvampose.errors import CvamInputError
+    from cvampose.fileio import read_json
+
+    saved = read_json(Path(args.out) / "config.json")
+    if not isinstance(saved.get("train", {}), dict):
+        raise CvamInputError(Path(args.out) / "config.json", "train", "expected a JSON object")
+    return saved
 
 
 def resolve_cvae(args: argparse.Namespace):
@@ -63,24 +104,8 @@ def resolve_cvae(args: argparse.Namespace):
     from cvampose.settings import stage_settings
     from cvampose.train.config import CvaeTrainSettings
 
-    return stage_settings(args, CvaeTrainSettings, "train_cvae", base=_resumed_settings(args))
-
-
-def _resumed_settings(args: argparse.Namespace) -> dict | None:
-    """With ``--resume --out RUN`` typed and RUN/config.json there: the run's saved ``train`` settings."""
-    from cvampose.settings import explicit_values
-    from cvampose.train.config import CvaeTrainSettings
-
-    typed = explicit_values(args, CvaeTrainSettings)
-    if not (typed.get("resume") and typed.get("out") and (Path(typed["out"]) / "config.json").is_file()):
-        return None
-    from cvampose.errors import CvamInputError
-    from cvampose.fileio import read_json
-
-    saved = read_json(Path(typed["out"]) / "config.json").get("train", {})
-    if not isinstance(saved, dict):
-        raise CvamInputError(Path(typed["out"]) / "config.json", "train", "expected a JSON object")
-    return {k: v for k, v in saved.items() if k not in ("resume", "world_size", "quiet")}
+    saved = _saved_run(args)
+    return stage_settings(args, CvaeTrainSettings, "train_cvae", base=saved.get("train") if saved else None)
 
 
 def resolve_heads(args: argparse.Namespace):
@@ -91,62 +116,78 @@ def resolve_heads(args: argparse.Namespace):
     return stage_settings(args, HeadsTrainSettings, "train_heads")
 
 
-def _auto_threads(settings) -> None:
-    """Without --threads, a CPU run takes every available core (passive waits; :mod:`cvampose.threads`); the
-    count is recorded with the settings, so --resume continues with the same one."""
-    if settings.threads is None and settings.device != "cuda":
-        from cvampose.threads import default_threads
-
-        settings.threads = default_threads()
-
-
-def _require(settings, names: tuple[str, ...]) -> None:
+def _required(value, flag: str, what: str):
     from cvampose.errors import CvamInputError
 
-    for name in names:
-        if not getattr(settings, name):
-            raise CvamInputError(None, name, f"--{name} is required (as a flag or in --config)")
+    if not value:
+        raise CvamInputError(None, flag, f"is required ({what})")
+    return value
 
 
 def run(args: argparse.Namespace) -> int:
     """Train what ``args.what`` names (or print its settings with ``--print-config``)."""
-    from cvampose.checks import check_output_dir
     from cvampose.settings import print_config
-    from cvampose.train.config import check_resume
 
     if args.what == "cvae":
         settings = resolve_cvae(args)
         if args.print_config:
             print_config(settings, "train cvae", args.recipe)
             return 0
-        _require(settings, ("store", "out"))
-        settings.validate()
-        base = _resumed_settings(args)
-        if base is not None:
-            check_resume(base, settings, Path(settings.out) / "config.json")
-        check_output_dir(settings.out, "--out", inputs=(settings.store,))
-        _auto_threads(settings)
-        from cvampose.recipes import load_recipe
-        from cvampose.train.cvae import train_cvae
-
-        summary = train_cvae(settings, recipe=load_recipe(args.recipe).identity())  # the default one too
-        if not settings.quiet:
-            print(f"cvae: {summary['epochs']} epochs ({summary['stop_reason']}), best val loss "
-                  f"{summary['best_val_loss']:.6g} at epoch {summary['best_epoch']}; latents {summary['latents']}; "
-                  f"run folder {settings.out}")
-        return 0
+        return _run_cvae(args, settings)
     settings = resolve_heads(args)
     if args.print_config:
         print_config(settings, "train heads", args.recipe)
         return 0
-    _require(settings, ("run",))
+    return _run_heads(args, settings)
+
+
+def _run_cvae(args: argparse.Namespace, settings) -> int:
+    from cvampose.checks import check_output_dir, integer
+    from cvampose.devices import resolve_device
+    from cvampose.recipes import load_recipe
+    from cvampose.threads import configure_threads
+    from cvampose.train.config import check_resume
+
+    out = _required(args.out, "--out", "the run folder to write")
+    saved = _saved_run(args)
+    store = _required(args.store or (saved or {}).get("store"), "STORE", "the crop store to train on")
     settings.validate()
-    check_output_dir(Path(settings.run) / settings.out_name, "--out-name")
-    _auto_threads(settings)
+    recorded = (saved or {}).get("train", {})
+    if saved is not None:
+        check_resume(saved, settings, store, Path(out) / "config.json")
+    loader_workers = args.loader_workers if args.loader_workers is not None else recorded.get("loader_workers", 0)
+    integer(loader_workers, "--loader-workers", low=0)
+    check_output_dir(out, "--out", inputs=(store,))
+    resolve_device(args.device)  # refused before any work
+    # a resumed run keeps its thread count (another count sums in another order), unless --threads says
+    threads = configure_threads(args.threads if args.threads is not None else recorded.get("threads"))
+    from cvampose.train.cvae import train_cvae
+
+    summary = train_cvae(settings, store, out, resume=args.resume, device=args.device, threads=threads,
+                         loader_workers=loader_workers, progress=not args.quiet,
+                         recipe=load_recipe(args.recipe).identity())  # the default recipe's too
+    if not args.quiet:
+        print(f"cvae: {summary['epochs']} epochs ({summary['stop_reason']}), best val loss "
+              f"{summary['best_val_loss']:.6g} at epoch {summary['best_epoch']}; latents {summary['latents']}; "
+              f"run folder {out}")
+    return 0
+
+
+def _run_heads(args: argparse.Namespace, settings) -> int:
+    from cvampose.checks import check_output_dir, heads_name
+    from cvampose.devices import resolve_device
+    from cvampose.threads import configure_threads
+
+    run_dir = _required(args.run, "RUN", "the run folder written by `cvampose train cvae`")
+    settings.validate()
+    name = heads_name(args.heads)
+    check_output_dir(Path(run_dir) / name, "--heads")
+    resolve_device(args.device)
+    threads = configure_threads(args.threads)
     from cvampose.train.heads import train_heads
 
-    summary = train_heads(settings)
-    if not settings.quiet:
+    summary = train_heads(settings, run_dir, name, device=args.device, threads=threads, progress=not args.quiet)
+    if not args.quiet:
         parts = ", ".join(f"{k}: {v['epochs']} epochs, val {v['best_val']:.4g}" for k, v in summary["heads"].items())
-        print(f"heads ({settings.out_name}): {parts}; {summary['seconds']:.1f} s")
+        print(f"heads ({name}): {parts}; {summary['seconds']:.1f} s")
     return 0

@@ -6,6 +6,8 @@ import argparse
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
+    from cvampose.threads import add_threads_argument
+
     p = sub.add_parser(
         "vis",
         help="draw a results CSV's poses over the test images: PNGs + index.html",
@@ -19,7 +21,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
             "Writes OUT/vis_SCENE_IMAGE.png and OUT/index.html."
         ),
         epilog=("Example: cvampose vis demo_out/synlmo demo_out/run/results/cvam_synlmo-test.csv "
-                "--out demo_out/vis --n 8"),
+                "--out demo_out/vis --n 8\n"
+                "         cvampose vis DATA RUN/results/cvam_DATA-test.csv --out vis --hypotheses "
+                "RUN/results/cvam_DATA-test_hypotheses.json"),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("dataset", help="BOP dataset folder")
@@ -29,6 +33,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--n", type=int, default=10, help="number of images (default 10; 0 = all)")
     p.add_argument("--scene", type=int, default=None, help="only this scene")
     p.add_argument("--image", type=int, default=None, help="only this image (needs --scene)")
+    p.add_argument("--hypotheses", default=None, metavar="FILE",
+                   help="also draw each estimate's other pose hypotheses (amber) from the NAME_hypotheses.json "
+                        "that `predict --hypotheses K` wrote beside the CSV")
+    add_threads_argument(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -38,9 +46,12 @@ def run(args: argparse.Namespace) -> int:
 
     from cvampose.bop.dataset import BopDataset
     from cvampose.bop.results import read_results_csv
+    from cvampose.checks import check_output_dir
     from cvampose.errors import CvamInputError
     from cvampose.eval.vis import write_vis
+    from cvampose.threads import configure_threads
 
+    configure_threads(args.threads, torch_threads=False)
     if args.image is not None and args.scene is None:
         raise CvamInputError(None, "--image", "needs --scene")
     if args.n < 0:
@@ -48,9 +59,16 @@ def run(args: argparse.Namespace) -> int:
     csv = Path(args.results)
     if not csv.is_file():
         raise CvamInputError(csv, None, "results file not found")
+    hyp_path = Path(args.hypotheses) if args.hypotheses else None
+    if hyp_path is not None and not hyp_path.is_file():
+        raise CvamInputError(hyp_path, "--hypotheses", "hypotheses file not found")
+    check_output_dir(args.out, "--out", inputs=(args.dataset, csv, *([hyp_path] if hyp_path else [])))
     dataset = BopDataset(args.dataset, split=args.split)
     estimates = read_results_csv(csv)
+    from cvampose.hypotheses import read_hypotheses
+
+    hypotheses = read_hypotheses(hyp_path) if hyp_path is not None else None
     res = write_vis(dataset, estimates, args.out, n=args.n, scene=args.scene, image=args.image,
-                    csv_name=csv.name, progress=not args.quiet)
+                    csv_name=csv.name, progress=not args.quiet, hypotheses=hypotheses)
     print(f"{len(res['pngs'])} images drawn -> {res['index']}")
     return 0

@@ -34,7 +34,8 @@ class PreprocessConfig:
     limit_per_object: int | None = setting(None, "keep at most N instances per object (seeded random subset; "
                                            "none = all)", metavar="N")
     score_min: float = setting(0.0, "test: detections scoring below this are skipped")
-    targets: bool = setting(True, "render clean reconstruction targets (train/val); off only for quick looks")
+    clean_targets: bool = setting(True, "render the clean reconstruction targets of train/val (--no-clean-targets: "
+                                  "inputs only, for quick looks; such a store cannot train a CVAE)")
     target_view: str = setting("published", "clean target: published (the model at its full GT pose through a "
                                "wide camera at the origin, tight square, as the published recon.py), allocentric "
                                "(centred, at the rotation the crop shows), camera (centred, at R_m2c) or crop "
@@ -65,7 +66,7 @@ class PreprocessConfig:
             raise CvamInputError(None, "--visib-min", f"expected 0..1, got {self.visib_min}")
         if self.target_view not in TARGET_VIEWS:
             raise CvamInputError(None, "--target-view", f"expected one of {TARGET_VIEWS}, got {self.target_view!r}")
-        if self.targets and self.target_view == "crop" and self.border != "pad":
+        if self.clean_targets and self.target_view == "crop" and self.border != "pad":
             raise CvamInputError(None, "--target-view", "crop targets are aligned with padded crops; "
                                  "--border clip would misalign input and target (use --border pad)")
         if int(self.target_supersample) != self.target_supersample or not 1 <= self.target_supersample <= 4:

@@ -56,10 +56,6 @@ class RenderResult:
     rgb: np.ndarray | None = None
     full_masks: list[np.ndarray] | None = None
 
-    def visible_mask(self, index: int) -> np.ndarray:
-        """(H, W) bool: the pixels where instance ``index`` is the nearest surface."""
-        return self.inst_ids == index
-
 
 class RenderModel:
     """An Embree BVH of one model in its own frame (built once), with face normals and vertex colours.

@@ -111,8 +111,3 @@ def wrap_ddp(model: nn.Module, ctx: DistContext) -> nn.Module:
     if ctx.backend == "nccl":
         return DDP(model, device_ids=[ctx.local_rank], output_device=ctx.local_rank)
     return DDP(model)
-
-
-def shard_indices(n: int, ctx: DistContext) -> list[int]:
-    """This rank's share of ``range(n)`` without padding (for validation and latent extraction)."""
-    return list(range(ctx.rank, n, ctx.world_size))
