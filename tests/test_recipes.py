@@ -60,7 +60,7 @@ PUBLISHED_PREPROCESS = {
     "target_view": ("published", "scripts_data/recon.py: the model at its full GT pose, camera at the origin"),
     "visib_min": (0.1, "DESIGN.md 7: instances with visib_fract >= 0.1"),
     "val_fraction": (0.1, "scripts_method/cvae.py: random_split 90 % / 10 %"),
-    "targets": (True, "DESIGN.md 4: clean reconstruction targets"),
+    "clean_targets": (True, "DESIGN.md 4: clean reconstruction targets"),
     "context": (1.0, "DESIGN.md 1: the crop is the box's square, no context"),
 }
 
@@ -88,23 +88,27 @@ def test_paper_recipe_prints_the_published_settings(capsys, command, published):
 # val_criterion is the new name of the validation loss it used (recon + 0.1 KL); labels=True was
 # no_labels=False (a bool flag named --no-X cannot be the positive form of a --X/--no-X pair); bf16 "native"
 # stands for what the demo decided per machine (cvampose.hardware.native_bf16 on the training device).
+# The run-time options the old code also resolved as settings (store, out, resume, workers, threads, device,
+# quiet; run, out_name) are plain arguments now, not settings: they are not compared here; targets is now
+# clean_targets. The heads are the cpu recipe's version 2: the grid rotation head for 30 epochs (chosen on
+# val, docs/experiments/2026-12-17-rotation-heads.md), where version 1 regressed 6D for 80 epochs.
 DEMO_BEFORE = {
     "preprocess-train": {"size": 64, "border": "pad", "interpolation": "auto", "visib_min": 0.1, "val_fraction": 0.1,
-                         "seed": 0, "limit_per_object": None, "score_min": 0.0, "targets": True,
+                         "seed": 0, "limit_per_object": None, "score_min": 0.0, "clean_targets": True,
                          "target_view": "crop", "target_supersample": 2, "context": 1.0,
                          "skip_broken": False},  # issue15: stop at a broken image (the demo has none)
-    "train-cvae": {"store": "/D/store", "out": "/D/run", "preset": "compact", "epochs": 3, "alpha": 0.1,
-                   "latent_dim": None, "label_embedding": None, "device": None, "batch_size": 128, "lr": 0.001,
-                   "workers": 0, "bf16": "native", "augment": False, "resume": False, "lr_schedule": "plateau",
+    "train-cvae": {"preset": "compact", "epochs": 3, "alpha": 0.1,
+                   "latent_dim": None, "label_embedding": None, "batch_size": 128, "lr": 0.001,
+                   "bf16": "native", "augment": False, "lr_schedule": "plateau",
                    "patience": 50, "early_stop": 50, "min_lr": 1e-06, "bootstrap": 1.0, "grad_clip": 1000.0,
-                   "pose_weight": 0.0, "jitter_shift": 0.0, "jitter_scale": 0.0, "seed": 0, "threads": None,
-                   "quiet": False, "val_criterion": "elbo"},
-    "train-heads": {"run": "/D/run", "labels": True, "epochs": 80, "batch_size": 1024,
+                   "pose_weight": 0.0, "jitter_shift": 0.0, "jitter_scale": 0.0, "seed": 0,
+                   "val_criterion": "elbo"},
+    "train-heads": {"labels": True, "epochs": 30, "translation_epochs": None, "batch_size": 1024,
                     "rotation_hidden": "512,256,128,64", "translation_hidden": "512,256,128,64,32,16",
                     "coding": "normalized", "rotation_loss": "symmetric", "rotation_frame": "allocentric",
-                    "latent_sampling": "posterior", "out_name": "heads", "device": None, "lr": 0.003,
-                    "patience": None, "early_stop": None, "min_lr": 1e-06, "seed": 0, "threads": None,
-                    "quiet": False},
+                    "latent_sampling": "posterior", "rotation_head": "grid", "rotation_cells": 4096,
+                    "grid_sigma": 20.0, "rotation_hypotheses": 6, "lr": 0.003,
+                    "patience": None, "early_stop": None, "min_lr": 1e-06, "seed": 0},
 }
 QUICK_BEFORE = {"preprocess-train": {"size": 16}, "train-cvae": {"preset": "smoke", "epochs": 2},
                 "train-heads": {"epochs": 50, "rotation_hidden": "128,64,32,16",

@@ -59,7 +59,7 @@ def _rows(path):
 @pytest.mark.slow
 def test_heads_learn_rotation_and_save_loadable_heads(tmp_path):
     run = _toy_run(tmp_path)
-    assert cli.main(["train", "heads", "--run", str(run), "--recipe", "cpu", "--epochs", "60", "--lr", "0.01",
+    assert cli.main(["train", "heads", str(run), "--recipe", "cpu", "--epochs", "60", "--lr", "0.01",
                      "--quiet"]) == 0
     rows = [r for r in _rows(run / "heads" / "metrics.csv") if r["head"] == "rotation"]
     first, best = float(rows[0]["val_deg"]), min(float(r["val_deg"]) for r in rows)
@@ -80,7 +80,7 @@ def test_heads_learn_rotation_and_save_loadable_heads(tmp_path):
     meta = np.load(tmp_path / "store" / "val" / "meta.npz")
     y = torch.nn.functional.one_hot(torch.from_numpy(meta["label"].astype(np.int64)), 2).float()
     with torch.no_grad():
-        R = rot6d_to_rotmat(heads.rotation(lat["mu"], y))
+        R = rot6d_to_rotmat(heads.rotation.r6(heads.rotation(lat["mu"], y)))  # the one rotation it chooses
     R_allo = to_allocentric(meta["R"], meta["K"], meta["bbox"])
     deg = float(rotation_angle_deg(R, torch.from_numpy(R_allo).float()).mean())
     assert abs(deg - cfg["results"]["rotation"]["val_deg"]) < 1e-3
@@ -88,13 +88,13 @@ def test_heads_learn_rotation_and_save_loadable_heads(tmp_path):
 
 def test_no_labels_variant_in_its_own_folder(tmp_path):
     run = _toy_run(tmp_path, n_train=16, n_val=8)
-    rc = cli.main(["train", "heads", "--run", str(run), "--recipe", "cpu", "--no-labels", "--epochs", "3", "--out-name",
+    rc = cli.main(["train", "heads", str(run), "--recipe", "cpu", "--no-labels", "--epochs", "3", "--heads",
                    "heads-nolabels", "--coding", "paper", "--quiet"])
     assert rc == 0
     heads, coding = load_heads(run, device="cpu", name="heads-nolabels")
     assert heads.config.use_labels is False and coding.mode == "paper"
     assert not (run / "heads").exists()
-    assert cli.main(["train", "heads", "--run", str(run), "--recipe", "cpu", "--out-name", "../x", "--quiet"]) == 2
+    assert cli.main(["train", "heads", str(run), "--recipe", "cpu", "--heads", "../x", "--quiet"]) == 2
 
 
 def test_symmetric_rotation_l1_is_zero_on_any_symmetric_equivalent():
@@ -160,17 +160,18 @@ def _flip_run(root):
 def test_symmetric_rotation_loss_learns_a_symmetric_object_plain_l1_does_not(tmp_path):
     run = _flip_run(tmp_path)
     best = {}
-    for loss in ("symmetric", "l1"):
+    for loss in ("symmetric", "l1", "grid"):
         # the translation heads do not matter here: narrow ones keep the test short
-        rc = cli.main(["train", "heads", "--run", str(run), "--recipe", "cpu", "--epochs", "160", "--lr", "0.005",
-                       "--rotation-loss", loss, "--rotation-frame", "camera", "--translation-hidden", "16,8",
-                       "--out-name", f"h-{loss}", "--quiet"])
+        head = ["--rotation-head", "grid"] if loss == "grid" else ["--rotation-head", "regress", "--rotation-loss", loss]
+        rc = cli.main(["train", "heads", str(run), "--recipe", "cpu", "--epochs", "160", "--lr", "0.005", *head,
+                       "--rotation-frame", "camera", "--translation-hidden", "16,8", "--heads", f"h-{loss}", "--quiet"])
         assert rc == 0
         cfg = json.loads((run / f"h-{loss}" / "config.json").read_text())
         best[loss] = cfg["results"]["rotation"]["val_deg"]
     assert "symmetry-aware" in json.loads((run / "h-symmetric" / "config.json").read_text())["rotation_loss"]
     # the symmetric loss finds R up to the flip; plain L1 regresses the mean of the two equivalents
     assert best["symmetric"] < 30 and best["l1"] > 1.5 * best["symmetric"], best  # both angles up to the flip
+    assert best["grid"] < 30, best  # the grid head's soft labels peak at both equivalents: it picks one
 
 
 def test_posterior_sample_draws_from_the_posterior_reproducibly():
@@ -204,7 +205,7 @@ def test_minibatches_cover_every_row_once_per_epoch_reproducibly():
 
 def test_published_heads_full_batch_and_bad_widths(tmp_path, capsys):
     run = _toy_run(tmp_path, n_train=16, n_val=8)
-    rc = cli.main(["train", "heads", "--run", str(run), "--recipe", "cpu", "--epochs", "3", "--batch-size", "0", "--rotation-hidden",
+    rc = cli.main(["train", "heads", str(run), "--recipe", "cpu", "--epochs", "3", "--batch-size", "0", "--rotation-hidden",
                    "128,64,32,16", "--translation-hidden", "128,64,32,16,8,4", "--quiet"])
     assert rc == 0
     cfg = json.loads((run / "heads" / "config.json").read_text())
@@ -213,5 +214,5 @@ def test_published_heads_full_batch_and_bad_widths(tmp_path, capsys):
     heads, _ = load_heads(run, device="cpu")
     assert heads.rotation.layers[0].out_features == 128 and len(heads.distance.layers) == 6
     capsys.readouterr()
-    assert cli.main(["train", "heads", "--run", str(run), "--recipe", "cpu", "--rotation-hidden", "512,x", "--quiet"]) == 2
+    assert cli.main(["train", "heads", str(run), "--recipe", "cpu", "--rotation-hidden", "512,x", "--quiet"]) == 2
     assert "rotation-hidden" in capsys.readouterr().err

@@ -6,6 +6,7 @@ prints one line and exits with code 2 before any work is done or anything is wri
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 from pathlib import Path
@@ -96,18 +97,37 @@ def _check_writable_parent(path: Path, flag: str) -> None:
         raise CvamInputError(path, flag, f"cannot write there: {anc} is not writable")
 
 
-def check_output_file(path: PathLike, flag: str, inputs: Iterable[PathLike | None] = ()) -> Path:
+def _refuse_input(path: Path, flag: str, inputs: Iterable[PathLike | None], what: str = "",
+                  shown: Path | None = None) -> None:
+    """A CvamInputError (naming ``shown``, default ``path``) if ``path`` is one of the ``inputs`` (files or
+    folders) or lies inside one."""
+    root = _inside(path, inputs)
+    if root is None:
+        return
+    if root == path.resolve():
+        raise CvamInputError(shown or path, flag, f"{what}is an input of this command; write outputs elsewhere")
+    raise CvamInputError(shown or path, flag, f"{what}is inside the input folder {root}; write outputs elsewhere")
+
+
+def check_output_file(path: PathLike, flag: str, inputs: Iterable[PathLike | None] = (),
+                      companions: Iterable[PathLike] = ()) -> Path:
     """Refuse, before any work, an output file that cannot be written: an existing folder, a parent that is
-    a file or not writable, or a path inside one of the ``inputs`` folders (never write into a dataset)."""
+    a file or not writable, or a path equal to one of the ``inputs`` (files or folders: the dataset, the run's
+    own files, the store, the detections, targets or results the command reads) or inside one. Each of the
+    ``companions`` (the files written beside it, e.g. the ``.json`` of an ``.onnx``) is held to the same rule."""
     path = Path(path)
+    inputs = [p for p in inputs if p is not None]
     if path.is_dir():
         raise CvamInputError(path, flag, "is a folder, expected a file path")
     if path.exists() and not os.access(path, os.W_OK):
         raise CvamInputError(path, flag, "exists and is not writable")
     _check_writable_parent(path, flag)
-    root = _inside(path, inputs)
-    if root is not None:
-        raise CvamInputError(path, flag, f"is inside the input folder {root}; write outputs elsewhere")
+    _refuse_input(path, flag, inputs)
+    for other in companions:
+        other = Path(other)
+        if other.is_dir():
+            raise CvamInputError(path, flag, f"its companion file {other} would replace a folder")
+        _refuse_input(other, flag, inputs, f"writes {other} beside it, which ", shown=path)
     return path
 
 
@@ -126,6 +146,55 @@ def check_output_dir(path: PathLike, flag: str, inputs: Iterable[PathLike | None
     if root is not None:
         raise CvamInputError(path, flag, f"is inside the input folder {root}; write outputs elsewhere")
     return path
+
+
+RUN_OUTPUT_FOLDERS = ("results", "eval", "report", "vis")
+"""Folders of a run that commands write their outputs into (never inputs of a later command)."""
+
+
+def run_inputs(run_dir: PathLike | None, with_export: bool = True) -> list[Path]:
+    """What a run folder holds as inputs of the commands that read it, for the output guard: its
+    ``config.json``, ``cvae/``, ``latents/``, every heads folder (a folder with a ``config.json`` or
+    ``model.safetensors``), ``export/`` (unless ``with_export`` is False: ``cvampose export`` writes there),
+    the crop store its ``config.json`` names and the dataset folders that store was cut from. Not the output
+    folders (``results/``, ``eval/``, ``report/``, ``vis/``). Unreadable parts are skipped (their reader
+    reports them)."""
+    if run_dir is None:
+        return []
+    run = Path(run_dir)
+    out = [run / "config.json", run / "cvae", run / "latents"]
+    if with_export:
+        out.append(run / "export")
+    with contextlib.suppress(OSError):
+        out += [d for d in run.iterdir() if d.is_dir() and d.name not in RUN_OUTPUT_FOLDERS + ("export",)
+                and ((d / "config.json").is_file() or (d / "model.safetensors").is_file())]
+    from cvampose.fileio import read_json
+
+    try:
+        store = read_json(run / "config.json").get("store")
+    except (CvamInputError, OSError):
+        store = None
+    if isinstance(store, str) and store:
+        out += store_inputs(store)
+    return out
+
+
+def store_inputs(store_dir: PathLike | None) -> list[Path]:
+    """A crop store folder and the dataset folders its split manifests name (``source.dataset``)."""
+    if store_dir is None:
+        return []
+    from cvampose.fileio import read_json
+
+    store = Path(store_dir)
+    out = [store]
+    for split in ("train", "val", "test"):
+        try:
+            source = read_json(store / split / "manifest.json").get("source")
+        except (CvamInputError, OSError):
+            continue
+        if isinstance(source, dict) and isinstance(source.get("dataset"), str) and source["dataset"]:
+            out.append(Path(source["dataset"]))
+    return out
 
 
 def check_input_file(path: PathLike, flag: str | None, what: str = "file") -> Path:
@@ -170,10 +239,13 @@ def integer(value: Any, flag: str, *, low: int | None = None, allow_none: bool =
         raise CvamInputError(None, flag, f"must be >= {low}, got {value}")
 
 
-def device_name(value: Any, flag: str = "--device") -> None:
-    """Refuse a device that is not ``cpu``, ``cuda`` or ``cuda:N`` (None = automatic)."""
-    if value is None:
-        return
-    ok = isinstance(value, str) and (value in ("cpu", "cuda") or (value.startswith("cuda:") and value[5:].isdigit()))
-    if not ok:
-        raise CvamInputError(None, flag, f"must be cpu, cuda or cuda:N, got {value!r}")
+def heads_name(value: Any, flag: str = "--heads") -> str:
+    """The name of a heads folder inside a run (``--heads NAME`` of the writer and of every reader): a plain
+    folder name, not one of the run's own folders; else a CvamInputError naming ``flag``."""
+    import re
+
+    if not isinstance(value, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", value) \
+            or value in ("cvae", "latents", "export", "results", "eval", "report"):
+        raise CvamInputError(None, flag, "must be a plain folder name other than cvae, latents, export, results, "
+                             f"eval and report, got {value!r}")
+    return value

@@ -20,6 +20,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 import torch
 
+from cvampose.devices import resolve_device
 from cvampose.errors import CvamInputError
 from cvampose.fileio import read_json
 
@@ -48,12 +49,6 @@ def pinhole_translation(centre: np.ndarray, tz: np.ndarray, K: np.ndarray) -> np
     return np.stack([tx, ty, tz], axis=1)
 
 
-def _default_device(device: str | torch.device | None) -> torch.device:
-    if device is None:
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(device)
-
-
 class Predictor:
     """Poses from crops: a run's CVAE (encoder) + pose heads (or the LUT baseline) on one device.
 
@@ -77,7 +72,7 @@ class Predictor:
             raise ValueError(f"method must be 'cvam' or 'lut', not {method!r}")
         if onnx_session is not None and method != "cvam":
             raise ValueError("an ONNX session replaces the encoder and the heads: method must be 'cvam'")
-        self.device = _default_device(device)
+        self.device = resolve_device(device)
         self.cvae = cvae.to(self.device).eval()
         self.heads = heads.to(self.device).eval() if heads is not None else None
         self.coding = coding
@@ -109,12 +104,17 @@ class Predictor:
     ) -> "Predictor":
         """Load ``RUN/config.json``, the best CVAE and ``RUN/<heads>/`` (or, for ``method="lut"``, the LUT).
 
+        ``device``: ``cpu``, ``cuda``, ``cuda:N`` or None (cuda if available), as the CLI's ``--device``
+        (:func:`cvampose.devices.resolve_device`: another value, or CUDA that is not there, is a
+        CvamInputError).
+
         ``backend="onnx"`` (CPU, ``method="cvam"`` only) runs :func:`cvampose.export.ensure_export`'s graph:
         ``onnx_path`` if given (it must have been exported from this run's current weights), else
         ``RUN/export/<heads>.onnx``, exported there when missing or made from other weights.
         """
         from cvampose.train.checkpoint import check_run_values, load_cvae
 
+        dev = resolve_device(device)  # cpu, cuda, cuda:N or None; anything else: one CvamInputError line
         run_dir = Path(run_dir)
         cfg_path = run_dir / "config.json"
         if not cfg_path.is_file():
@@ -124,7 +124,10 @@ class Predictor:
             run_config_value(cfg, "objects", cfg_path),
             run_config_value(cfg, "crop_size", cfg_path),
             run_config_value(cfg, "border", cfg_path, default="pad"), cfg_path)
-        dev = _default_device(device)
+        if method == "cvam":
+            from cvampose.checks import heads_name
+
+            heads_name(heads)
         session = _onnx_session(run_dir, heads, method, dev, backend, onnx_path)
         cvae = load_cvae(run_dir, device=dev)
         head_module, coding, lut = None, None, None
@@ -194,7 +197,7 @@ class Predictor:
         return R, t
 
     # ------------------------------------------------------------------ prediction
-    def predict(self, rgb: np.ndarray, detections: Iterable[dict], K: np.ndarray) -> list[dict]:
+    def predict(self, rgb: np.ndarray, detections: Iterable[dict], K: np.ndarray, hypotheses: int = 0) -> list[dict]:
         """Poses for one image: rgb H×W×3 uint8, detections [{obj_id, bbox [x,y,w,h], score}], K 3×3.
 
         Returns [{obj_id, score, R (3,3), t (3,) mm, bbox (4,)}] in input order; unknown objects and boxes
@@ -202,7 +205,14 @@ class Predictor:
         ``warnings.warn``. A detection of the wrong type (not a dict, a non-integer obj_id, a bbox that is not
         4 numbers, a score that is not a finite number), a bad K or a non-finite network output is a
         :class:`CvamInputError` naming ``detections[i].field``.
+
+        ``hypotheses=K`` (K ≥ 1, regression heads on the torch backend) adds to every pose
+        ``"hypotheses"``: the K most likely rotations of the rotation head, most likely first, as
+        ``[{R, t, probability}]`` (t is the one translation of the centre and distance heads); a grid head
+        gives its K most massive modes, a hypotheses head its K hypotheses by confidence, a plain regression
+        head its one rotation at probability 1.
         """
+        self._check_hypotheses(hypotheses)
         from cvampose.data.crop import CropError, crop_and_resize
 
         rgb = np.asarray(rgb)
@@ -233,6 +243,7 @@ class Predictor:
         labels_a = np.asarray(labels, np.int64)
         obj_ids = np.asarray([d["obj_id"] for d in kept], np.int64)
         boxes = np.stack([d["bbox"] for d in kept])
+        hyps = None
         if self.onnx is not None:
             R, _, t = self.onnx.poses(np.stack(crops), labels_a, boxes, K)
         else:
@@ -240,6 +251,7 @@ class Predictor:
                 x = self._to_input(np.stack(crops))
                 mu, _ = self.cvae.encode(x, self._labels_onehot(labels_a))
                 R, t = self._poses_from_codes(mu.float(), labels_a, obj_ids, boxes, K, (rgb.shape[1], rgb.shape[0]))
+                hyps = self._hypotheses_from_codes(mu.float(), labels_a, boxes, K, t, hypotheses) if hypotheses else None
         out = []
         for j, d in enumerate(kept):
             i = d.pop("index")
@@ -248,7 +260,33 @@ class Predictor:
                                      f"{d['obj_id']} at box {d['bbox'].tolist()}: the run's weights or head coding "
                                      "are broken")
             out.append({**d, "R": np.asarray(R[j], np.float64), "t": np.asarray(t[j], np.float64)})
+            if hyps is not None:
+                out[-1]["hypotheses"] = hyps[j]
         return out
+
+    def _check_hypotheses(self, hypotheses: int) -> None:
+        """CvamInputError for a hypotheses count this Predictor cannot give (before any work)."""
+        from cvampose.checks import integer
+
+        integer(hypotheses, "hypotheses", low=0)
+        if hypotheses and (self.method != "cvam" or self.onnx is not None):
+            raise CvamInputError(None, "hypotheses", "pose hypotheses come from the rotation head: use the cvam "
+                                 "method on the torch backend")
+
+    def _hypotheses_from_codes(self, mu: torch.Tensor, labels: np.ndarray, bbox: np.ndarray, K: np.ndarray,
+                               t: np.ndarray, k: int) -> list[list[dict]]:
+        """Per row the ``k`` most likely rotations of the rotation head, decoded to R_m2c like the chosen one."""
+        p = next(self.heads.parameters())
+        raw = self.heads.rotation(mu.to(p.dtype), self._labels_onehot(labels).to(p.dtype))
+        R_k, prob = self.heads.rotation.hypotheses(raw, k)
+        R_k, prob = R_k.double().cpu().numpy(), prob.double().cpu().numpy()
+        n = len(labels)
+        bbox_k = np.repeat(np.asarray(bbox, np.float64).reshape(n, 1, 4), k, axis=1).reshape(-1, 4)
+        K_k = np.broadcast_to(np.asarray(K, np.float64), (n, 3, 3)) if np.ndim(K) == 2 else np.asarray(K)
+        K_k = np.repeat(K_k[:, None], k, axis=1).reshape(-1, 3, 3)
+        R_cam = np.asarray(self.coding.decode_rotation(R_k.reshape(-1, 3, 3), bbox_k, K_k)).reshape(n, k, 3, 3)
+        return [[{"R": R_cam[i, j], "t": np.asarray(t[i], np.float64), "probability": float(prob[i, j])}
+                 for j in range(k)] for i in range(n)]
 
     def predict_many(
         self,
@@ -256,13 +294,20 @@ class Predictor:
         detections: Sequence[Any],
         progress: bool = True,
         score_min: float | None = None,
+        hypotheses: int = 0,
+        hypotheses_out: list | None = None,
     ) -> list:
         """Poses for a whole split: ``dataset`` a BopDataset, ``detections`` a list of Detection records.
 
         Per image: every detection whose obj_id is one of the run's objects (and score ≥ ``score_min``),
         sorted by decreasing score. Returns PoseEstimate records; ``time`` = wall seconds spent on that
         image (reading it, cropping, the networks, decoding; not the detector's time), the same for all rows.
+        With ``hypotheses=K``, ``hypotheses_out`` (a list) receives per estimate, in the same order, its K
+        hypotheses as :meth:`predict` gives them.
         """
+        self._check_hypotheses(hypotheses)
+        if hypotheses and hypotheses_out is None:
+            raise ValueError("hypotheses: pass a list as hypotheses_out to receive them")
         from tqdm import tqdm
 
         from cvampose.bop.images import check_image_size, read_rgb
@@ -288,13 +333,16 @@ class Predictor:
             rgb = read_rgb(rgb_path)
             check_image_size(rgb, dataset.camera.width, dataset.camera.height, rgb_path)
             K = dataset.annotations(*key).camera.K
-            poses = self.predict(rgb, [{"obj_id": d.obj_id, "bbox": d.bbox_xywh, "score": d.score} for d in dets], K)
+            poses = self.predict(rgb, [{"obj_id": d.obj_id, "bbox": d.bbox_xywh, "score": d.score} for d in dets], K,
+                                 hypotheses=hypotheses)
             if self.device.type == "cuda":
                 torch.cuda.synchronize(self.device)
             elapsed = time.perf_counter() - t0
             for p in poses:
                 estimates.append(PoseEstimate(scene_id=key[0], im_id=key[1], obj_id=p["obj_id"], score=p["score"],
                                               R_m2c=p["R"], t_m2c=p["t"], time=elapsed))
+                if hypotheses:
+                    hypotheses_out.append(p["hypotheses"])
         return estimates
 
 
@@ -353,21 +401,7 @@ def _load_heads(run_dir: Path, heads: str, device: torch.device):
 
 
 def _run_heads(heads, coding, mu: torch.Tensor, y: torch.Tensor, bbox: np.ndarray, K: np.ndarray):
-    """Heads forward + the coding's decoding → R (B,3,3), centre (B,2) px, t (B,3) mm (float64 numpy).
+    """Heads forward + the coding's decoding → R (B,3,3), centre (B,2) px, t (B,3) mm (float64 numpy)."""
+    from cvampose.models.heads import heads_poses
 
-    Features are coded in float64 (numpy) and fed as the heads' dtype; outputs are decoded in float64, so
-    T_x = (c_x − p_x) T_z / f_x holds to float64 precision.
-    """
-    from cvampose.models.rotation import rot6d_to_rotmat
-
-    bbox = np.asarray(bbox, np.float64).reshape(-1, 4)
-    K = np.asarray(K, np.float64)
-    feat, dfeat = coding.encode_inputs(bbox, K)
-    p = next(heads.parameters())
-    feat_t = torch.as_tensor(np.asarray(feat), dtype=p.dtype, device=p.device)
-    dfeat_t = torch.as_tensor(np.asarray(dfeat), dtype=p.dtype, device=p.device)
-    out = heads.predict(mu.to(p.dtype), feat_t, y.to(p.dtype), dfeat_t)
-    R = coding.decode_rotation(rot6d_to_rotmat(out["r6"].double()).cpu().numpy(), bbox, K)
-    centre, t = coding.decode_outputs(bbox, K, out["centre"].double().cpu().numpy(),
-                                      out["dist"].double().cpu().numpy())
-    return R, np.asarray(centre, np.float64), np.asarray(t, np.float64)
+    return heads_poses(heads, coding, mu, y, bbox, K)

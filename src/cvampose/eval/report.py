@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 from pathlib import Path
 from typing import Any
 
@@ -134,7 +135,7 @@ def build_report(
         raise CvamInputError(run, None, "run folder not found")
     out = Path(out_dir) if out_dir is not None else run / "report"
     if dataset is not None and not Path(dataset).is_dir():
-        raise CvamInputError(dataset, "--dataset", "no such dataset folder")
+        raise CvamInputError(dataset, "DATASET", "no such dataset folder")
     from cvampose.checks import check_output_dir
 
     check_output_dir(out, "--out", inputs=(dataset,))
@@ -156,6 +157,7 @@ def build_report(
         ds = _section(page, f"dataset `{ds_root}`", BopDataset, ds_root, split, dataset_name)
     summary["dataset"] = str(ds_root) if ds_root else None
 
+    _val_section(page, run, summary)
     evals = _accuracy_section(page, run, summary)
     records, estimates = _read_records(page, run, ds_root, ds, evals, summary, progress)
     _mae_section(page, records, evals, out, summary)
@@ -180,6 +182,32 @@ def build_report(
     write_text(md, "\n".join(page.lines) + "\n")
     write_json(out / "summary.json", summary)
     return md
+
+
+def _val_section(page: _Page, run: Path, summary: dict, heads: str = "heads") -> None:
+    """The heads' validation score of the test's kind (AR_MSSD, AR_MSPD on the val crops, heads vs LUT,
+    written by ``train heads``) beside the mean errors the heads were selected on."""
+    cfg, err = _read_json(run / heads / "config.json")
+    page.add("## Validation (val crops, before any test figure)", "")
+    if cfg is None:
+        page.miss(f"heads config `{run / heads / 'config.json'}` ({err})")
+        return
+    score, results = cfg.get("val_score", {}), cfg.get("results", {})
+    kind = cfg.get("heads", {}).get("rotation_head", "regress")
+    if "cvam" in score:
+        page.add("| method | AR_MSSD | AR_MSPD | mean |", "| --- | --- | --- | --- |")
+        for m in ("cvam", "lut"):
+            r = score[m]
+            page.add(f"| {METHODS[m]} | {_fmt(r['AR_MSSD'])} | {_fmt(r['AR_MSPD'])} | {_fmt(r['AR_MSSD_MSPD'])} |")
+        page.add("", f"{score['cvam'].get('crops', '?')} val crops, one estimate each, BOP19 thresholds; "
+                 f"rotation head: `{kind}`.", "")
+    else:
+        page.add(score.get("note", "no val score in the heads config (trained before it existed)"), "")
+    errs = {k: v for name in ("rotation", "centre", "distance") for k, v in results.get(name, {}).items()
+            if k.startswith("val_") and k != "val_loss"}
+    if errs:
+        page.add("Mean val errors of the heads: " + ", ".join(f"{k[4:]} {_fmt(v, 2)}" for k, v in errs.items()), "")
+    summary["val_score"] = score
 
 
 def _accuracy_section(page: _Page, run: Path, summary: dict) -> dict[str, dict]:
@@ -225,7 +253,7 @@ def _read_records(page: _Page, run: Path, ds_root, ds, evals: dict, summary: dic
     csvs: dict[str, Path] = {}
     estimates: dict[str, list] = {}
     for m in METHODS:
-        csv = _find_csv(run, m, ds_root.resolve().name if ds_root else None)
+        csv = _find_csv(run, m, ds.name if ds is not None else Path(os.path.abspath(ds_root)).name if ds_root else None)
         if csv is None:
             continue
         csvs[m] = csv

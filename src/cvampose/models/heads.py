@@ -16,6 +16,8 @@ import torch
 from torch import Tensor, nn
 
 _ACTIVATIONS = {"silu": nn.SiLU, "relu": nn.ReLU, "gelu": nn.GELU, "tanh": nn.Tanh}
+ROTATION_HEADS = ("regress", "grid", "hypotheses")
+GRID_NEIGHBOURS = 12  # cells averaged with the arg-max cell when a grid prediction is refined
 
 
 @dataclass
@@ -38,6 +40,13 @@ class HeadsConfig:
     """Number of bbox features fed to the centre head (4: box position and size)."""
     distance_in: int = 2
     """Number of bbox features fed to the distance head (2: box size)."""
+    rotation_head: str = "regress"
+    """regress: 6D regression (published); grid: classification over a rotation grid; hypotheses: K 6D
+    hypotheses with confidences (relaxed winner-takes-all)."""
+    rotation_cells: int = 4096
+    """Cells of the rotation grid (``rotation_head="grid"``, :mod:`cvampose.models.rotation_grid`)."""
+    rotation_hypotheses: int = 6
+    """K, hypotheses of ``rotation_head="hypotheses"``."""
 
     def __post_init__(self) -> None:
         self.rotation_hidden = tuple(int(w) for w in self.rotation_hidden)
@@ -50,6 +59,11 @@ class HeadsConfig:
         for name in ("centre_in", "distance_in"):
             if int(getattr(self, name)) < 0:
                 raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")
+        if self.rotation_head not in ROTATION_HEADS:
+            raise ValueError(f"rotation_head: must be one of {', '.join(ROTATION_HEADS)}, got {self.rotation_head!r}")
+        for name, low in (("rotation_cells", 2), ("rotation_hypotheses", 1)):
+            if int(getattr(self, name)) < low:
+                raise ValueError(f"{name}: must be >= {low}, got {getattr(self, name)}")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (tuples become lists)."""
@@ -89,8 +103,69 @@ class ConditionedMLP(nn.Module):
 
 
 class _RotationHead(ConditionedMLP):
+    """[mu, y] → the rotation head's raw output: 6D (regress), one logit per grid cell (grid), or K 6D
+    hypotheses then K confidence logits (hypotheses). :meth:`r6` turns it into the one chosen rotation,
+    :meth:`hypotheses` into the K most likely with probabilities."""
+
+    def __init__(self, in_dim: int, cond_dim: int, hidden: Sequence[int], activation: str, kind: str = "regress",
+                 cells: int = 4096, hypotheses: int = 6):
+        out_dim = {"regress": 6, "grid": int(cells), "hypotheses": 7 * int(hypotheses)}[kind]
+        super().__init__(in_dim, cond_dim, hidden, out_dim, activation)
+        self.kind, self.num_hypotheses = kind, int(hypotheses)
+        if kind == "grid":
+            from cvampose.models.rotation_grid import grid_neighbours, mean_neighbour_deg, super_fibonacci_quaternions
+
+            quats = super_fibonacci_quaternions(int(cells))
+            self.register_buffer("grid_quats", quats.float(), persistent=False)
+            self.register_buffer("grid_neighbours", grid_neighbours(quats, GRID_NEIGHBOURS), persistent=False)
+            self.grid_resolution_deg = mean_neighbour_deg(quats)
+
     def forward(self, mu: Tensor, y: Tensor | None = None) -> Tensor:  # type: ignore[override]
         return super().forward(mu, y if self.use_labels else None)
+
+    def split_hypotheses(self, raw: Tensor) -> tuple[Tensor, Tensor]:
+        """(B, 7K) → (6D hypotheses (B, K, 6), confidence logits (B, K))."""
+        k = self.num_hypotheses
+        return raw[:, :6 * k].reshape(-1, k, 6), raw[:, 6 * k:]
+
+    def r6(self, raw: Tensor) -> Tensor:
+        """(B, 6): the 6D code of the one rotation the head chooses."""
+        from cvampose.models.rotation import rotmat_to_rot6d
+        from cvampose.models.rotation_grid import quaternion_to_rotmat, refine_argmax
+
+        if self.kind == "regress":
+            return raw
+        if self.kind == "grid":
+            return rotmat_to_rot6d(quaternion_to_rotmat(refine_argmax(raw.float(), self.grid_quats, self.grid_neighbours)))
+        hyps, conf = self.split_hypotheses(raw)
+        return hyps[torch.arange(len(raw), device=raw.device), conf.argmax(dim=1)]
+
+    def hypotheses(self, raw: Tensor, k: int) -> tuple[Tensor, Tensor]:
+        """The ``k`` most likely rotations: (R (B, k, 3, 3), probability (B, k)), most likely first.
+        A regression head has one, with probability 1 (k > 1 repeats it at probability 0)."""
+        from cvampose.models.rotation import rot6d_to_rotmat
+        from cvampose.models.rotation_grid import quaternion_to_rotmat, top_modes
+
+        k = int(k)
+        if self.kind == "regress":
+            R = rot6d_to_rotmat(raw.float())[:, None].expand(-1, k, 3, 3)
+            p = torch.zeros(len(raw), k, device=raw.device)
+            p[:, 0] = 1.0
+            return R, p
+        if self.kind == "grid":
+            import math
+
+            radius = math.radians(2.5 * self.grid_resolution_deg)
+            q, p = top_modes(raw.float(), self.grid_quats, self.grid_neighbours, k, radius)
+            return quaternion_to_rotmat(q), p
+        hyps, conf = self.split_hypotheses(raw.float())
+        p, order = torch.softmax(conf, dim=1).sort(dim=1, descending=True)
+        R = rot6d_to_rotmat(hyps.gather(1, order[..., None].expand(-1, -1, 6)))
+        if k > R.shape[1]:  # fewer hypotheses than asked: repeat the last at probability 0
+            pad = k - R.shape[1]
+            R = torch.cat((R, R[:, -1:].expand(-1, pad, 3, 3)), dim=1)
+            p = torch.cat((p, torch.zeros(len(p), pad, device=p.device)), dim=1)
+        return R[:, :k], p[:, :k]
 
 
 class _TranslationHead(ConditionedMLP):
@@ -109,7 +184,8 @@ class PoseHeads(nn.Module):
         self.config = dataclasses.replace(config)
         c = self.config
         L = c.num_labels if c.use_labels else 0
-        self.rotation = _RotationHead(c.latent_dim, L, c.rotation_hidden, 6, c.activation)
+        self.rotation = _RotationHead(c.latent_dim, L, c.rotation_hidden, c.activation, c.rotation_head,
+                                      c.rotation_cells, c.rotation_hypotheses)
         self.centre = _TranslationHead(c.latent_dim, c.centre_in + L, c.translation_hidden, 2, c.activation)
         self.distance = _TranslationHead(c.latent_dim, c.distance_in + L, c.translation_hidden, 1, c.activation)
         for head in (self.rotation, self.centre, self.distance):
@@ -126,7 +202,7 @@ class PoseHeads(nn.Module):
         if distance_feat is None:
             distance_feat = bbox_feat[..., bbox_feat.shape[-1] - self.config.distance_in:]
         return {
-            "r6": self.rotation(mu, y),
+            "r6": self.rotation.r6(self.rotation(mu, y)),
             "centre": self.centre(mu, bbox_feat, y),
             "dist": self.distance(mu, distance_feat, y),
         }
@@ -135,3 +211,26 @@ class PoseHeads(nn.Module):
                 ) -> dict[str, Tensor]:
         """Same as :meth:`predict` (so DDP / hooks see a normal forward)."""
         return self.predict(mu, bbox_feat, y, distance_feat)
+
+
+def heads_poses(heads: PoseHeads, coding: Any, mu: Tensor, y: Tensor, bbox: Any, K: Any):
+    """The heads' poses of a batch of codes: R (B,3,3), projected centre (B,2) px, t (B,3) mm, float64 numpy.
+
+    ``coding`` is the run's :class:`cvampose.models.coding.HeadCoding`; ``bbox`` (B,4) xywh px, ``K`` (3,3)
+    or (B,3,3). Features are coded in float64 and fed as the heads' dtype; outputs are decoded in float64,
+    so T_x = (c_x − p_x) T_z / f_x holds to float64 precision.
+    """
+    import numpy as np
+
+    from cvampose.models.rotation import rot6d_to_rotmat
+
+    bbox = np.asarray(bbox, np.float64).reshape(-1, 4)
+    K = np.asarray(K, np.float64)
+    feat, dfeat = coding.encode_inputs(bbox, K)
+    p = next(heads.parameters())
+    feat_t = torch.as_tensor(np.asarray(feat), dtype=p.dtype, device=p.device)
+    dfeat_t = torch.as_tensor(np.asarray(dfeat), dtype=p.dtype, device=p.device)
+    out = heads.predict(mu.to(p.dtype), feat_t, y.to(p.dtype), dfeat_t)
+    R = coding.decode_rotation(rot6d_to_rotmat(out["r6"].double()).cpu().numpy(), bbox, K)
+    centre, t = coding.decode_outputs(bbox, K, out["centre"].double().cpu().numpy(), out["dist"].double().cpu().numpy())
+    return R, np.asarray(centre, np.float64), np.asarray(t, np.float64)

@@ -1,14 +1,15 @@
 # The command line's default recipe, and what `cvampose demo` uses: the compact preset on 2 CPU cores in
-# about 20 minutes. Every value below was chosen on the validation split of the synthetic dataset (README,
-# "Demo diagnosis"), never on test targets.
+# about 20 minutes. Every value below was chosen on the validation split of the synthetic dataset
+# (docs/design.md, docs/experiments/), never on test targets.
 # Bump `version` when a value changes: run folders record the recipe's name and version.
 name: cpu
-version: 1
+version: 2
 description: >
   The demo's settings for a CPU budget: 64 px padded crops with pixel-aligned (crop) targets, the compact
   preset for 3 epochs (bf16 where native), lr 1e-3, the plain reconstruction sum, gradient clipping at
-  1000 and the ELBO as validation loss; 4x wider heads on shuffled minibatches of 1024 for 80 epochs, rotation
-  about the viewing ray with the symmetric loss, trained on posterior draws, normalized coding.
+  1000 and the ELBO as validation loss; 4x wider heads on shuffled minibatches of 1024 for 30 epochs, the
+  rotation as a classification over a 4,096-cell grid about the viewing ray (soft labels up to symmetry,
+  validated on the rotation recall), trained on posterior draws, normalized coding.
 preprocess:
   size: 64                 # the compact preset's input
   border: pad              # keeps the aspect of truncated objects (and is what crop targets align with)
@@ -16,7 +17,7 @@ preprocess:
   target_view: crop        # val: same-object nearest-neighbour rotation error 62° vs 71° (centred targets)
 train_cvae:
   preset: compact
-  epochs: 3                # ~210 s each (32k crops, fp32, 2 Skylake cores): the demo stays near 20 minutes
+  epochs: 3                # the demo's sizes scale the images, not the epochs (cvampose demo --help)
   lr: 0.001                # lr 1e-4 with the bootstrapped loss is tuned for ~1000 GPU epochs
   bootstrap: 1.0           # the plain sum reached a lower val loss within the budget
   val_criterion: elbo      # the demo's figures were measured with recon + 0.1 KL as the val loss
@@ -25,7 +26,7 @@ train_cvae:
   grad_clip: 1000.0        # ~3x the typical late norm; one run without it blew up at epoch 19
   pose_weight: 0.0         # on val, W=100 did not beat the two-stage code (rotation 66.0 vs 65.0 deg)
 train_heads:
-  epochs: 80               # minibatches of 1024 on 32k crops
+  epochs: 30               # with the grid head: val AR_MSSD/MSPD 0.196 vs 0.199 at 80 epochs, 2.7x cheaper
   batch_size: 1024
   rotation_hidden: 512,256,128,64
   translation_hidden: 512,256,128,64,32,16
@@ -33,3 +34,4 @@ train_heads:
   rotation_loss: symmetric
   rotation_frame: allocentric
   latent_sampling: posterior
+  rotation_head: grid      # val AR_MSSD 0.114 / AR_MSPD 0.301 (sigma 20) vs L1 regression 0.088 / 0.234, LUT 0.085 / 0.254

@@ -19,9 +19,9 @@ from cvampose.settings import setting
 # fires (its cap: 1000 epochs); the cap only bounds the wall time of the smaller presets.
 DEFAULT_CVAE_EPOCHS = {"paper": 1000, "compact": 30, "smoke": 3}
 CVAE_PRESETS = ("paper", "compact", "smoke")
-DEVICES = ("cpu", "cuda")
 LR_SCHEDULES = ("plateau", "cosine")
 VAL_CRITERIA = ("recon", "elbo")
+ROTATION_HEADS = ("regress", "grid", "hypotheses")  # as cvampose.models.heads.ROTATION_HEADS (no torch here)
 
 
 def _cuda_available() -> bool:
@@ -34,8 +34,6 @@ def _cuda_available() -> bool:
 class CvaeTrainSettings:
     """Everything ``cvampose train cvae`` uses."""
 
-    store: str = setting("", "crop store root (with train/ and val/, optionally test/)", metavar="STORE")
-    out: str = setting("", "run folder to write", metavar="RUN")
     preset: str = setting("paper", "CVAE preset (paper: the published network, 128 px; compact: 64 px)",
                           choices=CVAE_PRESETS)
     epochs: int | None = setting(None, "epoch cap (none: the preset's, paper 1000, compact 30, smoke 3)")
@@ -43,16 +41,15 @@ class CvaeTrainSettings:
     latent_dim: int | None = setting(None, "latent size n (none: the preset's, 256)")
     label_embedding: str | None = setting(None, "layerwise (published) or input (original CVAE); none: the "
                                           "preset's", choices=("layerwise", "input"))
-    device: str | None = setting(None, "compute device (none: cuda if available)", choices=DEVICES)
     batch_size: int = setting(128, "global batch size (split over the processes under torchrun)")
     lr: float = setting(1e-4, "learning rate (AdamW)")
-    workers: int = setting(0, "DataLoader worker processes")
     bf16: bool | None = setting(False, "bfloat16 autocast (none: where the device has it natively, AMX or "
                                 "AVX512_BF16 CPUs and bf16 GPUs; emulated bf16 is slower than fp32)")
-    augment: bool = setting(False, "augment the training inputs (cvampose.data.augment; the published code has none)")
-    resume: bool = setting(False, "continue the run in --out after a kill")
+    augment: bool = setting(False, "augment the training inputs (cvampose.data.augment; the published code has none)",
+                            lost="val rotation 56.5° vs 56.8° without, test AR 0.227 vs 0.231")
     lr_schedule: str = setting("plateau", "plateau: ReduceLROnPlateau on the val loss (published); cosine: "
-                               "half-cosine decay to --min-lr at the --epochs cap", choices=LR_SCHEDULES)
+                               "half-cosine decay to --min-lr at the --epochs cap", choices=LR_SCHEDULES,
+                               lost="cosine: val recon 495 vs 486 with plateau at epoch 20")
     patience: int = setting(50, "ReduceLROnPlateau patience in epochs (factor 0.2)")
     early_stop: int = setting(50, "stop after this many epochs without improvement once lr is at --min-lr")
     min_lr: float = setting(1e-6, "minimum learning rate")
@@ -62,29 +59,27 @@ class CvaeTrainSettings:
     grad_clip: float | None = setting(None, "clip the global gradient norm to NORM (none: off, as published)",
                                       metavar="NORM")
     pose_weight: float = setting(0.0, "train small pose heads on mu with the CVAE and add W x their L1 loss "
-                                 "(0: the published two-stage method)", metavar="W")
+                                 "(0: the published two-stage method)", metavar="W",
+                                 lost="W=100: val rotation 66.0° vs 65.0° with W=0")
     jitter_shift: float = setting(0.0, "move each training box's centre by N(0, S x its side) (needs a store made "
                                   "with preprocess --context); match S to the detector's box error", metavar="S")
     jitter_scale: float = setting(0.0, "scale each training box's sides by exp(N(0, S)) (needs --context crops)",
                                   metavar="S")
     seed: int = setting(0, "random seed")
-    threads: int | None = setting(None, "torch CPU threads (none: every available core; with the passive OpenMP "
-                                  "waits the CLI sets, also the fastest beside a busy process)")
-    quiet: bool = setting(False, "no progress bars or epoch lines")
 
     def resolved_epochs(self) -> int:
         """The epoch cap: ``epochs``, or the preset's default cap."""
         return int(self.epochs if self.epochs is not None else DEFAULT_CVAE_EPOCHS.get(self.preset, 30))
 
     def resolved_bf16(self, device_type: str | None = None) -> bool:
-        """``bf16``, or for none whether ``device_type`` (default: the setting's device, else cuda if
-        available) runs bf16 natively (:func:`cvampose.hardware.native_bf16`)."""
+        """``bf16``, or for none whether ``device_type`` (default: cuda if available, else cpu) runs bf16
+        natively (:func:`cvampose.hardware.native_bf16`)."""
         if self.bf16 is not None:
             return bool(self.bf16)
         from cvampose.hardware import native_bf16
 
         if device_type is None:
-            device_type = self.device or ("cuda" if _cuda_available() else "cpu")
+            device_type = "cuda" if _cuda_available() else "cpu"
         return native_bf16(device_type)
 
     def resolved(self) -> "CvaeTrainSettings":
@@ -96,9 +91,9 @@ class CvaeTrainSettings:
         """Refuse, before anything is written, a setting outside its range (CvamInputError naming the flag)."""
         from cvampose import checks
 
-        for name, low in (("epochs", 1), ("latent_dim", 1), ("threads", 1)):
+        for name, low in (("epochs", 1), ("latent_dim", 1)):
             checks.integer(getattr(self, name), _flag(name), low=low, allow_none=True)
-        for name, low in (("batch_size", 1), ("workers", 0), ("patience", 0), ("early_stop", 1), ("seed", 0)):
+        for name, low in (("batch_size", 1), ("patience", 0), ("early_stop", 1), ("seed", 0)):
             checks.integer(getattr(self, name), _flag(name), low=low)
         checks.finite_number(self.lr, "--lr", low=0, low_open=True)
         checks.finite_number(self.min_lr, "--min-lr", low=0)
@@ -108,7 +103,6 @@ class CvaeTrainSettings:
         checks.finite_number(self.pose_weight, "--pose-weight", low=0)
         checks.finite_number(self.jitter_shift, "--jitter-shift", low=0)
         checks.finite_number(self.jitter_scale, "--jitter-scale", low=0)
-        checks.device_name(self.device)
         _choice(self.preset, "--preset", CVAE_PRESETS)
         _choice(self.lr_schedule, "--lr-schedule", LR_SCHEDULES)
         _choice(self.val_criterion, "--val-criterion", VAL_CRITERIA)
@@ -120,9 +114,9 @@ class CvaeTrainSettings:
 class HeadsTrainSettings:
     """Everything ``cvampose train heads`` uses (the published heads trained full batch by default)."""
 
-    run: str = setting("", "run folder written by `cvampose train cvae`", metavar="RUN")
     labels: bool = setting(True, "the one-hot label at the input of every head layer (--no-labels: the ablation)")
     epochs: int = setting(100000, "epoch cap per head (published: 100000, the stop rule ends training)")
+    translation_epochs: int | None = setting(None, "epoch cap of the centre and distance heads (none: --epochs)")
     batch_size: int = setting(0, "rows per step; 0 = the whole training set in one step (published)")
     rotation_hidden: str = setting("128,64,32,16", "hidden widths of the rotation head (published 128,64,32,16)",
                                    metavar="W,W,...")
@@ -136,8 +130,13 @@ class HeadsTrainSettings:
                                   "to the viewing ray through the box centre", choices=("camera", "allocentric"))
     latent_sampling: str = setting("mean", "mean: train on mu (published); posterior: one draw z = mu + "
                                    "sigma*eps per crop and epoch", choices=("mean", "posterior"))
-    out_name: str = setting("heads", "sub-folder of RUN for these heads")
-    device: str | None = setting(None, "compute device (none: cuda if available)", choices=DEVICES)
+    rotation_head: str = setting("regress", "regress: L1 6D regression (published); grid: classification over a "
+                                 "grid of rotations (soft labels, arg-max refined); hypotheses: K 6D hypotheses "
+                                 "with confidences (relaxed winner-takes-all)", choices=ROTATION_HEADS)
+    rotation_cells: int = setting(4096, "cells of the rotation grid (--rotation-head grid; super-Fibonacci spiral)")
+    grid_sigma: float = setting(20.0, "width in degrees of the grid head's soft labels (--rotation-head grid; "
+                                "on val: 6 and 10 worse, 15 to 25 best)", metavar="DEG")
+    rotation_hypotheses: int = setting(6, "K of --rotation-head hypotheses", metavar="K")
     lr: float = setting(3e-3, "learning rate (AdamW)")
     patience: int | None = setting(None, "ReduceLROnPlateau patience in epochs (none: 500 full batch, "
                                    "20 with minibatches)")
@@ -145,8 +144,6 @@ class HeadsTrainSettings:
                                      "40 with minibatches)")
     min_lr: float = setting(1e-6, "minimum learning rate")
     seed: int = setting(0, "random seed")
-    threads: int | None = setting(None, "torch CPU threads (none: every available core)")
-    quiet: bool = setting(False, "no progress bars or epoch lines")
 
     def resolved_patience(self) -> int:
         """Patience: the setting, or 500 full batch (published) / 20 with minibatches."""
@@ -165,17 +162,21 @@ class HeadsTrainSettings:
         from cvampose import checks
 
         checks.integer(self.epochs, "--epochs", low=1)
+        checks.integer(self.translation_epochs, "--translation-epochs", low=1, allow_none=True)
         checks.integer(self.batch_size, "--batch-size", low=0)
         checks.integer(self.seed, "--seed", low=0)
-        for name, low in (("patience", 0), ("early_stop", 1), ("threads", 1)):
+        for name, low in (("patience", 0), ("early_stop", 1)):
             checks.integer(getattr(self, name), _flag(name), low=low, allow_none=True)
         checks.finite_number(self.lr, "--lr", low=0, low_open=True)
         checks.finite_number(self.min_lr, "--min-lr", low=0)
-        checks.device_name(self.device)
         _choice(self.coding, "--coding", ("normalized", "paper"))
         _choice(self.rotation_loss, "--rotation-loss", ("symmetric", "l1"))
         _choice(self.rotation_frame, "--rotation-frame", ("allocentric", "camera"))
         _choice(self.latent_sampling, "--latent-sampling", ("posterior", "mean"))
+        _choice(self.rotation_head, "--rotation-head", ROTATION_HEADS)
+        checks.integer(self.rotation_cells, "--rotation-cells", low=2)
+        checks.integer(self.rotation_hypotheses, "--rotation-hypotheses", low=1)
+        checks.finite_number(self.grid_sigma, "--grid-sigma", low=0, low_open=True)
 
 
 def _flag(name: str) -> str:
@@ -187,20 +188,24 @@ def _choice(value: Any, flag: str, choices: tuple[str, ...]) -> None:
         raise CvamInputError(None, flag, f"must be one of {', '.join(choices)}, got {value!r}")
 
 
-# Settings a resumed run may change: how it runs, not what it computes.
-RESUMABLE_CHANGES = ("out", "epochs", "resume", "quiet", "workers", "threads", "device", "world_size")
+# Settings a resumed run may change (the run-time options, device, threads, loader workers, are no settings).
+RESUMABLE_CHANGES = ("epochs",)
 
 
-def check_resume(saved: Mapping[str, Any], settings: Any, path: Path) -> None:
-    """Refuse ``--resume`` with a setting (lr, seed, store, augment, ...) that differs from the saved run's."""
+def check_resume(run_config: Mapping[str, Any], settings: Any, store: str | Path, path: Path) -> None:
+    """Refuse ``--resume`` on another crop store than the run's (``RUN/config.json`` key ``store``) or with a
+    setting (lr, seed, augment, ...) that differs from the saved run's (key ``train``)."""
+    before_store = run_config.get("store")
+    if before_store and Path(store).resolve() != Path(str(before_store)).resolve():
+        raise CvamInputError(path, "store", f"the run was started on {before_store}, --resume asks for {store}; "
+                             "resume on the same store or start a new run in another --out")
+    saved = run_config.get("train")
+    if not isinstance(saved, Mapping):
+        raise CvamInputError(path, "train", "expected a JSON object")
     for f in fields(settings):
         if f.name in RESUMABLE_CHANGES or f.name not in saved:
             continue
         now, before = getattr(settings, f.name), saved[f.name]
-        if f.name == "store" and now and before:
-            same = Path(now).resolve() == Path(before).resolve()
-        else:
-            same = now == before
-        if not same:
+        if now != before:
             raise CvamInputError(path, f"train.{f.name}", f"the run was started with {before!r}, --resume asks for "
                                  f"{now!r}; resume with the same settings or start a new run in another --out")

@@ -17,26 +17,21 @@ from typing import Any
 import torch
 
 from cvampose.errors import CvamInputError
-from cvampose.fileio import write_json
+from cvampose.fileio import holds_run_lock, write_json
 from cvampose.settings import settings_dict
-from cvampose.train.config import VAL_CRITERIA, CvaeTrainSettings
+from cvampose.train.config import CvaeTrainSettings
 from cvampose.train.distributed import DistContext, barrier, init_distributed, shutdown, wrap_ddp
-from cvampose.train.fit import SCHEDULES, FitConfig, epoch_generator, fit, seed_everything
+from cvampose.train.fit import FitConfig, epoch_generator, fit, seed_everything
 
 log = logging.getLogger(__name__)
 
 
-def resolve_device(name: str | None, ctx: DistContext | None = None) -> torch.device:
-    """``cpu`` / ``cuda`` (None: cuda if available); under torchrun with CUDA, ``cuda:LOCAL_RANK``."""
-    if name is None:
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name not in ("cpu", "cuda"):
-        raise CvamInputError(None, "device", f"must be cpu or cuda, got {name!r}")
-    if name == "cuda":
-        if not torch.cuda.is_available():
-            raise CvamInputError(None, "device", "cuda requested but torch.cuda.is_available() is False")
-        return torch.device("cuda", ctx.local_rank if ctx is not None else 0)
-    return torch.device("cpu")
+def _training_device(device: str | torch.device | None, ctx: DistContext) -> torch.device:
+    """The device of this process: ``device`` (:func:`cvampose.devices.resolve_device`); plain ``cuda`` is
+    ``cuda:LOCAL_RANK`` (under torchrun, else ``cuda:0``)."""
+    if device.type == "cuda" and device.index is None:
+        return torch.device("cuda", ctx.local_rank)
+    return device
 
 
 def open_store(store_root: str | Path):
@@ -99,14 +94,14 @@ def _crop_loader(dataset, indices_sampler, batch_size: int, workers: int, pin: b
                                        num_workers=workers, pin_memory=pin)
 
 
-def _pose_setup(settings: CvaeTrainSettings, train_store, cvae, num_labels: int) -> dict[str, Any]:
+def _pose_setup(settings: CvaeTrainSettings, store: Path, train_store, cvae, num_labels: int) -> dict[str, Any]:
     """The pose-aware training's parts (:mod:`cvampose.train.pose_aware`): the wrapped model, the batch
     target coder, the symmetries and the record for ``RUN/config.json``."""
     from cvampose.train.heads import rotation_symmetries
     from cvampose.train.pose_aware import PoseAwareCvae, PoseTargets, pose_heads_record
 
     targets = PoseTargets.fitted_on(train_store.meta)
-    syms, _ = rotation_symmetries(Path(settings.store), list(train_store.objects))
+    syms, _ = rotation_symmetries(store, list(train_store.objects))
     model = PoseAwareCvae(cvae, num_labels)
     return {"model": model, "targets": targets, "syms": syms,
             "record": pose_heads_record(model, settings.pose_weight, targets.coding)}
@@ -154,36 +149,19 @@ def _cvae_loss(alpha: float, bootstrap: float | None, pose: dict[str, Any] | Non
     return pose_loss
 
 
-def check_settings(settings: CvaeTrainSettings) -> None:
-    """CvamInputError for settings no run can use (before any file is touched)."""
-    if settings.threads is not None and settings.threads < 1:
-        raise CvamInputError(None, "threads", f"must be >= 1, got {settings.threads}")
-    if settings.grad_clip is not None and not (isinstance(settings.grad_clip, (int, float)) and settings.grad_clip > 0):
-        raise CvamInputError(None, "grad-clip", f"must be a positive number, got {settings.grad_clip!r}")
-    if not (isinstance(settings.pose_weight, (int, float)) and 0 <= settings.pose_weight < float("inf")):
-        raise CvamInputError(None, "pose-weight", f"must be a finite number >= 0, got {settings.pose_weight!r}")
-    if settings.lr_schedule not in SCHEDULES:
-        raise CvamInputError(None, "lr-schedule", f"must be one of {', '.join(SCHEDULES)}, got {settings.lr_schedule!r}")
-    if settings.val_criterion not in VAL_CRITERIA:
-        raise CvamInputError(None, "val-criterion", f"must be one of {', '.join(VAL_CRITERIA)}, "
-                             f"got {settings.val_criterion!r}")
-    if settings.batch_size < 1 or settings.lr <= 0 or settings.resolved_epochs() < 1 or settings.workers < 0:
-        raise CvamInputError(None, "batch-size/lr/epochs/workers", "must be positive (workers >= 0)")
-
-
-def _check_crop_size(settings: CvaeTrainSettings, train_store, cfg) -> None:
+def _check_crop_size(settings: CvaeTrainSettings, store: Path, train_store, cfg) -> None:
     if train_store.size != cfg.input_size:
         raise CvamInputError(
-            Path(settings.store) / "train" / "manifest.json", "size",
+            store / "train" / "manifest.json", "size",
             f"crops are {train_store.size} px but preset {settings.preset!r} takes {cfg.input_size} px; "
             f"rerun `cvampose preprocess --size {cfg.input_size}` or choose another --preset")
 
 
-def _prepare_run_folder(settings: CvaeTrainSettings, run: Path, cfg, is_main: bool) -> None:
+def _prepare_run_folder(resume: bool, run: Path, cfg, is_main: bool) -> None:
     """On --resume, check the saved network is the requested one; else clear an earlier training."""
     from cvampose.models.presets import CvaeConfig
 
-    if settings.resume and (run / "config.json").is_file():
+    if resume and (run / "config.json").is_file():
         from cvampose.fileio import read_json
 
         saved = read_json(run / "config.json")
@@ -194,29 +172,34 @@ def _prepare_run_folder(settings: CvaeTrainSettings, run: Path, cfg, is_main: bo
         if saved_cfg != cfg:
             raise CvamInputError(run / "config.json", "cvae",
                                  "the saved network differs from the requested one; resume with the same preset/flags")
-    elif is_main and (run / "cvae" / "state.safetensors").is_file() and not settings.resume:
+    elif is_main and (run / "cvae" / "state.safetensors").is_file() and not resume:
         log.warning("%s holds an earlier training; starting afresh (use --resume to continue)",
                     run)
         for name in ("state.safetensors", "state.json", "last.safetensors", "model.safetensors", "metrics.csv"):
             (run / "cvae" / name).unlink(missing_ok=True)
 
 
-def _run_config(settings: CvaeTrainSettings, train_store, cfg, world_size: int, recipe: dict | None,
-                device_type: str) -> dict:
-    """What ``RUN/config.json`` records: the store, the network and every training setting."""
+def _run_config(settings: CvaeTrainSettings, store: Path, train_store, cfg, recipe: dict | None,
+                run_time: dict[str, Any]) -> dict:
+    """What ``RUN/config.json`` records: the store, the network, every training setting and, beside them
+    under ``train``, what the run ran with (``run_time``: world size, threads, device, loader workers)."""
+    from cvampose.data.store import manifest_fingerprints
+
     return {
-        "store": str(Path(settings.store).resolve()),
+        "store": str(store.resolve()),
         "objects": list(train_store.objects),
         "crop_size": int(train_store.size),
         "border": train_store.manifest.get("border", "pad"),
+        "store_manifests": manifest_fingerprints(store),  # a store rebuilt since is refused by load_latents
         "cvae": cfg.to_dict(),
         "recipe": recipe,
-        "train": settings_dict(settings) | {"epochs": settings.resolved_epochs(), "world_size": world_size,
-                                            "bf16": settings.resolved_bf16(device_type)},
+        "train": settings_dict(settings) | {"epochs": settings.resolved_epochs(),
+                                            "bf16": settings.resolved_bf16(run_time["device"])} | run_time,
     }
 
 
-def _batch_fns(settings: CvaeTrainSettings, train_store, val_store, augment, pose, ctx: DistContext, pin: bool):
+def _batch_fns(settings: CvaeTrainSettings, train_store, val_store, augment, pose, ctx: DistContext, pin: bool,
+               loader_workers: int):
     """(train_batches(epoch), val_batches(epoch)) for :func:`cvampose.train.fit.fit`."""
     from cvampose.data.loader import CropDataset
 
@@ -233,10 +216,10 @@ def _batch_fns(settings: CvaeTrainSettings, train_store, val_store, augment, pos
             sampler.set_epoch(epoch)
         else:
             sampler = torch.utils.data.RandomSampler(ds, generator=epoch_generator(settings.seed, epoch))
-        return _with_pose_targets(_crop_loader(ds, sampler, per_rank_batch, settings.workers, pin), pose)
+        return _with_pose_targets(_crop_loader(ds, sampler, per_rank_batch, loader_workers, pin), pose)
 
     def val_batches(epoch: int):
-        return _with_pose_targets(_crop_loader(val_ds, val_idx, max(per_rank_batch, 64), settings.workers, pin), pose)
+        return _with_pose_targets(_crop_loader(val_ds, val_idx, max(per_rank_batch, 64), loader_workers, pin), pose)
 
     return train_batches, val_batches
 
@@ -248,36 +231,49 @@ def _fit_config(settings: CvaeTrainSettings, device_type: str) -> FitConfig:
                      schedule=settings.lr_schedule)
 
 
-def train_cvae(settings: CvaeTrainSettings, progress: bool = True, recipe: dict | None = None) -> dict[str, Any]:
-    """Train (or resume) a CVAE run as ``settings`` say; returns a summary dict (also ``RUN/cvae/summary.json``).
+@holds_run_lock("train cvae", "out", store_arg="store")  # one writer per run; the store is not rebuilt meanwhile
+def train_cvae(settings: CvaeTrainSettings, store: str | Path, out: str | Path, *, resume: bool = False,
+               device: str | torch.device | None = None, threads: int | None = None, loader_workers: int = 0,
+               progress: bool = True, recipe: dict | None = None) -> dict[str, Any]:
+    """Train (or, with ``resume``, continue) a CVAE on the crop store ``store`` into the run folder ``out``
+    as ``settings`` say; returns a summary dict (also ``RUN/cvae/summary.json``).
 
+    ``device``: cpu, cuda, cuda:N or None (cuda if available; :func:`cvampose.devices.resolve_device`);
+    ``threads``: torch CPU threads (None: as they are); ``loader_workers``: DataLoader worker processes.
     Under torchrun every rank calls this; only rank 0 writes files. The trained (best) model is returned
     under ``"model"`` (not JSON-saved). ``recipe`` (``{"name", "version"}`` of the recipe the settings were
     resolved under; None for a library call that built them itself) is recorded in ``RUN/config.json``.
     The validation loss is the reconstruction sum (``val_criterion="recon"``, published) or the ELBO.
     """
+    from cvampose.checks import integer
+    from cvampose.devices import resolve_device
     from cvampose.models.cvae import Cvae
+    from cvampose.threads import configure_threads
 
-    check_settings(settings)
-    device_type = "cuda" if (settings.device == "cuda" or (settings.device is None and torch.cuda.is_available())) else "cpu"
-    if settings.threads is not None:
-        torch.set_num_threads(settings.threads)
+    settings.validate()
+    integer(loader_workers, "--loader-workers", low=0)
+    requested = resolve_device(device)
+    device_type = requested.type
+    if threads is not None:
+        configure_threads(threads, opencv=False)
     ctx = init_distributed(device_type)
     try:
-        device = resolve_device(device_type, ctx)
-        run = Path(settings.out)
-        train_store, val_store = open_store(settings.store)
+        device = _training_device(requested, ctx)
+        run, store = Path(out), Path(store)
+        train_store, val_store = open_store(store)
         cfg = cvae_config_for(settings, len(train_store.objects))
-        _check_crop_size(settings, train_store, cfg)
-        _prepare_run_folder(settings, run, cfg, ctx.is_main)
-        run_config = _run_config(settings, train_store, cfg, ctx.world_size, recipe, device_type)
+        _check_crop_size(settings, store, train_store, cfg)
+        _prepare_run_folder(resume, run, cfg, ctx.is_main)
+        run_time = {"world_size": ctx.world_size, "threads": torch.get_num_threads(), "device": device_type,
+                    "loader_workers": int(loader_workers)}
+        run_config = _run_config(settings, store, train_store, cfg, recipe, run_time)
         augment = make_augment(settings.augment, train_store.manifest.get("target_view"))
         if augment is not None:
             run_config["augment"] = asdict(augment.config)
 
         seed_everything(settings.seed)
         model = Cvae(cfg).to(device)
-        pose = _pose_setup(settings, train_store, model, len(train_store.objects)) if settings.pose_weight > 0 else None
+        pose = _pose_setup(settings, store, train_store, model, len(train_store.objects)) if settings.pose_weight > 0 else None
         if pose is not None:
             model = pose["model"].to(device)
             run_config["pose_heads"] = pose["record"]
@@ -285,21 +281,21 @@ def train_cvae(settings: CvaeTrainSettings, progress: bool = True, recipe: dict 
             write_json(run / "config.json", run_config)
         net = wrap_ddp(model, ctx)
         train_batches, val_batches = _batch_fns(settings, train_store, val_store, augment, pose, ctx,
-                                                pin=device.type == "cuda")
+                                                pin=device.type == "cuda", loader_workers=int(loader_workers))
         alpha = float(settings.alpha)
         train_loss = _cvae_loss(alpha, float(settings.bootstrap), pose, settings.pose_weight)
         val_alpha = alpha if settings.val_criterion == "elbo" else 0.0
         val_loss = _cvae_loss(val_alpha, None, pose, settings.pose_weight)
         fit_cfg = _fit_config(settings, device_type)
-        show = progress and not settings.quiet
+        show = progress
         result = fit(model, train_batches, val_batches, train_loss, val_loss, fit_cfg, run / "cvae",
-                     device=device, net=net, dist=ctx, resume=settings.resume, progress=show, desc="cvae",
+                     device=device, net=net, dist=ctx, resume=resume, progress=show, desc="cvae",
                      train_size=len(train_store) // ctx.world_size)
         counts: dict[str, int] = {}
         if ctx.is_main:
             from cvampose.train.latents import extract_latents
 
-            counts = extract_latents(model, settings.store, run, device=device, progress=show)
+            counts = extract_latents(model, store, run, device=device, progress=show)
         barrier(ctx)
         summary = {
             "epochs": result.epochs, "best_epoch": result.best_epoch, "best_val_loss": result.best_val,

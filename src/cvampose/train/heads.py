@@ -16,15 +16,15 @@ reached a lower validation error in a quarter of the time (README, "Demo diagnos
 The rotation target is R_m2c as published (``camera``) or allocentric (relative to the viewing ray through
 the crop's box centre), which is what the crop's pixels determine (:mod:`cvampose.models.view_ray`).
 
-Writes ``RUN/<out-name>/model.safetensors`` (the three best heads), ``config.json`` (HeadsConfig +
+Writes ``RUN/<heads>/model.safetensors`` (``--heads NAME``, default ``heads``) (the three best heads), ``config.json`` (HeadsConfig +
 HeadCoding + settings + per-head results), ``metrics.csv`` (one row per head and epoch, column ``head``)
 and per-head folders ``rotation/``, ``centre/``, ``distance/`` with their own checkpoints.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
-import re
 import time
 from pathlib import Path
 from typing import Any
@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from cvampose.errors import CvamInputError
-from cvampose.fileio import read_json, write_json
+from cvampose.fileio import holds_run_lock, read_json, write_json
 from cvampose.settings import settings_dict
 from cvampose.train.checkpoint import check_run_values, file_sha1, save_module
 from cvampose.train.config import HeadsTrainSettings
@@ -112,7 +112,7 @@ def _split_tensors(run: Path, store_root: Path, split: str, coding, num_labels: 
         "y": torch.nn.functional.one_hot(torch.from_numpy(label[ok]), num_labels).float().to(device),
         "feat": f32(feat), "dfeat": f32(dfeat), "centre_t": f32(ct), "dist_t": f32(dt),
         "R": f32(coding.encode_rotation(R[ok], bbox[ok], K[ok])), "bbox": f32(bbox[ok]), "K": f32(K[ok]), "centre_px": f32(centre[ok]), "t": f32(t[ok]),
-    }, (bbox[ok], K[ok], centre[ok], t[ok])
+    }, (bbox[ok], K[ok], centre[ok], t[ok], R[ok], label[ok])
 
 
 def posterior_sample(batch: dict[str, torch.Tensor], epoch: int, seed: int) -> dict[str, torch.Tensor]:
@@ -147,20 +147,102 @@ def parse_widths(text: str, flag: str) -> tuple[int, ...]:
     return widths
 
 
-def _losses(coding, syms: list[torch.Tensor], symmetric_loss: bool):
-    """Per-head loss functions ``fn(head_module, batch) -> dict(loss, metric)``. ``syms[l]`` (S_l, 3, 3): the
-    rotation angle metric (and, with ``symmetric_loss``, the loss) takes the closest symmetric equivalent of
-    the GT, so the plain-L1 and symmetric variants report comparable angles."""
+def grid_targets(head, R: torch.Tensor, label: torch.Tensor, syms: list[torch.Tensor], sigma_deg: float,
+                 chunk: int = 1024) -> tuple[torch.Tensor, torch.Tensor]:
+    """The grid head's sparse soft labels (cells (N, k), p (N, k)) of N rows, in chunks (the (chunk, cells)
+    angle blocks are the costly part; computed once per row instead of once per step)."""
+    import math
+
+    from cvampose.models.rotation_grid import sparse_soft_labels
+
+    cells, probs = [], []
+    with torch.no_grad():
+        for s in range(0, len(R), chunk):
+            c, p = sparse_soft_labels(head.grid_quats, R[s:s + chunk], label[s:s + chunk], syms, math.radians(sigma_deg))
+            cells.append(c)
+            probs.append(p.float())
+    return torch.cat(cells), torch.cat(probs)
+
+
+def add_grid_targets(batch: dict[str, torch.Tensor], head, syms: list[torch.Tensor], sigma_deg: float) -> None:
+    """Put the grid head's soft labels into ``batch`` (``grid_cells``, ``grid_p``), row by row, so that
+    shuffled minibatches and posterior draws carry them along."""
+    batch["grid_cells"], batch["grid_p"] = grid_targets(head, batch["R"], batch["y"].argmax(dim=1), syms, sigma_deg)
+
+
+WTA_EPSILON = 0.05  # share of the hypotheses loss spread over the hypotheses that are not the closest
+CONFIDENCE_WEIGHT = 0.1  # weight of the confidence head's cross-entropy in the hypotheses loss
+
+
+def rotation_loss_fn(head, syms: list[torch.Tensor], symmetric_loss: bool, grid_sigma_deg: float = 20.0):
+    """The rotation head's ``fn(module, batch) -> dict(loss, deg)`` for its kind (``head.kind``; None: regress).
+
+    - regress: L1 between matrices, to the GT (published) or its closest symmetric equivalent;
+    - grid: cross-entropy against soft labels exp(−θ²/2σ²) over the grid cells, θ up to symmetry;
+    - hypotheses: relaxed winner-takes-all: the hypothesis closest to the GT (symmetric L1) gets 1 − ε of
+      the loss, the others share ε, and a confidence logit per hypothesis learns by cross-entropy which one
+      is closest.
+    ``deg`` is the angle of the one rotation the head chooses (``head.r6``) to the closest equivalent.
+    """
+
     from cvampose.models.losses import symmetric_rotation_deg, symmetric_rotation_l1
     from cvampose.models.rotation import rot6d_to_rotmat
 
-    def rotation(m, b):
+    kind = getattr(head, "kind", "regress")
+
+    def angle(raw, b, label):
+        with torch.no_grad():
+            return symmetric_rotation_deg(rot6d_to_rotmat(head.r6(raw.detach()).float()), b["R"], label, syms)
+
+    def regress(m, b):
         R = rot6d_to_rotmat(m(b["mu"], b["y"]).float())
         label = b["y"].argmax(dim=1)
         with torch.no_grad():
             deg = symmetric_rotation_deg(R, b["R"], label, syms)
         loss = symmetric_rotation_l1(R, b["R"], label, syms).mean() if symmetric_loss else (R - b["R"]).abs().mean()
         return {"loss": loss, "deg": deg.mean()}
+
+    def grid(m, b):
+        from cvampose.models.rotation_grid import soft_label_cross_entropy
+
+        raw = m(b["mu"], b["y"]).float()
+        label = b["y"].argmax(dim=1)
+        if "grid_cells" in b:  # precomputed once per row (grid_targets): the targets do not change
+            cells, p = b["grid_cells"], b["grid_p"]
+        else:
+            cells, p = grid_targets(head, b["R"], label, syms, grid_sigma_deg)
+        loss = soft_label_cross_entropy(raw, cells, p).mean()
+        if torch.is_grad_enabled():  # a training step: the arg-max refinement is only for validation
+            return {"loss": loss}
+        deg = angle(raw, b, label)
+        return {"loss": loss, "deg": deg.mean(), "recall": rotation_recall(deg)}
+
+    def hypotheses(m, b):
+        raw = m(b["mu"], b["y"]).float()
+        label = b["y"].argmax(dim=1)
+        hyps, conf = head.split_hypotheses(raw)
+        k = hyps.shape[1]
+        Rk = rot6d_to_rotmat(hyps)  # (B, K, 3, 3)
+        per = torch.stack([symmetric_rotation_l1(Rk[:, j], b["R"], label, syms) for j in range(k)], dim=1)
+        best = per.detach().argmin(dim=1)
+        w = torch.full_like(per, WTA_EPSILON / max(1, k - 1) if k > 1 else 0.0)
+        w.scatter_(1, best[:, None], 1.0 - WTA_EPSILON if k > 1 else 1.0)
+        loss = (w * per).sum(dim=1).mean() + CONFIDENCE_WEIGHT * torch.nn.functional.cross_entropy(conf, best)
+        deg = angle(raw, b, label)
+        return {"loss": loss, "deg": deg.mean(), "recall": rotation_recall(deg)}
+
+    return {"regress": regress, "grid": grid, "hypotheses": hypotheses}[kind]
+
+
+def _losses(coding, syms: list[torch.Tensor], symmetric_loss: bool, rotation_head=None, grid_sigma_deg: float = 20.0):
+    """Per-head loss functions ``fn(head_module, batch) -> dict(loss, metric)``. ``syms[l]`` (S_l, 3, 3): the
+    rotation angle metric (and, with ``symmetric_loss``, the loss) takes the closest symmetric equivalent of
+    the GT, so the plain-L1 and symmetric variants report comparable angles. ``rotation_head`` (the module,
+    not a DDP wrapper) says which rotation loss: L1 for a regression, soft-label cross-entropy for a grid,
+    relaxed winner-takes-all for hypotheses (:func:`rotation_loss_fn`)."""
+
+    rotation = rotation_loss_fn(rotation_head, syms, symmetric_loss, grid_sigma_deg)
+    picks = getattr(rotation_head, "kind", "regress") != "regress"
 
     def centre(m, b):
         out = m(b["mu"], b["feat"], b["y"]).float()
@@ -174,27 +256,29 @@ def _losses(coding, syms: list[torch.Tensor], symmetric_loss: bool):
         _, t = coding.decode_outputs(b["bbox"], b["K"], b["centre_t"], out.detach())
         return {"loss": loss, "mm": (t[:, 2] - b["t"][:, 2]).abs().mean()}
 
-    return {"rotation": rotation, "centre": centre, "distance": distance}
+    losses = {"rotation": rotation, "centre": centre, "distance": distance}
+    if picks:  # a head that picks a pose is validated on what the test scores, not on its training loss
+        losses["rotation_val"] = lambda m, b: rotation_recall_loss(rotation, m, b)
+    return losses
 
 
-def check_settings(settings: HeadsTrainSettings) -> None:
-    """CvamInputError for settings no heads training can use (before any file is read)."""
-    from cvampose.models.coding import ROTATION_FRAMES
+def rotation_recall(deg: torch.Tensor) -> torch.Tensor:
+    """The rotation part of AR_MSSD as one number in [0, 1]: the mean over the BOP MSSD thresholds
+    τ = 0.05..0.5 (× diameter) of the share of angles θ < 2 asin(τ): a rotation by θ moves a vertex at the
+    object's radius d/2 by d sin(θ/2), so that is where its MSSD alone stays under τ d. Where ``deg`` are angles to
+    the closest symmetric equivalent, it rewards picking the right look-alike and punishes an average that
+    is none of them, as MSSD does, which a mean angle cannot see."""
+    import math
 
-    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", settings.out_name) or settings.out_name in ("cvae", "latents"):
-        raise CvamInputError(None, "out-name", f"must be a plain folder name other than cvae/latents, got {settings.out_name!r}")
-    if settings.latent_sampling not in ("posterior", "mean"):
-        raise CvamInputError(None, "latent-sampling", f"must be posterior or mean, got {settings.latent_sampling!r}")
-    if settings.rotation_loss not in ("symmetric", "l1"):
-        raise CvamInputError(None, "rotation-loss", f"must be symmetric or l1, got {settings.rotation_loss!r}")
-    if settings.rotation_frame not in ROTATION_FRAMES:
-        raise CvamInputError(None, "rotation-frame", f"must be one of {', '.join(ROTATION_FRAMES)}, got {settings.rotation_frame!r}")
-    if settings.epochs < 1 or settings.lr <= 0:
-        raise CvamInputError(None, "epochs/lr", "must be positive")
-    if settings.batch_size < 0:
-        raise CvamInputError(None, "batch-size", f"must be >= 0 (0 = full batch), got {settings.batch_size}")
-    if settings.threads is not None and settings.threads < 1:
-        raise CvamInputError(None, "threads", f"must be >= 1, got {settings.threads}")
+    limits = torch.tensor([2.0 * math.degrees(math.asin(0.05 * i)) for i in range(1, 11)], device=deg.device)
+    return (deg.reshape(-1, 1) < limits).float().mean()
+
+
+def rotation_recall_loss(rotation, m, b) -> dict[str, torch.Tensor]:
+    """Validation of a picking rotation head: loss = 1 − :func:`rotation_recall` of its chosen rotations
+    (the plateau schedule and the best epoch follow it), beside its training loss and mean angle."""
+    out = rotation(m, b)
+    return {"loss": 1.0 - out["recall"], "deg": out["deg"], "train_loss": out["loss"].detach()}
 
 
 def _read_run(run: Path) -> tuple[dict, list[int], int]:
@@ -215,23 +299,25 @@ def _read_run(run: Path) -> tuple[dict, list[int], int]:
 
 
 def _coded_splits(run: Path, store_root: Path, settings: HeadsTrainSettings, num_labels: int, latent_dim: int,
-                  device) -> tuple[Any, dict[str, torch.Tensor], dict[str, torch.Tensor]]:
-    """(coding fitted on the training rows, train batch, val batch), both coded with it."""
+                  device) -> tuple[Any, dict[str, torch.Tensor], dict[str, torch.Tensor], tuple]:
+    """(coding fitted on the training rows, train batch, val batch, both coded with it, and the val rows' raw
+    (bbox, K, centre, t, R_m2c, label) arrays for the val score)."""
     from cvampose.models.coding import HeadCoding
 
     coding = HeadCoding(mode=settings.coding, rotation=settings.rotation_frame)
-    _, (bb, KK, cc, tt) = _split_tensors(run, store_root, "train", HeadCoding(mode=settings.coding), num_labels, "cpu")
+    _, (bb, KK, cc, tt, _, _) = _split_tensors(run, store_root, "train", HeadCoding(mode=settings.coding), num_labels,
+                                               "cpu")
     coding.fit(bb, KK, cc, tt)
     train_b, _ = _split_tensors(run, store_root, "train", coding, num_labels, device)
-    val_b, _ = _split_tensors(run, store_root, "val", coding, num_labels, device)
+    val_b, val_raw = _split_tensors(run, store_root, "val", coding, num_labels, device)
     if train_b["mu"].shape[1] != latent_dim:
         raise CvamInputError(run / "latents" / "train.safetensors", "mu",
                              f"latent size {train_b['mu'].shape[1]} differs from the CVAE's {latent_dim}")
-    return coding, train_b, val_b
+    return coding, train_b, val_b, val_raw
 
 
 def _fit_heads(heads, settings: HeadsTrainSettings, train_b, val_b, losses, out: Path, device,
-               show: bool) -> tuple[dict[str, dict[str, Any]], list[dict[str, Any]]]:
+               show: bool, threads: int | None = None) -> tuple[dict[str, dict[str, Any]], list[dict[str, Any]]]:
     """Fit each head in turn; (per-head results, metrics rows)."""
     fit_cfg = FitConfig(lr=settings.lr, max_epochs=settings.epochs, patience=settings.resolved_patience(),
                         early_stop=settings.resolved_early_stop(), min_lr=settings.min_lr, seed=settings.seed)
@@ -239,9 +325,9 @@ def _fit_heads(heads, settings: HeadsTrainSettings, train_b, val_b, losses, out:
     rows: list[dict[str, Any]] = []
     # Flushing denormals keeps Adam's sqrt of near-zero second moments from crawling. On an idle 2-core CPU
     # two threads run a full-batch step 1.85x faster than one; on a crowded one, --threads 1 is faster.
-    threads, denormal = torch.get_num_threads(), torch.set_flush_denormal(True)
-    if device.type == "cpu" and settings.threads:
-        torch.set_num_threads(settings.threads)
+    before, denormal = torch.get_num_threads(), torch.set_flush_denormal(True)
+    if device.type == "cpu" and threads:
+        torch.set_num_threads(threads)
 
     def train_batches(epoch: int) -> list[dict[str, torch.Tensor]]:
         """One epoch of training batches, the same for every head: a posterior draw (or mu), shuffled."""
@@ -251,7 +337,10 @@ def _fit_heads(heads, settings: HeadsTrainSettings, train_b, val_b, losses, out:
     try:
         for name in HEAD_NAMES:
             t0 = time.perf_counter()
-            res = fit(getattr(heads, name), train_batches, lambda e: [val_b], losses[name], losses[name], fit_cfg,
+            cap = settings.epochs if name == "rotation" or settings.translation_epochs is None else settings.translation_epochs
+            val_loss = losses.get(f"{name}_val", losses[name])
+            res = fit(getattr(heads, name), train_batches, lambda e: [val_b], losses[name], val_loss,
+                      dataclasses.replace(fit_cfg, max_epochs=cap),
                       out / name, device=device, progress=show, desc=f"heads {name}",
                       save_every=250 if settings.batch_size == 0 else 10, epoch_bar=True, tensorboard=False)
             best_row = next(r for r in res.history if r["epoch"] == res.best_epoch)
@@ -260,47 +349,101 @@ def _fit_heads(heads, settings: HeadsTrainSettings, train_b, val_b, losses, out:
                              **{k: v for k, v in best_row.items() if k.startswith("val_") and k != "val_loss"}}
             rows.extend({"head": name, **r} for r in res.history)
     finally:
-        torch.set_num_threads(threads)
+        torch.set_num_threads(before)
         if denormal:
             torch.set_flush_denormal(False)
     return results, rows
 
 
-def train_heads(settings: HeadsTrainSettings, progress: bool = True) -> dict[str, Any]:
-    """Train the three heads of a run as ``settings`` say; returns a summary (also in ``config.json``)."""
+@holds_run_lock("train heads", "run")  # one writer per run folder (issue 22)
+def train_heads(settings: HeadsTrainSettings, run: str | Path, name: str = "heads", *,
+                device: str | torch.device | None = None, threads: int | None = None,
+                progress: bool = True) -> dict[str, Any]:
+    """Train the three heads of the run folder ``run`` as ``settings`` say into ``RUN/<name>/`` (``--heads``);
+    ``device``: cpu, cuda, cuda:N or None (:func:`cvampose.devices.resolve_device`); ``threads``: torch CPU
+    threads while training (None: as they are). Returns a summary (also in ``config.json``)."""
+    from cvampose.checks import heads_name
+    from cvampose.devices import resolve_device
     from cvampose.models.heads import HeadsConfig, PoseHeads
-    from cvampose.train.cvae import resolve_device
 
     t_start = time.perf_counter()
-    check_settings(settings)
+    settings.validate()
+    heads_name(name)
     rotation_hidden = parse_widths(settings.rotation_hidden, "rotation-hidden")
     translation_hidden = parse_widths(settings.translation_hidden, "translation-hidden")
-    run = Path(settings.run)
+    run = Path(run)
     cfg, objects, latent_dim = _read_run(run)
     store_root = _run_store_root(run, cfg)
-    device = resolve_device(settings.device)
-    coding, train_b, val_b = _coded_splits(run, store_root, settings, len(objects), latent_dim, device)
+    device = resolve_device(device)
+    coding, train_b, val_b, val_raw = _coded_splits(run, store_root, settings, len(objects), latent_dim, device)
 
     seed_everything(settings.seed)
     hcfg = HeadsConfig(latent_dim=latent_dim, num_labels=len(objects), use_labels=settings.labels,
-                       rotation_hidden=rotation_hidden, translation_hidden=translation_hidden)
+                       rotation_hidden=rotation_hidden, translation_hidden=translation_hidden,
+                       rotation_head=settings.rotation_head, rotation_cells=settings.rotation_cells,
+                       rotation_hypotheses=settings.rotation_hypotheses)
     heads = PoseHeads(hcfg).to(device)
-    out = run / settings.out_name
-    show = progress and not settings.quiet
+    out = run / name
+    show = progress
     syms, sym_note = rotation_symmetries(store_root, objects)
     symmetric = settings.rotation_loss == "symmetric"
     if not symmetric:
         sym_note = "plain L1 rotation loss (as published); angles up to symmetry: " + sym_note
     if show:
         log.info("heads: %s", sym_note)
-    results, rows = _fit_heads(heads, settings, train_b, val_b, _losses(coding, syms, symmetric), out, device, show)
+    if settings.rotation_head == "grid":
+        for batch in (train_b, val_b):
+            add_grid_targets(batch, heads.rotation, syms, settings.grid_sigma)
+    losses = _losses(coding, syms, symmetric, heads.rotation, settings.grid_sigma)
+    results, rows = _fit_heads(heads, settings, train_b, val_b, losses, out, device, show, threads)
     save_module(out / "model.safetensors", heads)
+    val_score = score_on_val(run, store_root, objects, heads, coding, val_b, val_raw)
+    if show:
+        log.info("heads: %s", format_val_score(val_score))
     write_metrics_csv(out / "metrics.csv", rows)
     seconds = time.perf_counter() - t_start
     write_json(out / "config.json", {
         "heads": hcfg.to_dict(), "coding": coding.to_dict(), "objects": objects,
         "cvae_sha1": file_sha1(run / "cvae" / "model.safetensors"),
-        "train": settings_dict(settings), "results": results, "seconds": seconds,
+        "train": settings_dict(settings) | {"threads": threads if device.type == "cpu" and threads else
+                                            torch.get_num_threads(), "device": device.type},
+        "results": results, "seconds": seconds,
         "rotation_loss": sym_note, "train_crops": int(train_b["mu"].shape[0]), "val_crops": int(val_b["mu"].shape[0]),
+        "val_score": val_score,
     })
-    return {"heads": results, "seconds": seconds, "out": str(out), "model": heads, "coding": coding}
+    return {"heads": results, "seconds": seconds, "out": str(out), "model": heads, "coding": coding,
+            "val_score": val_score}
+
+
+def score_on_val(run: Path, store_root: Path, objects: list[int], heads, coding, val_b: dict[str, torch.Tensor],
+                 val_raw: tuple) -> dict[str, Any]:
+    """AR_MSSD and AR_MSPD (BOP thresholds, :mod:`cvampose.eval.val_score`) on the val crops of CVAM-Pose's
+    heads and of the LUT baseline over the same run's training codes, each crop with its own box and K.
+    Empty (with a note) where the store's source dataset or its ``models_eval/`` cannot be read."""
+    from cvampose.baselines.lut import LutBaseline
+    from cvampose.eval.val_score import load_geometry, pose_ar
+    from cvampose.models.heads import heads_poses
+
+    bbox, K, _, t_gt, R_gt, label = val_raw
+    obj_ids = np.asarray(objects, np.int64)[label]
+    try:
+        source = read_json(store_root / "train" / "manifest.json").get("source", {})
+        geometry, width = load_geometry(Path(source["dataset"]), sorted(set(obj_ids.tolist())))
+    except (CvamInputError, KeyError, TypeError, OSError) as exc:
+        return {"note": f"no val score: the store's source dataset cannot be read ({exc})"}
+    with torch.inference_mode():
+        R_c, _, t_c = heads_poses(heads.eval(), coding, val_b["mu"], val_b["y"], bbox, K)
+        lut = LutBaseline.from_run(run, device=val_b["mu"].device)
+        R_l, t_l, _ = lut.estimate(val_b["mu"], obj_ids, bbox, K)
+    heads.train()
+    return {"cvam": pose_ar(R_c, t_c, R_gt, t_gt, K, obj_ids, geometry, width),
+            "lut": pose_ar(R_l, t_l, R_gt, t_gt, K, obj_ids, geometry, width),
+            "thresholds": "BOP19: MSSD 0.05..0.5 x diameter, MSPD 5..50 px x width/640; one estimate per val crop"}
+
+
+def format_val_score(score: dict[str, Any]) -> str:
+    """One line: the val AR_MSSD / AR_MSPD of the heads and of the LUT."""
+    if "cvam" not in score:
+        return score.get("note", "no val score")
+    part = lambda k: f"AR_MSSD {score[k]['AR_MSSD']:.3f}, AR_MSPD {score[k]['AR_MSPD']:.3f}"  # noqa: E731
+    return f"val ({score['cvam']['crops']} crops): heads {part('cvam')}; LUT {part('lut')}"
