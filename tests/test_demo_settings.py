@@ -1,5 +1,6 @@
-"""The demo's stages: the thread count pins the training stages (so a summary can be reproduced to the bit),
-and the summary records the count each training stage ran with."""
+"""The demo's stages: the thread count (and the device) pin the stages that compute with torch, training and
+prediction (so a summary can be reproduced to the bit), and the summary records the count each training stage
+ran with."""
 
 import json
 from pathlib import Path
@@ -12,14 +13,17 @@ def _argv(stages, name):
     return next(s.argv for s in stages if s.name == name)
 
 
-def test_threads_pin_only_the_training_stages(tmp_path):
+TORCH_STAGES = ("train-cvae", "train-heads", "predict-cvam", "predict-lut")
+
+
+def test_threads_and_device_pin_only_the_torch_stages(tmp_path):
     free = demo_stages(tmp_path, DemoSettings())
-    pinned = demo_stages(tmp_path, DemoSettings(threads=1))
-    for name in ("train-cvae", "train-heads"):
-        assert "--threads" not in _argv(free, name)
-        assert _argv(pinned, name)[-2:] == ["--threads", "1"]
+    pinned = demo_stages(tmp_path, DemoSettings(threads=1, device="cpu"))
+    for name in TORCH_STAGES:
+        assert "--threads" not in _argv(free, name) and "--device" not in _argv(free, name)
+        assert _argv(pinned, name)[-4:] == ["--threads", "1", "--device", "cpu"]
     for a, b in zip(free, pinned):
-        if a.name not in ("train-cvae", "train-heads"):
+        if a.name not in TORCH_STAGES:
             assert a.argv == b.argv
 
 
@@ -36,5 +40,9 @@ def test_a_bad_thread_count_is_one_line(tmp_path, capsys):
     assert cli.main(["demo", "--out", str(tmp_path / "d"), "--threads", "0"]) == 2
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "--threads" in err
+    assert not (tmp_path / "d" / "summary.json").exists()
+    assert cli.main(["demo", "--out", str(tmp_path / "d"), "--device", "tpu"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "--device" in err and "tpu" in err
     assert not (tmp_path / "d" / "summary.json").exists()
 

@@ -9,14 +9,18 @@ from __future__ import annotations
 
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import Any, Callable, Mapping
 
+from cvampose.errors import CvamInputError
 from cvampose.fileio import read_json, write_json
 from cvampose.pipeline import Stage, StageRunner
 
 DATASET_NAME = "synlmo"  # the folder name, hence the DATASET part of the BOP results file names
 METRIC_KEYS = ("AR", "AR_VSD", "AR_MSSD", "AR_MSPD")
+SIZE_RECORD = "demo_size.json"  # the size a demo folder holds, written before its first stage
+DEFAULT_MINUTES = 20.0
 
 
 @dataclass(frozen=True)
@@ -26,8 +30,8 @@ class DemoSettings:
     version used by the end-to-end test (recipe ``quick``)."""
 
     synth_preset: str = "demo"
-    # Synthetic training images (None: the preset's 5,000). 2,500 keeps the demo near 20 minutes on a 2-core
-    # Skylake Xeon without bf16, where synthesis alone runs at ~11 images/s (README, "Figures measured here").
+    # Synthetic training images (None: the preset's 5,000). The default, 2,500, is the ladder's smallest size
+    # (1x, cvampose.demo_sizes): near 20 minutes on a 2-core Skylake Xeon without bf16.
     train_images: int | None = 2500
     recipe: str = "cpu"
     seed: int = 0
@@ -35,11 +39,31 @@ class DemoSettings:
     # depend on it in the last digits (another thread count sums in another order), so a rerun that must
     # match an earlier summary.json to the bit names the count that summary records.
     threads: int | None = None
+    # Compute device of the torch stages (None: cuda if available, else cpu).
+    device: str | None = None
 
     @classmethod
     def quick(cls) -> "DemoSettings":
         """The tiny version: the tiny synthetic dataset (its own image count) and the ``quick`` recipe."""
         return cls(synth_preset="tiny", train_images=None, recipe="quick")
+
+    @classmethod
+    def for_size(cls, name: str) -> "DemoSettings":
+        """The demo of a size of the ladder (``1x`` ... ``16x``, :mod:`cvampose.demo_sizes`) or ``quick``."""
+        from cvampose.demo_sizes import QUICK, size_named
+
+        return cls.quick() if name == QUICK else cls(train_images=size_named(name).train_images)
+
+    def size_name(self) -> str | None:
+        """The ladder's name of these settings (``quick`` for the tiny version), None for other workloads
+        (e.g. ``benchmarks/accuracy_budget.py``'s 0.5x)."""
+        from cvampose.demo_sizes import QUICK, size_of_train_images
+
+        if self == replace(DemoSettings.quick(), threads=self.threads, device=self.device):
+            return QUICK
+        size = size_of_train_images(self.train_images)
+        plain = replace(DemoSettings(), train_images=self.train_images, threads=self.threads, device=self.device)
+        return size.name if size is not None and self == plain else None
 
     def cvae_epochs(self) -> int:
         """The CVAE epoch cap of the recipe."""
@@ -57,7 +81,9 @@ class DemoSettings:
 def demo_stages(out: Path, settings: DemoSettings) -> list[Stage]:
     """The demo's stages, in order, with the files each one must leave behind."""
     recipe = ["--recipe", settings.recipe]
-    threads = [] if settings.threads is None else ["--threads", str(settings.threads)]
+    # the run-time options of the stages that compute with torch (training and prediction)
+    torch_opts = ([] if settings.threads is None else ["--threads", str(settings.threads)]) + \
+        ([] if settings.device is None else ["--device", settings.device])
     dataset = out / DATASET_NAME
     store = out / "store"
     run = out / "run"
@@ -73,27 +99,29 @@ def demo_stages(out: Path, settings: DemoSettings) -> list[Stage]:
         Stage("preprocess-test", ["preprocess", str(dataset), "--split", "test", "--detections", str(detections),
                                   "--out", str(store), *recipe],
               (store / "test" / "manifest.json",)),
-        Stage("train-cvae", ["train", "cvae", "--store", str(store), "--out", str(run), *recipe, *threads],
+        Stage("train-cvae", ["train", "cvae", str(store), "--out", str(run), *recipe, *torch_opts],
               (run / "cvae" / "model.safetensors", run / "latents" / "train.safetensors")),
-        Stage("train-heads", ["train", "heads", "--run", str(run), *recipe, *threads],
+        Stage("train-heads", ["train", "heads", str(run), *recipe, *torch_opts],
               (run / "heads" / "model.safetensors",)),
     ]
     for method in ("cvam", "lut"):
-        stages.append(Stage(f"predict-{method}", ["predict", "--run", str(run), "--dataset", str(dataset),
+        stages.append(Stage(f"predict-{method}", ["predict", str(run), str(dataset),
                                                   "--split", "test", "--detections", str(detections),
-                                                  "--out", str(csv[method]), "--method", method],
+                                                  "--out", str(csv[method]), "--method", method, *torch_opts],
                             (csv[method],)))
     for method in ("cvam", "lut"):
         stages.append(Stage(f"evaluate-{method}", ["evaluate", str(dataset), str(csv[method]), "--split", "test",
                                                    "--out", str(evals[method])],
                             (evals[method],)))
-    stages.append(Stage("report", ["report", str(run), "--dataset", str(dataset)],
+    stages.append(Stage("report", ["report", str(run), str(dataset)],
                         (run / "report" / "report.md",)))
     return stages
 
 
-def run_demo(out: str | Path, settings: DemoSettings) -> dict:
-    """Run (or resume) the demo in ``out``; write and return ``out/summary.json``."""
+def run_demo(out: str | Path, settings: DemoSettings, sizing: Mapping[str, Any] | None = None) -> dict:
+    """Run (or resume) the demo in ``out``; write and return ``out/summary.json``. ``sizing`` (what
+    :func:`plan_size` recorded: size, calibration, predictions) goes into the summary beside the actual
+    minutes; without it the summary names the ladder's size of ``settings`` (None for other workloads)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
@@ -103,10 +131,18 @@ def run_demo(out: str | Path, settings: DemoSettings) -> dict:
     summary = {
         m: {k: read_json(run / "eval" / f"{m}.json")[k] for k in METRIC_KEYS} for m in ("cvam", "lut")
     }
+    total = sum(stage_seconds.values())
+    sizing = dict(sizing or {})
     summary.update(
+        size=sizing.get("size", settings.size_name()),
         stage_seconds=stage_seconds,
-        total_seconds=round(sum(stage_seconds.values()), 1),
+        total_seconds=round(total, 1),
         this_invocation_seconds=round(time.perf_counter() - start, 1),
+        actual_minutes={"stages": {k: round(v / 60.0, 2) for k, v in stage_seconds.items()},
+                        "total": round(total / 60.0, 2)},
+        predicted_minutes=sizing.get("predicted_minutes"),
+        ladder_predicted_minutes=sizing.get("ladder_predicted_minutes"),
+        calibration=sizing.get("calibration"),
         settings=asdict(settings),
         threads_used=_threads_used(run),
         dataset=str(out / DATASET_NAME),
@@ -131,19 +167,146 @@ def format_summary(summary: dict) -> str:
     lines = [f"{'method':<10}" + "".join(f"{k:>9}" for k in METRIC_KEYS)]
     for method, label in (("cvam", "CVAM-Pose"), ("lut", "LUT")):
         lines.append(f"{label:<10}" + "".join(f"{summary[method][k]:>9.3f}" for k in METRIC_KEYS))
-    lines.append(f"total stage time {summary['total_seconds']:.0f} s; report: {summary['report']}")
+    predicted = summary.get("predicted_minutes")
+    timing = f"total stage time {summary['total_seconds']:.0f} s ({summary['total_seconds'] / 60:.1f} min"
+    timing += f"; predicted {predicted['total']:.1f} min)" if predicted else ")"
+    size = f"size {summary['size']}; " if summary.get("size") else ""
+    lines.append(f"{size}{timing}; report: {summary['report']}")
     return "\n".join(lines)
 
 
-def main_demo(out: str | Path, quick: bool, threads: int | None = None) -> int:
-    """CLI body of ``cvampose demo``."""
-    from dataclasses import replace
+# ---------------------------------------------------------------------------------------------------------
+# the size of a demo folder
 
+
+def read_size_record(out: str | Path) -> dict | None:
+    """What ``OUT/demo_size.json`` records (the size, and the calibration and predictions it was chosen
+    on), or, for a folder of an older demo without one, its size read from the synth stage of
+    ``OUT/stages.json``; None for a new folder. A record naming no known size is a CvamInputError."""
+    from cvampose.demo_sizes import QUICK, SIZE_NAMES, size_of_train_images
+
+    out = Path(out)
+    path = out / SIZE_RECORD
+    if path.is_file():
+        record = read_json(path)
+        if record.get("size") not in (*SIZE_NAMES, QUICK):
+            raise CvamInputError(path, "size", f"unknown size {record.get('size')!r} (known: "
+                                 f"{', '.join(SIZE_NAMES)}, {QUICK})")
+        return record
+    stages = out / "stages.json"
+    if not stages.is_file():
+        return None
+    try:
+        argv = read_json(stages).get("stages", {}).get("synth", {}).get("argv")
+    except CvamInputError:
+        return None  # a torn state file: the stages rerun, the folder counts as new
+    if not argv:
+        return None
+    opt = lambda flag: argv[argv.index(flag) + 1] if flag in argv[:-1] else None  # noqa: E731
+    images = opt("--train-images")
+    size = size_of_train_images(int(images)) if images and images.isdigit() else None
+    if opt("--preset") != "tiny" and (size is None or opt("--preset") != "demo"):
+        raise CvamInputError(stages, "synth", f"this folder holds a demo of {images or 'the preset'} training images "
+                             "on no size of the ladder; use another --out")
+    return {"size": QUICK if opt("--preset") == "tiny" else size.name, "chosen_by": f"read from {stages}",
+            "calibration": None, "predicted_minutes": None, "ladder_predicted_minutes": None}
+
+
+def _minutes(prediction: Mapping[str, Any]) -> dict[str, Any]:
+    return {"stages": {k: round(v / 60.0, 2) for k, v in prediction["stages"].items()},
+            "total": round(prediction["total"] / 60.0, 2)}
+
+
+def format_calibration(cal: Mapping[str, Any]) -> str:
+    """One line: what the calibration measured."""
+    dtype = "bf16" if cal.get("bf16") else "fp32"
+    line = (f"calibration ({cal['seconds']:.0f} s): synthesis {cal['synth_s_per_image']:.3f} s/image and crops "
+            f"{1000 * cal['crop_s_per_crop']:.1f} ms/crop per process ({cal['synth_workers']} processes), CVAE "
+            f"{cal['cvae_train_crops_per_s']:.0f} crops/s ({dtype}, {cal['threads']} threads, {cal['device']}), "
+            f"heads {1e6 * cal['heads_rotation_s_per_row']:.0f} us/row")
+    busy = cal.get("others_busy_cores")
+    if busy is not None and busy >= 0.5:
+        line += f"; other processes kept {busy:.1f} cores busy meanwhile, so the figures are pessimistic"
+    return line
+
+
+def format_ladder(ladder_minutes: Mapping[str, float], recipe: str = "cpu", chosen: str | None = None) -> str:
+    """One line per size: name, training images, CVAE crop-steps, predicted minutes."""
+    from cvampose.demo_sizes import SIZES
+    from cvampose.recipes import load_recipe
+
+    epochs = load_recipe(recipe).resolved("train_cvae").resolved_epochs()
+    lines = []
+    for s in SIZES:
+        mark = "  <- runs" if s.name == chosen else ""
+        lines.append(f"  {s.name:>4}  {s.train_images:>6,} training images  ~{s.crop_steps(epochs) / 1000:,.0f}k "
+                     f"CVAE crop-steps  {ladder_minutes[s.name]:6.1f} min predicted{mark}")
+    return "\n".join(lines)
+
+
+def plan_size(out: str | Path, size: str | None = None, minutes: float = DEFAULT_MINUTES, *,
+              quick: bool = False, calibrate: bool | None = None, threads: int | None = None,
+              device: str | None = None, calibration: Mapping[str, Any] | None = None,
+              say: Callable[[str], None] = print) -> dict:
+    """The size the demo in ``out`` runs, recorded in ``OUT/demo_size.json`` before any stage: the recorded
+    one where the folder has one (a different ``size`` or ``quick`` is a CvamInputError), else ``quick``,
+    else ``size``, else the largest size predicted to fit ``minutes`` (the smallest if none does).
+    ``calibrate`` (default: only when choosing by ``minutes``) measures the machine first
+    (:func:`cvampose.demo_sizes.calibrate`), unless a ``calibration`` is given; with one, the predicted
+    minutes of every size are printed (``say``) and recorded. Returns the record."""
+    from cvampose import demo_sizes
+
+    out = Path(out)
+    requested = demo_sizes.QUICK if quick else (demo_sizes.size_named(size).name if size is not None else None)
+    record = read_size_record(out)
+    if record is not None:
+        if requested is not None and requested != record["size"]:
+            flag = "--quick" if quick else "--size"
+            same = "--quick" if record["size"] == demo_sizes.QUICK else f"--size {record['size']}"
+            raise CvamInputError(out / SIZE_RECORD, flag, f"this folder holds the {record['size']} demo, not "
+                                 f"{requested}: rerun without {flag} (or with {same}) to resume it, or choose "
+                                 "another --out")
+        if (out / SIZE_RECORD).is_file():
+            say(f"demo size {record['size']}: resuming the size recorded in {out / SIZE_RECORD}")
+        else:  # an older demo's folder: its size, recorded from now on
+            say(f"demo size {record['size']}: resuming the size of the stages in {out / 'stages.json'}")
+            write_json(out / SIZE_RECORD, record)
+        return record
+    settings = DemoSettings.quick() if quick else DemoSettings()
+    if calibration is None and (calibrate if calibrate is not None else requested is None) and not quick:
+        say("calibrating this machine (~30 s: a few images, crops and training steps with the demo's code) ...")
+        calibration = demo_sizes.calibrate(settings.recipe, settings.synth_preset, threads=threads, device=device)
+    record = {"size": requested, "chosen_by": "--quick" if quick else ("--size" if requested else f"--minutes {minutes:g}"),
+              "calibration": dict(calibration) if calibration is not None and not quick else None,
+              "predicted_minutes": None, "ladder_predicted_minutes": None}
+    if record["calibration"] is not None:
+        ladder = demo_sizes.predict_ladder(record["calibration"], settings.recipe)
+        totals = {name: _minutes(p)["total"] for name, p in ladder.items()}
+        if requested is None:
+            chosen, note = demo_sizes.choose_size(totals, minutes)
+            record.update(size=chosen.name, note=note)
+        record.update(ladder_predicted_minutes=totals, predicted_minutes=_minutes(ladder[record["size"]]))
+        say(format_calibration(record["calibration"]))
+        say(format_ladder(totals, settings.recipe, record["size"]))
+        say(record.get("note") or f"running size {record['size']} (--size)")
+    else:
+        if requested is None:  # told not to calibrate, with no size: the smallest
+            record.update(size=demo_sizes.SIZES[0].name, chosen_by="the smallest (no calibration)")
+        say(f"demo size {record['size']} ({record['chosen_by']})")
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / SIZE_RECORD, record)
+    return record
+
+
+def main_demo(out: str | Path, quick: bool, threads: int | None = None, device: str | None = None,
+              size: str | None = None, minutes: float = DEFAULT_MINUTES, calibrate: bool = False) -> int:
+    """CLI body of ``cvampose demo``."""
     from cvampose.pipeline import StageFailed
 
-    settings = replace(DemoSettings.quick() if quick else DemoSettings(), threads=threads)
+    record = plan_size(out, size, minutes, quick=quick, calibrate=calibrate or None, threads=threads, device=device)
+    settings = replace(DemoSettings.for_size(record["size"]), threads=threads, device=device)
     try:
-        summary = run_demo(out, settings)
+        summary = run_demo(out, settings, record)
     except StageFailed as exc:
         print(f"cvampose demo: error: {exc}; rerun the same command to resume", file=sys.stderr)
         return 2

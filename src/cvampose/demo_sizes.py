@@ -1,0 +1,623 @@
+"""The demo's sizes and their time model: a fixed ladder of named workloads, a 30-second measurement of this
+machine (:func:`calibrate`) and the predicted seconds of every stage of every size (:func:`predict_seconds`).
+
+The ladder (:data:`SIZES`): ``1x`` is the demo as it always was (2,500 synthetic training images, the ``cpu``
+recipe's 3 CVAE epochs); each next size doubles the training images at the same epochs, so the CVAE's
+crop-steps (training crops x epochs) double too. That split, images rather than epochs, is the one measured
+to pay off (``benchmarks/accuracy_budget.py``: 4x the images gave AR 0.249 against the LUT's 0.209, 8x gave
+0.333 against 0.265). The test split (100 images) is the same at every size. A size is deterministic: the
+same size gives the same numbers at the same thread count.
+
+Calibration runs the real code on a handful of images in a temporary folder (removed after): the
+generator at the demo's preset, the crop store at the recipe's preprocess settings (clean targets), a few
+CVAE training steps, validation batches and encoder batches at the recipe's preset, batch size and dtype
+(bf16 where native), and a few steps of each pose head built from the recipe's ``train_heads`` section
+(widths, rotation head, batch size), all at the thread count and on the device the stages will use. It
+keeps the global random state (torch, numpy, random) and the thread settings as it found them.
+
+The time model multiplies each figure by the work a size asks for (images, crops, crop-steps, head rows
+per epoch, val crops scored; :func:`workload`) and by one constant per stage (:data:`STAGE_FACTORS`),
+fitted on real runs with their calibrations (:data:`REFERENCE_RUNS`); the fixed tail (test crops, predict,
+evaluate, report) is the 1x reference's seconds scaled by how fast this machine runs the generator and the
+cropping against the reference. Per-unit costs grow a little with the size (:data:`DRIFT_PER_SIZE`, fitted
+on the 4x and 8x runs of ``accuracy_budget.py``). The prediction is as good as the calibration's moment is
+typical of the run: another process busy meanwhile (``others_busy_cores``) or a virtual machine whose speed
+drifts makes it off by as much.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable, Iterator, Mapping
+
+from cvampose.errors import CvamInputError
+
+BASE_TRAIN_IMAGES = 2500  # the 1x size: the demo's training images before sizes existed
+TEST_IMAGES = 100  # the demo preset's test split, the same at every size
+# Crops per synthetic image, measured on the 1x demo (16,001 train + 1,779 val crops of 2,500 images; 693
+# test crops of the 100 test images): what the ladder's crop-steps and the time model's crop counts use.
+TRAIN_CROPS_PER_IMAGE = 16001 / 2500
+VAL_CROPS_PER_IMAGE = 1779 / 2500
+TEST_CROPS = 693
+
+
+@dataclass(frozen=True)
+class DemoSize:
+    """One rung of the ladder: a name (``4x``) and its synthetic training images."""
+
+    name: str
+    train_images: int
+
+    @property
+    def multiple(self) -> int:
+        """The training images as a multiple of the 1x size's."""
+        return self.train_images // BASE_TRAIN_IMAGES
+
+    def train_crops(self) -> int:
+        """The approximate training crops of this size (``TRAIN_CROPS_PER_IMAGE`` per image)."""
+        return int(round(TRAIN_CROPS_PER_IMAGE * self.train_images))
+
+    def crop_steps(self, epochs: int) -> int:
+        """The approximate CVAE crop-steps (training crops x epochs) at ``epochs`` CVAE epochs."""
+        return self.train_crops() * int(epochs)
+
+
+SIZES: tuple[DemoSize, ...] = tuple(DemoSize(f"{2 ** k}x", BASE_TRAIN_IMAGES * 2 ** k) for k in range(5))
+SIZE_NAMES = tuple(s.name for s in SIZES)
+QUICK = "quick"  # what a --quick demo records as its size (not a rung of the ladder)
+
+
+def size_named(name: str, flag: str = "--size") -> DemoSize:
+    """The size called ``name`` (``1x`` ... ``16x``; ``4`` and ``4X`` are read as ``4x``); an unknown name
+    is a CvamInputError naming ``flag``."""
+    text = str(name).strip().lower()
+    text = text if text.endswith("x") else text + "x"
+    for size in SIZES:
+        if size.name == text:
+            return size
+    raise CvamInputError(None, flag, f"unknown size {name!r} (choose from {', '.join(SIZE_NAMES)})")
+
+
+def size_of_train_images(train_images: int | None) -> DemoSize | None:
+    """The ladder's size with this many training images, or None."""
+    return next((s for s in SIZES if s.train_images == train_images), None)
+
+
+def _steps_text(n: int) -> str:
+    return f"{n / 1000:,.0f}k" if n >= 10_000 else f"{n:,}"
+
+
+def sizes_table(epochs: int) -> str:
+    """The ladder as lines of text (for ``cvampose demo --help``): name, images, crop-steps."""
+    lines = []
+    for s in SIZES:
+        lines.append(f"  {s.name:>4}  {s.train_images:>6,} training images, {epochs} CVAE epochs, "
+                     f"~{_steps_text(s.crop_steps(epochs))} CVAE crop-steps")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# calibration
+
+
+def _seconds_between(stamps: list[float]) -> list[float]:
+    return [b - a for a, b in zip(stamps[:-1], stamps[1:])]
+
+
+class _Timed:
+    """An iterable of batches that notes the time each batch is asked for and when the last one is done, so
+    the consumer's work on batch i is ``stamps[i + 1] - stamps[i]``. With a ``deadline``
+    (``time.perf_counter()`` seconds) it ends early once past it, after ``at_least`` batches."""
+
+    def __init__(self, batches: Iterable[Any], deadline: float = math.inf, at_least: int = 0):
+        self.batches, self.deadline, self.at_least = batches, deadline, at_least
+        self.stamps: list[float] = []
+
+    def __iter__(self) -> Iterator[Any]:
+        for i, batch in enumerate(self.batches):
+            now = time.perf_counter()
+            if i >= self.at_least and now > self.deadline:
+                break
+            self.stamps.append(now)
+            yield batch
+        self.stamps.append(time.perf_counter())
+
+    def seconds(self, skip: int = 0) -> list[float]:
+        """The work on each batch after the first ``skip`` ones."""
+        return _seconds_between(self.stamps)[skip:]
+
+
+class _Cycled:
+    """``n`` crops of a CropDataset, repeating its rows (a batch of 128 from a store of a few dozen crops)."""
+
+    def __init__(self, dataset, n: int):
+        self.dataset, self.n = dataset, int(n)
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitems__(self, indices):
+        return self.dataset.__getitems__([int(i) % len(self.dataset) for i in indices])
+
+
+class _KeptState:
+    """Saves and restores what calibration must leave as it found it: torch's, numpy's and random's global
+    generators (CUDA's too where initialised), torch's and OpenCV's thread counts."""
+
+    def __enter__(self) -> "_KeptState":
+        import random
+
+        import numpy as np
+        import torch
+
+        self.py = random.getstate()
+        self.np = np.random.get_state()
+        self.torch = torch.random.get_rng_state()
+        self.cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_available() and torch.cuda.is_initialized() else None
+        self.threads = torch.get_num_threads()
+        try:
+            import cv2
+
+            self.cv2 = cv2.getNumThreads()
+        except ImportError:  # pragma: no cover - a dependency
+            self.cv2 = None
+        return self
+
+    def __exit__(self, *exc) -> None:
+        import random
+
+        import numpy as np
+        import torch
+
+        random.setstate(self.py)
+        np.random.set_state(self.np)
+        torch.random.set_rng_state(self.torch)
+        if self.cuda is not None:
+            torch.cuda.set_rng_state_all(self.cuda)
+        torch.set_num_threads(self.threads)
+        if self.cv2 is not None:
+            import cv2
+
+            cv2.setNumThreads(self.cv2)
+
+
+def _others_busy_cores(ticks0: list[int], ticks1: list[int], own_cpu_s: float, wall_s: float) -> float | None:
+    """How many cores other processes kept busy meanwhile: the machine's non-idle CPU seconds
+    (``/proc/stat``) less this process's own, per wall second (None without ``/proc/stat``)."""
+    if not any(ticks1) or wall_s <= 0:
+        return None
+    hz = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+    idle = lambda t: t[3] + (t[4] if len(t) > 4 else 0)  # noqa: E731  (idle + iowait)
+    busy = ((sum(ticks1) - idle(ticks1)) - (sum(ticks0) - idle(ticks0))) / hz
+    return round(max(0.0, (busy - own_cpu_s) / wall_s), 2)
+
+
+def _cpu_seconds() -> float:
+    import resource
+
+    return sum(getattr(resource.getrusage(w), f) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)
+               for f in ("ru_utime", "ru_stime"))
+
+
+def _synth_figures(tmp: Path, preset: str, images: int) -> dict[str, float]:
+    """Seconds per image and fixed seconds of the generator (one process), from two datasets of 2 and
+    ``images`` images (the first images of the same seed: the second holds the first's and ``images - 2``
+    more), after a 1-image run that loads every module it needs."""
+    from dataclasses import replace
+
+    from cvampose.synth.generate import SynthConfig, generate_dataset
+
+    def run(folder: str, n: int) -> float:
+        cfg = replace(SynthConfig.preset_config(preset), train_images=n, test_images=0, images_per_scene=n)
+        start = time.perf_counter()
+        generate_dataset(tmp / folder / "synlmo", cfg, workers=1, progress=False)
+        return time.perf_counter() - start
+
+    run("warm", 1)
+    small, big = run("small", 2), run("big", images)
+    per_image = max(1e-4, (big - small) / (images - 2))
+    return {"synth_s_per_image": per_image, "synth_fixed_s": max(0.0, small - 2 * per_image),
+            "synth_images": images}
+
+
+def _crop_figures(tmp: Path, preprocess) -> tuple[dict[str, float], Path]:
+    """Seconds per crop (train/val crops with their clean targets, one process) and fixed seconds of
+    ``preprocess`` on the small and big calibration datasets; returns them and the big store's folder."""
+    from cvampose.data.preprocess import preprocess_gt
+    from cvampose.data.store import read_manifest
+
+    def run(folder: str, overwrite: bool = False) -> tuple[float, int]:
+        start = time.perf_counter()
+        m = preprocess_gt(tmp / folder / "synlmo", "train_pbr", tmp / folder / "store", config=preprocess,
+                          workers=1, progress=False, overwrite=overwrite)
+        return time.perf_counter() - start, int(m["train"]["count"]) + int(m["val"]["count"])
+
+    run("small")  # loads the modules
+    (small, n_small), (big, n_big) = run("small", overwrite=True), run("big")
+    per_crop = max(1e-5, (big - small) / max(1, n_big - n_small))
+    store = tmp / "big" / "store"
+    if read_manifest(store / "val") is None:  # pragma: no cover - the generator always gives val crops
+        raise RuntimeError("calibration: no val crops")
+    return {"crop_s_per_crop": per_crop, "crop_fixed_s": max(0.0, small - n_small * per_crop),
+            "calibration_crops": n_big}, store
+
+
+def _median(xs: list[float]) -> float:
+    xs = sorted(xs)
+    return xs[len(xs) // 2] if len(xs) % 2 else 0.5 * (xs[len(xs) // 2 - 1] + xs[len(xs) // 2])
+
+
+def _cvae_figures(store: Path, cvae_settings, device, steps: int, warmup: int, tmp: Path,
+                  deadline: float) -> tuple[dict, int]:
+    """Crops/s of a CVAE training step, of a validation batch and of the latents' encoder, a fresh network
+    as ``train cvae`` builds it, through :func:`cvampose.train.fit.fit` (one epoch of ``warmup`` + up to
+    ``steps`` batches, fewer once past ``deadline``, at least 1); returns the figures and the latent size."""
+    import torch
+
+    from cvampose.data.loader import CropDataset
+    from cvampose.data.store import CropStore
+    from cvampose.models import elbo_loss
+    from cvampose.models.cvae import Cvae
+    from cvampose.train.cvae import cvae_config_for
+    from cvampose.train.fit import FitConfig, fit, seed_everything
+    from cvampose.train.latents import encode_split
+
+    train = CropDataset(CropStore(store / "train"))
+    val = CropDataset(CropStore(store / "val"))
+    cfg = cvae_config_for(cvae_settings, len(train.store.objects))
+    bf16 = cvae_settings.resolved_bf16(device.type)
+    batch = int(cvae_settings.batch_size)
+    val_batch = max(batch, 64)  # as train cvae's validation loader
+    seed_everything(cvae_settings.seed)
+    model = Cvae(cfg).to(device)
+    alpha, bootstrap = float(cvae_settings.alpha), float(cvae_settings.bootstrap)
+    val_alpha = alpha if cvae_settings.val_criterion == "elbo" else 0.0
+
+    def loss(a, b):
+        def fn(m, batch_):
+            recon, mu, logvar = m(batch_["image"], batch_["label"])
+            return elbo_loss(recon, batch_["target"], mu, logvar, alpha=a, bootstrap=b)
+        return fn
+
+    def batches(dataset, size: int, count: int):
+        cycled = _Cycled(dataset, size * count)
+        return (cycled.__getitems__(list(range(i, i + size))) for i in range(0, len(cycled), size))
+
+    timed_train = _Timed(batches(train, batch, warmup + steps), deadline, at_least=warmup + 1)
+    timed_val = _Timed(batches(val, val_batch, 3))
+    fit_cfg = FitConfig(lr=cvae_settings.lr, max_epochs=1, seed=cvae_settings.seed, bf16=bf16,
+                        grad_clip=cvae_settings.grad_clip)
+    torch.optim.AdamW([torch.zeros(1, requires_grad=True)])  # loads the optimiser's modules before the clock
+    start = time.perf_counter()
+    fit(model, lambda e: timed_train, lambda e: timed_val, loss(alpha, bootstrap), loss(val_alpha, None),
+        fit_cfg, tmp, device=device, progress=False, tensorboard=False)
+    fit_s = time.perf_counter() - start
+    step_s = _median(timed_train.seconds(skip=warmup))
+    val_s = _median(timed_val.seconds(skip=1))
+    encode_split(model, _Cycled(train, 256), device, batch_size=256, progress=False)  # warm-up
+    enc_n = 256 * 2  # train cvae's latent batches: 256 crops
+    start = time.perf_counter()
+    encode_split(model, _Cycled(train, enc_n), device, batch_size=256, progress=False)
+    enc_s = time.perf_counter() - start
+    overhead = fit_s - sum(_seconds_between(timed_train.stamps)) - sum(_seconds_between(timed_val.stamps))
+    return {
+        "cvae_preset": cvae_settings.preset, "cvae_batch_size": batch, "bf16": bool(bf16),
+        "cvae_train_crops_per_s": batch / step_s, "cvae_val_crops_per_s": val_batch / val_s,
+        "cvae_encode_crops_per_s": enc_n / enc_s, "cvae_epoch_overhead_s": max(0.0, overhead),
+        "cvae_timed_steps": len(timed_train.seconds(skip=warmup)),
+    }, int(cfg.latent_dim)
+
+
+def heads_config_for(heads_settings, latent_dim: int, num_labels: int):
+    """The :class:`~cvampose.models.heads.HeadsConfig` of a ``train_heads`` settings object: every field the
+    two share (widths parsed from ``W,W,...``), whatever fields they are, so that calibration trains the
+    heads the recipe asks for."""
+    import dataclasses
+
+    from cvampose.models.heads import HeadsConfig
+    from cvampose.train.heads import parse_widths
+
+    values: dict[str, Any] = {"latent_dim": latent_dim, "num_labels": num_labels,
+                              "use_labels": bool(getattr(heads_settings, "labels", True))}
+    for f in dataclasses.fields(HeadsConfig):
+        if f.name in values or not hasattr(heads_settings, f.name):
+            continue
+        value = getattr(heads_settings, f.name)
+        if isinstance(value, str) and isinstance(f.default, tuple):
+            value = parse_widths(value, f.name.replace("_", "-"))
+        values[f.name] = value
+    return HeadsConfig(**values)
+
+
+def _heads_figures(store: Path, heads_settings, latent_dim: int, device, steps: int, warmup: int, tmp: Path,
+                   deadline: float) -> dict[str, Any]:
+    """Seconds per training row (a step of the recipe's batch size), per validation row and per row of an
+    epoch's posterior draw and shuffle, of the rotation head and of the centre head (the distance head has
+    the centre head's widths), each trained with its loss through :func:`cvampose.train.fit.fit` (``warmup``
+    + up to ``steps`` steps, fewer once past ``deadline``, at least 1)."""
+    import torch
+
+    from cvampose.data.store import CropStore
+    from cvampose.models.heads import PoseHeads
+    from cvampose.train.fit import FitConfig, fit, seed_everything
+    from cvampose.train.heads import minibatches, posterior_sample, rotation_loss_fn, rotation_symmetries
+
+    train_store = CropStore(store / "train")
+    meta, objects = train_store.meta, list(train_store.objects)
+    cfg = heads_config_for(heads_settings, latent_dim, len(objects))
+    rows = int(heads_settings.batch_size) if int(heads_settings.batch_size) > 0 else 4096
+    val_rows = 2048
+    seed_everything(int(heads_settings.seed))
+    heads = PoseHeads(cfg).to(device)
+    syms, _ = rotation_symmetries(store, objects)
+    syms = [s.to(device) for s in syms]
+    g = torch.Generator().manual_seed(0)
+
+    def batch(n: int) -> dict[str, torch.Tensor]:
+        pick = torch.arange(n) % len(meta["label"])
+        label = torch.as_tensor(meta["label"].astype("int64"))[pick]
+        out = {"mu": torch.randn(n, latent_dim, generator=g), "sigma": torch.rand(n, latent_dim, generator=g),
+               "y": torch.nn.functional.one_hot(label, len(objects)).float(),
+               "R": torch.as_tensor(meta["R"], dtype=torch.float32)[pick],
+               "feat": torch.randn(n, cfg.centre_in, generator=g), "dfeat": torch.randn(n, cfg.distance_in, generator=g),
+               "centre_t": torch.randn(n, 2, generator=g), "dist_t": torch.randn(n, 1, generator=g)}
+        return {k: v.to(device) for k, v in out.items()}
+
+    train_b, val_b = batch(rows), batch(val_rows)
+    rotation_loss = rotation_loss_fn(heads.rotation, syms, heads_settings.rotation_loss == "symmetric",
+                                     float(getattr(heads_settings, "grid_sigma", 10.0)))
+
+    def centre_loss(m, b):
+        return {"loss": (m(b["mu"], b["feat"], b["y"]).float() - b["centre_t"]).abs().mean()}
+
+    fit_cfg = FitConfig(lr=heads_settings.lr, max_epochs=1, seed=int(heads_settings.seed))
+    figures: dict[str, Any] = {"heads_batch_size": int(heads_settings.batch_size), "rotation_head": cfg.rotation_head,
+                               "rotation_hidden": list(cfg.rotation_hidden),
+                               "translation_hidden": list(cfg.translation_hidden)}
+    denormal = torch.set_flush_denormal(True)  # as train heads
+    try:
+        halfway = time.perf_counter() + 0.5 * (deadline - time.perf_counter())
+        for name, loss, until in (("rotation", rotation_loss, halfway), ("centre", centre_loss, deadline)):
+            timed_train = _Timed([train_b] * (warmup + steps), until, at_least=warmup + 1)
+            timed_val = _Timed([val_b] * 3)
+            fit(getattr(heads, name), lambda e: timed_train, lambda e: timed_val, loss, loss, fit_cfg, tmp / name,
+                device=device, progress=False, tensorboard=False)
+            figures[f"heads_{name}_s_per_row"] = _median(timed_train.seconds(skip=warmup)) / rows
+            figures[f"heads_{name}_val_s_per_row"] = _median(timed_val.seconds(skip=1)) / val_rows
+        big = batch(4 * rows)
+        start = time.perf_counter()
+        for epoch in range(2):
+            minibatches(posterior_sample(big, epoch, 0), rows, epoch, 0)
+        figures["heads_draw_s_per_row"] = (time.perf_counter() - start) / (2 * 4 * rows)
+    finally:
+        if denormal:
+            torch.set_flush_denormal(False)
+    figures.update(_val_score_figures(store))
+    return figures
+
+
+def _val_score_figures(store: Path, rows: int = 32) -> dict[str, Any]:
+    """Seconds per val crop of the heads' val score (AR_MSSD/AR_MSPD of one pose per crop, run twice by
+    ``train heads``: the heads' poses and the LUT's) and of loading the objects' geometry, on the
+    calibration's val crops; None where the val score's code cannot run here (then the model leaves it out)."""
+    import numpy as np
+
+    try:
+        from cvampose.data.store import CropStore
+        from cvampose.eval.val_score import load_geometry, pose_ar
+
+        val = CropStore(store / "val")
+        meta, objects = val.meta, np.asarray(list(val.objects), np.int64)
+        pick = np.arange(rows) % len(meta["label"])
+        obj_ids = objects[np.asarray(meta["label"], np.int64)[pick]]
+        R, t, K = (np.asarray(meta[k], np.float64)[pick] for k in ("R", "t", "K"))
+        source = Path(val.manifest["source"]["dataset"])
+        start = time.perf_counter()
+        geometry, width = load_geometry(source, sorted(set(obj_ids.tolist())))
+        loaded = time.perf_counter()
+        pose_ar(R, t + 5.0, R, t, K, obj_ids, geometry, width)
+        done = time.perf_counter()
+    except Exception:  # noqa: BLE001 - the val score is the heads' business; its absence costs no prediction
+        return {"heads_val_score_s_per_crop": None, "heads_geometry_s": None}
+    return {"heads_val_score_s_per_crop": (done - loaded) / rows, "heads_geometry_s": loaded - start}
+
+
+def calibrate(recipe: str = "cpu", synth_preset: str = "demo", threads: int | None = None,
+              device: str | None = None, budget_s: float = 30.0, quick: bool = False) -> dict[str, Any]:
+    """Measure this machine with the demo's own code (see the module docstring); returns JSON-ready figures
+    (seconds per image and crop of one process, crops/s of the CVAE steps, seconds per head row, the
+    processes the synthesis and cropping stages use, the calibration's own seconds and how many cores other
+    processes kept busy meanwhile). The training steps stop early where the whole would pass ``budget_s``.
+    ``quick``: the fewest images and steps (a test of the code path; rough figures)."""
+    import logging
+    import shutil
+    import tempfile
+
+    from cvampose.devices import resolve_device
+    from cvampose.hardware import cpu_ticks
+    from cvampose.recipes import load_recipe
+    from cvampose.threads import available_cores, configure_threads
+
+    images, cvae_steps, heads_steps = (4, 2, 2) if quick else (14, 6, 10)
+    start, cpu0, ticks0 = time.perf_counter(), _cpu_seconds(), cpu_ticks()
+    r = load_recipe(recipe)
+    dev = resolve_device(device)
+    figures: dict[str, Any] = {"recipe": r.identity(), "synth_preset": synth_preset, "device": dev.type,
+                               "synth_workers": max(1, os.cpu_count() or 1), "crop_workers": available_cores()}
+    tmp = Path(tempfile.mkdtemp(prefix="cvampose-calibrate-"))
+    quiet = logging.getLogger("cvampose")
+    level = quiet.level
+    quiet.setLevel(logging.ERROR)  # the dataset-name note of the temporary dataset is not the user's concern
+    try:
+        with _KeptState():
+            figures["threads"] = configure_threads(threads, opencv=False)
+            figures.update(_synth_figures(tmp, synth_preset, images))
+            crops, store = _crop_figures(tmp, r.resolved("preprocess"))
+            figures.update(crops)
+            cvae, latent_dim = _cvae_figures(store, r.resolved("train_cvae"), dev, cvae_steps, 2, tmp / "fit",
+                                             deadline=start + 0.6 * budget_s)
+            figures.update(cvae)
+            figures.update(_heads_figures(store, r.resolved("train_heads"), latent_dim, dev, heads_steps, 3,
+                                          tmp / "fit-heads", deadline=start + 0.9 * budget_s))
+    finally:
+        quiet.setLevel(level)
+        shutil.rmtree(tmp, ignore_errors=True)
+    wall = time.perf_counter() - start
+    figures["seconds"] = round(wall, 2)
+    figures["others_busy_cores"] = _others_busy_cores(ticks0, cpu_ticks(), _cpu_seconds() - cpu0, wall)
+    return {k: (float(f"{v:.4g}") if isinstance(v, float) else v) for k, v in figures.items()}
+
+
+# ---------------------------------------------------------------------------------------------------------
+# time model
+
+STAGES = ("synth", "preprocess-train", "preprocess-test", "train-cvae", "train-heads", "predict-cvam",
+          "predict-lut", "evaluate-cvam", "evaluate-lut", "report")
+TAIL = ("preprocess-test", "predict-cvam", "predict-lut", "evaluate-cvam", "evaluate-lut", "report")
+HEADS = ("rotation", "centre", "distance")
+
+# The reference: machines, runs and calibrations the constants below were fitted on (2-core Intel Xeon
+# Ice Lake @ 2.60 GHz under KVM, no bf16, 2 threads, the cpu recipe: 3 CVAE epochs, 512,256,128,64 and
+# 512,...,16 regression heads for 80 epochs of minibatches of 1,024). "1x": the demo's measured stage seconds
+# with a calibration of the idle machine made about 35 minutes later (that demo's heads stage had no val
+# score yet: None); "300": `run_demo` at 300 training images with a calibration made just before it (its
+# heads stage scored the val crops: that figure was measured on the finished run's folder).
+REFERENCE_RUNS: dict[str, dict[str, Any]] = {
+    "1x": {
+        "train_images": 2500, "cvae_epochs": 3, "head_epochs": 80,
+        "stage_seconds": {"synth": 91.76, "preprocess-train": 118.04, "preprocess-test": 0.73, "train-cvae": 386.39,
+                          "train-heads": 128.62, "predict-cvam": 2.11, "predict-lut": 3.60, "evaluate-cvam": 15.93,
+                          "evaluate-lut": 17.24, "report": 7.21},
+        "calibration": {"device": "cpu", "synth_workers": 2, "crop_workers": 2, "threads": 2, "bf16": False,
+                        "synth_s_per_image": 0.1094, "synth_fixed_s": 0.1783, "crop_s_per_crop": 0.007023,
+                        "crop_fixed_s": 0.1044, "cvae_train_crops_per_s": 246.1, "cvae_val_crops_per_s": 1135.0,
+                        "cvae_encode_crops_per_s": 1590.0, "cvae_epoch_overhead_s": 0.09939,
+                        "heads_rotation_s_per_row": 2.057e-05, "heads_rotation_val_s_per_row": 7.507e-06,
+                        "heads_centre_s_per_row": 1.806e-05, "heads_centre_val_s_per_row": 5.855e-06,
+                        "heads_draw_s_per_row": 2.634e-06, "heads_val_score_s_per_crop": None,
+                        "heads_geometry_s": None, "seconds": 15.1, "others_busy_cores": 0.0},
+    },
+    "300": {
+        "train_images": 300, "cvae_epochs": 3, "head_epochs": 80,
+        "stage_seconds": {"synth": 27.10, "preprocess-train": 12.52, "preprocess-test": 0.61, "train-cvae": 39.65,
+                          "train-heads": 32.75, "predict-cvam": 3.03, "predict-lut": 2.32, "evaluate-cvam": 19.84,
+                          "evaluate-lut": 20.31, "report": 3.30},
+        "calibration": {"device": "cpu", "synth_workers": 2, "crop_workers": 2, "threads": 2, "bf16": False,
+                        "synth_s_per_image": 0.1225, "synth_fixed_s": 0.1181, "crop_s_per_crop": 0.006584,
+                        "crop_fixed_s": 0.1316, "cvae_train_crops_per_s": 226.6, "cvae_val_crops_per_s": 769.4,
+                        "cvae_encode_crops_per_s": 1512.0, "cvae_epoch_overhead_s": 0.1776,
+                        "heads_rotation_s_per_row": 2.82e-05, "heads_rotation_val_s_per_row": 1.054e-05,
+                        "heads_centre_s_per_row": 2.214e-05, "heads_centre_val_s_per_row": 6.722e-06,
+                        "heads_draw_s_per_row": 4.064e-06, "heads_val_score_s_per_crop": 0.016,
+                        "heads_geometry_s": 0.5, "seconds": 16.06, "others_busy_cores": 0.01},
+    },
+}
+# The machine the fixed tail's seconds are scaled from: the 1x reference.
+REFERENCE: dict[str, Any] = {"machine": "2-core Intel Xeon (Ice Lake) @ 2.60GHz, KVM, no bf16, 2 threads",
+                             **REFERENCE_RUNS["1x"]}
+# Per stage: measured / modelled seconds, what the calibration's few steps of one process miss in a whole
+# stage (the pool's processes sharing memory bandwidth and the disk, the data loader, page cache, the
+# checkpoints and logs). Fitted on the two reference runs: synthesis 1.10 on the run whose calibration was
+# made just before it (the 1x run was faster here, 0.58, at an earlier hour: this VM's speed for the
+# generator varies by that much); cropping 1.76 and 2.0, CVAE 1.39 and 1.67 (1.42 from the 1x run's one
+# epoch that ran alone), heads 1.3-1.6 with HEAD_EPOCH_OVERHEAD_S.
+STAGE_FACTORS: dict[str, float] = {"synth": 1.10, "preprocess-train": 1.85, "train-cvae": 1.45, "train-heads": 1.40}
+# Seconds per head and epoch that do not scale with the rows (the fit loop, checkpoints, the metrics file),
+# at the reference's speed (scaled by :func:`machine_speed`).
+HEAD_EPOCH_OVERHEAD_S = 0.02
+# Per-unit costs grow with the size: 1 + DRIFT_PER_SIZE x (multiple - 1). On a 2-core AMD EPYC with bf16 the
+# 1x demo took 213 s, 4x 864 s and 8x 1,950 s where per-unit costs constant from 1x predict 804 and 1,592 s;
+# 0.03 predicts 875 and 1,923 s (+1 %, -1 %).
+DRIFT_PER_SIZE = 0.03
+
+
+@dataclass(frozen=True)
+class Workload:
+    """What a number of training images asks of each stage."""
+
+    train_images: int
+    images: int  # synthesised, test split included
+    train_crops: float
+    val_crops: float
+    test_crops: float
+    cvae_epochs: int
+    head_epochs: int
+
+
+def workload(train_images: int, recipe: str = "cpu", cvae_epochs: int | None = None,
+             head_epochs: int | None = None) -> Workload:
+    """The images, crops and epochs of a demo with ``train_images`` synthetic training images (the epochs:
+    the recipe's, or as given)."""
+    from cvampose.recipes import load_recipe
+
+    r = load_recipe(recipe)
+    return Workload(train_images=int(train_images), images=int(train_images) + TEST_IMAGES,
+                    train_crops=TRAIN_CROPS_PER_IMAGE * train_images, val_crops=VAL_CROPS_PER_IMAGE * train_images,
+                    test_crops=float(TEST_CROPS),
+                    cvae_epochs=int(cvae_epochs or r.resolved("train_cvae").resolved_epochs()),
+                    head_epochs=int(head_epochs or r.resolved("train_heads").epochs))
+
+
+def _modelled(w: Workload, cal: Mapping[str, Any]) -> dict[str, float]:
+    """Each scaling stage's seconds before its factor and the size drift: the calibration's unit costs
+    times the workload (the processes of the synthesis and cropping stages share the images evenly)."""
+    cvae = (w.cvae_epochs * (w.train_crops / cal["cvae_train_crops_per_s"] + w.val_crops / cal["cvae_val_crops_per_s"])
+            + (w.train_crops + w.val_crops + w.test_crops) / cal["cvae_encode_crops_per_s"]
+            + w.cvae_epochs * cal.get("cvae_epoch_overhead_s", 0.0))
+    heads = 0.0
+    for head in HEADS:
+        key = "rotation" if head == "rotation" else "centre"
+        heads += w.head_epochs * (w.train_crops * (cal[f"heads_{key}_s_per_row"] + cal["heads_draw_s_per_row"])
+                                  + w.val_crops * cal[f"heads_{key}_val_s_per_row"]
+                                  + HEAD_EPOCH_OVERHEAD_S * machine_speed(cal))
+    return {
+        "synth": w.images * cal["synth_s_per_image"] / max(1, int(cal["synth_workers"])) + cal.get("synth_fixed_s", 0.0),
+        "preprocess-train": (w.train_crops + w.val_crops) * cal["crop_s_per_crop"] / max(1, int(cal["crop_workers"]))
+        + cal.get("crop_fixed_s", 0.0),
+        "train-cvae": cvae,
+        "train-heads": heads,
+    }
+
+
+def machine_speed(cal: Mapping[str, Any]) -> float:
+    """How much longer this machine takes for the numpy/Embree work than the reference: the mean of the
+    ratios of its seconds per synthesised image and per crop (1: as fast as the reference)."""
+    ref = REFERENCE["calibration"]
+    return 0.5 * (cal["synth_s_per_image"] / ref["synth_s_per_image"] + cal["crop_s_per_crop"] / ref["crop_s_per_crop"])
+
+
+def predict_seconds(train_images: int, cal: Mapping[str, Any], recipe: str = "cpu", *,
+                    cvae_epochs: int | None = None, head_epochs: int | None = None) -> dict[str, Any]:
+    """Predicted seconds of every stage of a demo with ``train_images`` training images on the calibrated
+    machine (epochs: the recipe's, or as given): ``{"stages": {stage: s}, "total": s}``."""
+    w = workload(train_images, recipe, cvae_epochs, head_epochs)
+    drift = 1.0 + DRIFT_PER_SIZE * (train_images / BASE_TRAIN_IMAGES - 1.0)
+    stages = {name: STAGE_FACTORS[name] * s * drift for name, s in _modelled(w, cal).items()}
+    if cal.get("heads_val_score_s_per_crop") is not None:  # train heads scores the heads' and the LUT's val poses
+        stages["train-heads"] += 2 * w.val_crops * cal["heads_val_score_s_per_crop"] + (cal.get("heads_geometry_s") or 0.0)
+    speed = machine_speed(cal)
+    stages.update({name: REFERENCE["stage_seconds"][name] * speed for name in TAIL})
+    stages = {name: round(stages[name], 1) for name in STAGES}
+    return {"stages": stages, "total": round(sum(stages.values()), 1)}
+
+
+def predict_ladder(cal: Mapping[str, Any], recipe: str = "cpu") -> dict[str, dict[str, Any]]:
+    """:func:`predict_seconds` of every size, by name."""
+    return {s.name: predict_seconds(s.train_images, cal, recipe) for s in SIZES}
+
+
+def choose_size(predicted_minutes: Mapping[str, float], minutes: float) -> tuple[DemoSize, str]:
+    """The largest size whose predicted minutes fit ``minutes``, else the smallest; and a line saying which
+    and why."""
+    fitting = [s for s in SIZES if s.name in predicted_minutes and predicted_minutes[s.name] <= minutes]
+    if fitting:
+        size = fitting[-1]
+        return size, f"running size {size.name}: the largest predicted to fit {minutes:g} minutes " \
+                     f"({predicted_minutes[size.name]:.1f} min)"
+    size = SIZES[0]
+    return size, f"no size is predicted to fit {minutes:g} minutes: running the smallest, {size.name} " \
+                 f"({predicted_minutes.get(size.name, math.nan):.1f} min)"

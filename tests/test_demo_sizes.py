@@ -1,0 +1,258 @@
+"""The demo's sizes: the ladder, choosing a size by the predicted minutes, the time model, the calibration
+(on its quick path), the summary's new keys and resuming the recorded size."""
+
+import json
+import math
+import random
+
+import numpy as np
+import pytest
+
+from cvampose import cli, demo, demo_sizes
+from cvampose.demo_sizes import SIZES, choose_size, predict_ladder, predict_seconds, size_named
+from cvampose.errors import CvamInputError
+
+
+def _one_line_error(capsys, flag: str) -> str:
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and flag in err, err
+    return err
+
+
+def test_the_ladder_doubles_the_training_images_at_the_same_epochs():
+    assert [s.name for s in SIZES] == ["1x", "2x", "4x", "8x", "16x"]
+    assert SIZES[0].train_images == demo.DemoSettings().train_images == 2500  # 1x is today's demo
+    epochs = demo.DemoSettings().cvae_epochs()
+    assert SIZES[0].crop_steps(epochs) == 16001 * epochs  # the 1x demo's 16,001 training crops
+    for a, b in zip(SIZES, SIZES[1:]):
+        assert b.train_images == 2 * a.train_images
+        assert b.crop_steps(epochs) == pytest.approx(2 * a.crop_steps(epochs), abs=1)
+    for s in SIZES:
+        assert demo.DemoSettings.for_size(s.name).train_images == s.train_images
+        assert demo.DemoSettings.for_size(s.name).size_name() == s.name
+    assert demo.DemoSettings.quick().size_name() == demo_sizes.QUICK
+    assert demo.DemoSettings(train_images=1250).size_name() is None  # accuracy_budget's 0.5x: no rung
+
+
+def test_size_names_parse():
+    assert size_named("4x") is size_named("4X") is size_named("4") is size_named(" 4x ") is SIZES[2]
+    with pytest.raises(CvamInputError, match="--size.*unknown size '3x'.*1x, 2x, 4x, 8x, 16x"):
+        size_named("3x")
+
+
+def test_an_unknown_size_is_one_line_and_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "d"
+    assert cli.main(["demo", "--out", str(out), "--size", "3x"]) == 2
+    assert "unknown size" in _one_line_error(capsys, "--size")
+    assert cli.main(["demo", "--out", str(out), "--size", "2x", "--quick"]) == 2
+    _one_line_error(capsys, "--size")
+    assert cli.main(["demo", "--out", str(out), "--minutes", "0"]) == 2
+    _one_line_error(capsys, "--minutes")
+    assert not out.exists()
+
+
+def test_help_lists_the_sizes_with_their_crop_steps(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["demo", "--help"])
+    text = capsys.readouterr().out
+    for s in SIZES:
+        assert f"{s.name}  {s.train_images:>6,} training images" in text
+    assert "~48k CVAE crop-steps" in text and "~768k CVAE crop-steps" in text
+
+
+def test_choose_size_takes_the_largest_that_fits_else_the_smallest():
+    minutes = {"1x": 4.0, "2x": 8.5, "4x": 17.0, "8x": 35.0, "16x": 70.0}
+    size, note = choose_size(minutes, 20)
+    assert size.name == "4x" and "largest" in note
+    assert choose_size(minutes, 17.0)[0].name == "4x"  # fits exactly
+    assert choose_size(minutes, 1000)[0].name == "16x"
+    size, note = choose_size(minutes, 3)
+    assert size.name == "1x" and "no size" in note and "smallest" in note
+
+
+@pytest.mark.parametrize("name", sorted(demo_sizes.REFERENCE_RUNS))
+def test_the_time_model_predicts_its_reference_runs(name):
+    run = demo_sizes.REFERENCE_RUNS[name]
+    predicted = predict_seconds(run["train_images"], run["calibration"], cvae_epochs=run["cvae_epochs"],
+                                head_epochs=run["head_epochs"])  # the recipe's epochs when it ran
+    assert set(predicted["stages"]) == set(run["stage_seconds"]) == set(demo_sizes.STAGES)
+    assert predicted["total"] == pytest.approx(sum(run["stage_seconds"].values()), rel=0.05)  # the goal: 15 %
+    for stage in demo_sizes.TAIL:  # the fixed tail of the 1x run, scaled by the machine's speed
+        if name == "1x":
+            assert predicted["stages"][stage] == pytest.approx(run["stage_seconds"][stage], abs=0.1)
+
+
+def test_the_time_model_grows_with_the_size():
+    cal = demo_sizes.REFERENCE["calibration"]
+    one = predict_seconds(2500, cal)
+    ladder = predict_ladder(cal)
+    totals = [ladder[s.name]["total"] for s in SIZES]
+    assert all(b > a for a, b in zip(totals, totals[1:]))
+    for a, b in zip(SIZES, SIZES[1:]):
+        for stage in demo_sizes.STAGES:
+            if stage in demo_sizes.TAIL:  # the fixed tail: the same test split at every size
+                assert ladder[b.name]["stages"][stage] == ladder[a.name]["stages"][stage]
+            else:
+                assert ladder[b.name]["stages"][stage] > 1.9 * ladder[a.name]["stages"][stage]
+    # a machine twice as fast everywhere is predicted about twice as fast
+    fast = {k: (v if v is None else v / 2 if k.endswith(("_s_per_image", "_s_per_crop", "_s_per_row", "_fixed_s",
+                                                          "_overhead_s", "_geometry_s"))
+                else 2 * v if k.endswith("_per_s") else v) for k, v in cal.items()}
+    assert predict_seconds(2500, fast)["total"] == pytest.approx(one["total"] / 2, rel=0.02)
+
+
+def test_the_quick_calibration_is_fast_finite_and_leaves_the_random_state(tmp_path):
+    import glob
+    import tempfile
+
+    import torch
+
+    before = (torch.random.get_rng_state().clone(), np.random.get_state()[1].copy(), random.getstate(),
+              torch.get_num_threads())
+    cal = demo_sizes.calibrate("quick", "tiny", threads=1, quick=True)
+    after = (torch.random.get_rng_state(), np.random.get_state()[1], random.getstate(), torch.get_num_threads())
+    assert torch.equal(before[0], after[0]) and (before[1] == after[1]).all() and before[2:] == after[2:]
+    rates = [k for k in cal if k.endswith(("_per_s", "_s_per_image", "_s_per_crop", "_s_per_row"))]
+    assert len(rates) >= 9
+    for k in rates:
+        assert math.isfinite(cal[k]) and cal[k] > 0, (k, cal[k])
+    assert cal["threads"] == 1 and cal["seconds"] < 60
+    assert cal["rotation_hidden"] == [128, 64, 32, 16]  # the quick recipe's heads, as the recipe says
+    json.dumps(cal)  # recorded in summary.json as it is
+    assert not glob.glob(f"{tempfile.gettempdir()}/cvampose-calibrate-*")
+    prediction = predict_seconds(2500, cal, "quick")
+    assert all(math.isfinite(v) and v > 0 for v in prediction["stages"].values())
+
+
+def test_the_heads_config_follows_the_recipe():
+    from dataclasses import replace
+
+    from cvampose.recipes import load_recipe
+
+    settings = load_recipe("cpu").resolved("train_heads")
+    cfg = demo_sizes.heads_config_for(settings, 256, 8)
+    assert cfg.rotation_hidden == tuple(int(w) for w in settings.rotation_hidden.split(","))
+    assert cfg.rotation_head == settings.rotation_head
+    other = replace(settings, rotation_hidden="64,32", rotation_head="grid", rotation_cells=512)
+    cfg = demo_sizes.heads_config_for(other, 256, 8)
+    assert (cfg.rotation_hidden, cfg.rotation_head, cfg.rotation_cells) == ((64, 32), "grid", 512)
+
+
+def test_the_quick_demo_summary_has_the_size_keys(quick_demo):
+    out, printed = quick_demo
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["size"] == "quick"
+    assert summary["calibration"] is None and summary["predicted_minutes"] is None  # --quick: no calibration
+    actual = summary["actual_minutes"]
+    assert actual["total"] == pytest.approx(summary["total_seconds"] / 60, abs=0.01)
+    assert set(actual["stages"]) == set(summary["stage_seconds"])
+    assert json.loads((out / demo.SIZE_RECORD).read_text())["size"] == "quick"
+    assert "size quick" in printed
+
+
+def test_a_different_size_on_the_quick_demo_folder_is_one_line(quick_demo, capsys):
+    out, _ = quick_demo
+    stamp = (out / "summary.json").stat().st_mtime_ns
+    assert cli.main(["demo", "--out", str(out), "--size", "1x"]) == 2
+    err = _one_line_error(capsys, "--size")
+    assert "quick" in err and "another --out" in err
+    assert (out / "summary.json").stat().st_mtime_ns == stamp
+
+
+FAKE_CAL = dict(demo_sizes.REFERENCE_RUNS["300"]["calibration"])
+
+
+@pytest.fixture
+def no_stages(monkeypatch):
+    """main_demo without running any stage: the settings it would run, and no calibration unless faked."""
+    ran = []
+    monkeypatch.setattr(demo, "run_demo", lambda out, settings, sizing=None: ran.append((settings, sizing)) or
+                        {"cvam": {k: 0.0 for k in demo.METRIC_KEYS}, "lut": {k: 0.0 for k in demo.METRIC_KEYS},
+                         "total_seconds": 1.0, "report": "r", "size": sizing["size"],
+                         "predicted_minutes": sizing["predicted_minutes"]})
+
+    def never(*a, **k):
+        raise AssertionError("calibrated")
+
+    monkeypatch.setattr(demo_sizes, "calibrate", never)
+    return ran
+
+
+def test_no_flags_calibrate_print_every_size_and_run_the_largest_that_fits(tmp_path, monkeypatch, capsys, no_stages):
+    monkeypatch.setattr(demo_sizes, "calibrate", lambda *a, **k: dict(FAKE_CAL, seconds=20.0, others_busy_cores=0.1))
+    totals = {name: p["total"] / 60 for name, p in predict_ladder(FAKE_CAL).items()}
+    limit = (totals["2x"] + totals["4x"]) / 2
+    assert cli.main(["demo", "--out", str(tmp_path / "d"), "--minutes", f"{limit:.2f}"]) == 0
+    printed = capsys.readouterr().out
+    for s in SIZES:
+        assert sum(1 for line in printed.splitlines() if line.strip().startswith(f"{s.name} ")) == 1
+    assert "running size 2x" in printed
+    settings, sizing = no_stages[-1]
+    assert settings.train_images == 5000 and sizing["size"] == "2x"
+    record = json.loads((tmp_path / "d" / demo.SIZE_RECORD).read_text())
+    assert record["size"] == "2x" and record["calibration"]["seconds"] == 20.0
+    assert record["predicted_minutes"]["total"] == pytest.approx(totals["2x"], abs=0.01)
+    assert set(record["predicted_minutes"]["stages"]) == set(demo_sizes.STAGES)
+    # nothing fits: the smallest, saying so
+    assert cli.main(["demo", "--out", str(tmp_path / "e"), "--minutes", "0.5"]) == 0
+    assert "no size is predicted to fit" in capsys.readouterr().out
+    assert no_stages[-1][0].train_images == 2500
+
+
+def test_a_rerun_resumes_the_recorded_size(tmp_path, capsys, no_stages):
+    out = tmp_path / "d"
+    assert cli.main(["demo", "--out", str(out), "--size", "4x"]) == 0  # pinned: no calibration
+    assert no_stages[-1][0].train_images == 10000
+    record = json.loads((out / demo.SIZE_RECORD).read_text())
+    assert record["size"] == "4x" and record["calibration"] is None
+    assert cli.main(["demo", "--out", str(out)]) == 0  # no flags: the recorded size, not a calibration
+    assert no_stages[-1][0].train_images == 10000 and "resuming" in capsys.readouterr().out
+    assert cli.main(["demo", "--out", str(out), "--size", "4X"]) == 0
+    assert cli.main(["demo", "--out", str(out), "--size", "2x"]) == 2
+    assert "holds the 4x demo" in _one_line_error(capsys, "--size")
+    assert cli.main(["demo", "--out", str(out), "--quick"]) == 2
+    _one_line_error(capsys, "--quick")
+    assert len(no_stages) == 3
+
+
+def test_an_older_demo_folder_is_read_as_its_size(tmp_path, capsys, no_stages):
+    out = tmp_path / "old"
+    out.mkdir()
+    argv = ["synth", str(out / "synlmo"), "--preset", "demo", "--seed", "0", "--train-images", "2500"]
+    (out / "stages.json").write_text(json.dumps({"stages": {"synth": {"argv": argv, "seconds": 90.0}}}))
+    assert cli.main(["demo", "--out", str(out)]) == 0
+    assert no_stages[-1][0].train_images == 2500
+    assert json.loads((out / demo.SIZE_RECORD).read_text())["size"] == "1x"
+    assert cli.main(["demo", "--out", str(out), "--size", "8x"]) == 2
+    _one_line_error(capsys, "--size")
+    odd = tmp_path / "odd"
+    odd.mkdir()
+    argv[-1] = "1250"
+    (odd / "stages.json").write_text(json.dumps({"stages": {"synth": {"argv": argv, "seconds": 45.0}}}))
+    assert cli.main(["demo", "--out", str(odd)]) == 2
+    assert "no size of the ladder" in _one_line_error(capsys, "synth")
+
+
+def test_the_ladder_benchmark_reads_a_summary(tmp_path, capsys):
+    from conftest import load_benchmark
+
+    ladder = load_benchmark("demo_ladder")
+    summary = {"size": "2x", "settings": {"recipe": "cpu"},
+               "cvam": {"AR": 0.2, "AR_VSD": 0.1, "AR_MSSD": 0.2, "AR_MSPD": 0.3},
+               "lut": {"AR": 0.15, "AR_VSD": 0.1, "AR_MSSD": 0.1, "AR_MSPD": 0.25},
+               "predicted_minutes": {"stages": {}, "total": 22.0}, "actual_minutes": {"stages": {}, "total": 20.0}}
+    row = ladder.ladder_row(summary, tmp_path)
+    assert row["size"] == "2x" and row["train_images"] == 5000 and row["crop_steps"] == SIZES[1].crop_steps(3)
+    assert row["prediction_error"] == pytest.approx(0.1) and row["cvam_minus_lut"] == pytest.approx(0.05)
+    table = ladder.markdown_table([row], "2-core test CPU")
+    assert "| 2x | 5,000 | 96k | 22.0 | 20.0 | 0.200 | 0.150 |" in table
+    assert ladder.main(["--sizes", "3x", "--out", str(tmp_path / "l")]) == 2
+    assert "--sizes" in capsys.readouterr().err
+
+
+def test_an_ablation_takes_the_size_of_its_demo_folder(tmp_path, no_stages):
+    from cvampose.ablate import _demo_size_settings
+
+    assert _demo_size_settings(tmp_path / "new").train_images == 2500
+    assert cli.main(["demo", "--out", str(tmp_path / "d"), "--size", "8x"]) == 0
+    assert _demo_size_settings(tmp_path / "d").train_images == 20000
