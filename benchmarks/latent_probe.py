@@ -108,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
     mu_v = lat_v["mu"][np.argsort(lat_v["index"])][:n]
     syms = None
     if not args.plain_angles:
-        from cvampose.train.heads import rotation_symmetries
+        from cvampose.train.common import rotation_symmetries
 
         syms, _ = rotation_symmetries(store_root, list(run_cfg["objects"]))
     pix_t = np.asarray(train.targets).reshape(len(train), -1).astype(np.float32) / 255

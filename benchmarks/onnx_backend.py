@@ -41,8 +41,8 @@ K = np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1]])
 def make_run(run: Path, preset: str, num_labels: int) -> Path:
     """A run folder (config.json, cvae/, heads/) with random weights, normalized coding, allocentric frame."""
     from cvampose.models.coding import HeadCoding
+    from cvampose.models.cvae import build_cvae
     from cvampose.models.heads import HeadsConfig, PoseHeads
-    from cvampose.models.presets import build_cvae
     from cvampose.train.checkpoint import heads_config_dict, save_module
 
     torch.manual_seed(0)

@@ -159,7 +159,7 @@ def test_a_different_size_on_the_quick_demo_folder_is_one_line(quick_demo, capsy
     assert (out / "summary.json").stat().st_mtime_ns == stamp
 
 
-FAKE_CAL = dict(demo_sizes.REFERENCE_RUNS["300"]["calibration"])
+FAKE_CAL = dict(demo_sizes.REFERENCE_RUNS["1x"]["calibration"])
 
 
 @pytest.fixture

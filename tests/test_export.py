@@ -16,8 +16,8 @@ def make_run(run, preset="smoke", rotation="allocentric"):
     """A run folder (config, CVAE, heads) with random weights and random BatchNorm statistics, so that the
     export has to carry every parameter and running statistic to agree with PyTorch."""
     from cvampose.models.coding import HeadCoding
+    from cvampose.models.cvae import build_cvae
     from cvampose.models.heads import HeadsConfig, PoseHeads
-    from cvampose.models.presets import build_cvae
     from cvampose.train.checkpoint import heads_config_dict, save_module
 
     torch.manual_seed(0)

@@ -6,9 +6,9 @@ import json
 import pytest
 import torch
 
-from cvampose.models.cvae import Cvae, count_parameters
+from cvampose.models.cvae import Cvae, build_cvae, count_parameters
 from cvampose.models.flops import count_flops
-from cvampose.models.presets import PRESETS, CvaeConfig, build_cvae
+from cvampose.models.presets import PRESETS, CvaeConfig
 
 
 def _onehot(labels, L):
@@ -234,8 +234,7 @@ def test_decoder_fast_path_matches_published_order():
 
 
 def test_logvar_is_clamped_so_exp_cannot_overflow():
-    from cvampose.models.cvae import LOGVAR_MAX, LOGVAR_MIN
-    from cvampose.models.presets import build_cvae
+    from cvampose.models.cvae import LOGVAR_MAX, LOGVAR_MIN, build_cvae
 
     m = build_cvae("smoke", 2).eval()
     x, y = torch.rand(2, 3, m.config.input_size, m.config.input_size), torch.eye(2)

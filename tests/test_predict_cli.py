@@ -70,8 +70,8 @@ def make_dataset(root):
 def make_run(run, store_root):
     """A run folder for objects 1, 5 with a smoke CVAE, random heads, a train store meta and its latents."""
     from cvampose.models.coding import HeadCoding
+    from cvampose.models.cvae import build_cvae
     from cvampose.models.heads import HeadsConfig, PoseHeads
-    from cvampose.models.presets import build_cvae
     from cvampose.train.checkpoint import heads_config_dict, save_module, save_tensors
 
     torch.manual_seed(0)

@@ -8,8 +8,8 @@ import torch
 
 from cvampose.errors import CvamInputError
 from cvampose.models.coding import HeadCoding
+from cvampose.models.cvae import build_cvae
 from cvampose.models.heads import HeadsConfig, PoseHeads
-from cvampose.models.presets import build_cvae
 from cvampose.predict import Predictor, pinhole_translation
 
 K = np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1]])

@@ -11,7 +11,8 @@ import pytest
 import yaml
 
 from cvampose import cli
-from cvampose.settings import add_setting_flags, resolve_settings, setting
+from cvampose.settings import setting
+from cvampose.settings_cli import add_setting_flags, resolve_settings
 
 # Each published value with where it is stated (paper: /work/shared/paper/cvam-pose-bmvc2024.tex and
 # DESIGN.md points 1-6; code: JZhao12/CVAM-Pose).
@@ -121,7 +122,7 @@ def _stage_settings(stage) -> dict:
 
     from cvampose.commands.train import resolve_cvae, resolve_heads
     from cvampose.data.config import PreprocessConfig
-    from cvampose.settings import stage_settings
+    from cvampose.settings_cli import stage_settings
 
     args = cli.build_parser().parse_args(stage.argv)
     if stage.name == "train-cvae":

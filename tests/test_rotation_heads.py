@@ -181,7 +181,7 @@ def test_predictor_gives_ranked_hypotheses_beside_the_one_pose(kind, tmp_path):
     from cvampose.errors import CvamInputError
     from cvampose.hypotheses import hypotheses_path, read_hypotheses, write_hypotheses
     from cvampose.models.coding import HeadCoding
-    from cvampose.models.presets import build_cvae
+    from cvampose.models.cvae import build_cvae
     from cvampose.predict import Predictor
 
     torch.manual_seed(0)

@@ -17,8 +17,8 @@ import importlib
 import logging
 import sys
 
-from cvampose import __version__
 from cvampose.errors import CvamInputError, TrainingDiverged
+from cvampose.version import __version__
 
 # Order is the order of the pipeline, as shown by `cvampose --help`.
 COMMANDS = (

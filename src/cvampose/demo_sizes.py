@@ -343,8 +343,9 @@ def _heads_figures(store: Path, heads_settings, latent_dim: int, device, steps: 
 
     from cvampose.data.store import CropStore
     from cvampose.models.heads import PoseHeads
+    from cvampose.train.common import rotation_symmetries
     from cvampose.train.fit import FitConfig, fit, seed_everything
-    from cvampose.train.heads import minibatches, posterior_sample, rotation_loss_fn, rotation_symmetries
+    from cvampose.train.heads import minibatches, posterior_sample, rotation_loss_fn
 
     train_store = CropStore(store / "train")
     meta, objects = train_store.meta, list(train_store.objects)
@@ -368,6 +369,11 @@ def _heads_figures(store: Path, heads_settings, latent_dim: int, device, steps: 
         return {k: v.to(device) for k, v in out.items()}
 
     train_b, val_b = batch(rows), batch(val_rows)
+    if cfg.rotation_head == "grid":  # as train heads: the soft labels are computed once per row, not per step
+        from cvampose.train.heads import add_grid_targets
+
+        for b in (train_b, val_b):
+            add_grid_targets(b, heads.rotation, syms, float(heads_settings.grid_sigma))
     rotation_loss = rotation_loss_fn(heads.rotation, syms, heads_settings.rotation_loss == "symmetric",
                                      float(getattr(heads_settings, "grid_sigma", 10.0)))
 
@@ -480,52 +486,34 @@ STAGES = ("synth", "preprocess-train", "preprocess-test", "train-cvae", "train-h
 TAIL = ("preprocess-test", "predict-cvam", "predict-lut", "evaluate-cvam", "evaluate-lut", "report")
 HEADS = ("rotation", "centre", "distance")
 
-# The reference: machines, runs and calibrations the constants below were fitted on (2-core Intel Xeon
-# Ice Lake @ 2.60 GHz under KVM, no bf16, 2 threads, the cpu recipe: 3 CVAE epochs, 512,256,128,64 and
-# 512,...,16 regression heads for 80 epochs of minibatches of 1,024). "1x": the demo's measured stage seconds
-# with a calibration of the idle machine made about 35 minutes later (that demo's heads stage had no val
-# score yet: None); "300": `run_demo` at 300 training images with a calibration made just before it (its
-# heads stage scored the val crops: that figure was measured on the finished run's folder).
+# The reference: the run and calibration the constants below were fitted on (the cpu recipe v2: 3 CVAE
+# epochs, the grid rotation head and the 512,...,16 translation heads for 30 epochs of minibatches of 1,024).
 REFERENCE_RUNS: dict[str, dict[str, Any]] = {
+    # `cvampose demo --out demo_out` (recipe cpu v2, size 1x) on a 2-core Intel Xeon (Ice Lake) @ 2.60GHz, KVM,
+    # no bf16, 2 threads; its calibration measured on the idle machine right after it
     "1x": {
-        "train_images": 2500, "cvae_epochs": 3, "head_epochs": 80,
-        "stage_seconds": {"synth": 91.76, "preprocess-train": 118.04, "preprocess-test": 0.73, "train-cvae": 386.39,
-                          "train-heads": 128.62, "predict-cvam": 2.11, "predict-lut": 3.60, "evaluate-cvam": 15.93,
-                          "evaluate-lut": 17.24, "report": 7.21},
+        "train_images": 2500, "cvae_epochs": 3, "head_epochs": 30,
+        "stage_seconds": {"synth": 138.65, "preprocess-train": 70.68, "preprocess-test": 1.09, "train-cvae": 358.45,
+                          "train-heads": 105.08, "predict-cvam": 4.0, "predict-lut": 5.47, "evaluate-cvam": 11.05,
+                          "evaluate-lut": 11.58, "report": 4.57},
         "calibration": {"device": "cpu", "synth_workers": 2, "crop_workers": 2, "threads": 2, "bf16": False,
-                        "synth_s_per_image": 0.1094, "synth_fixed_s": 0.1783, "crop_s_per_crop": 0.007023,
-                        "crop_fixed_s": 0.1044, "cvae_train_crops_per_s": 246.1, "cvae_val_crops_per_s": 1135.0,
-                        "cvae_encode_crops_per_s": 1590.0, "cvae_epoch_overhead_s": 0.09939,
-                        "heads_rotation_s_per_row": 2.057e-05, "heads_rotation_val_s_per_row": 7.507e-06,
-                        "heads_centre_s_per_row": 1.806e-05, "heads_centre_val_s_per_row": 5.855e-06,
-                        "heads_draw_s_per_row": 2.634e-06, "heads_val_score_s_per_crop": None,
-                        "heads_geometry_s": None, "seconds": 15.1, "others_busy_cores": 0.0},
-    },
-    "300": {
-        "train_images": 300, "cvae_epochs": 3, "head_epochs": 80,
-        "stage_seconds": {"synth": 27.10, "preprocess-train": 12.52, "preprocess-test": 0.61, "train-cvae": 39.65,
-                          "train-heads": 32.75, "predict-cvam": 3.03, "predict-lut": 2.32, "evaluate-cvam": 19.84,
-                          "evaluate-lut": 20.31, "report": 3.30},
-        "calibration": {"device": "cpu", "synth_workers": 2, "crop_workers": 2, "threads": 2, "bf16": False,
-                        "synth_s_per_image": 0.1225, "synth_fixed_s": 0.1181, "crop_s_per_crop": 0.006584,
-                        "crop_fixed_s": 0.1316, "cvae_train_crops_per_s": 226.6, "cvae_val_crops_per_s": 769.4,
-                        "cvae_encode_crops_per_s": 1512.0, "cvae_epoch_overhead_s": 0.1776,
-                        "heads_rotation_s_per_row": 2.82e-05, "heads_rotation_val_s_per_row": 1.054e-05,
-                        "heads_centre_s_per_row": 2.214e-05, "heads_centre_val_s_per_row": 6.722e-06,
-                        "heads_draw_s_per_row": 4.064e-06, "heads_val_score_s_per_crop": 0.016,
-                        "heads_geometry_s": 0.5, "seconds": 16.06, "others_busy_cores": 0.01},
+                        "synth_s_per_image": 0.1149, "synth_fixed_s": 0.2319, "crop_s_per_crop": 0.009817,
+                        "crop_fixed_s": 0.1151, "cvae_train_crops_per_s": 234.9, "cvae_val_crops_per_s": 712.2,
+                        "cvae_encode_crops_per_s": 1441.0, "cvae_epoch_overhead_s": 0.4827,
+                        "heads_rotation_s_per_row": 7.829e-05, "heads_rotation_val_s_per_row": 4.468e-05,
+                        "heads_centre_s_per_row": 2.159e-05, "heads_centre_val_s_per_row": 6.379e-06,
+                        "heads_draw_s_per_row": 5.592e-06, "heads_val_score_s_per_crop": 0.006414,
+                        "heads_geometry_s": 0.04883, "seconds": 20.89, "others_busy_cores": 0.22},
     },
 }
 # The machine the fixed tail's seconds are scaled from: the 1x reference.
 REFERENCE: dict[str, Any] = {"machine": "2-core Intel Xeon (Ice Lake) @ 2.60GHz, KVM, no bf16, 2 threads",
                              **REFERENCE_RUNS["1x"]}
-# Per stage: measured / modelled seconds, what the calibration's few steps of one process miss in a whole
-# stage (the pool's processes sharing memory bandwidth and the disk, the data loader, page cache, the
-# checkpoints and logs). Fitted on the two reference runs: synthesis 1.10 on the run whose calibration was
-# made just before it (the 1x run was faster here, 0.58, at an earlier hour: this VM's speed for the
-# generator varies by that much); cropping 1.76 and 2.0, CVAE 1.39 and 1.67 (1.42 from the 1x run's one
-# epoch that ran alone), heads 1.3-1.6 with HEAD_EPOCH_OVERHEAD_S.
-STAGE_FACTORS: dict[str, float] = {"synth": 1.10, "preprocess-train": 1.85, "train-cvae": 1.45, "train-heads": 1.40}
+# Per stage: measured / modelled seconds of the reference, what the calibration's few steps of one process
+# miss in a whole stage (the pool's processes sharing memory bandwidth and the disk, the data loader, page
+# cache, the checkpoints and logs). Earlier fits on runs with other jobs beside them (1.10, 1.85, 1.45, 1.40)
+# overpredicted an idle 1x run by 17 %.
+STAGE_FACTORS: dict[str, float] = {"synth": 0.93, "preprocess-train": 0.81, "train-cvae": 1.59, "train-heads": 1.15}
 # Seconds per head and epoch that do not scale with the rows (the fit loop, checkpoints, the metrics file),
 # at the reference's speed (scaled by :func:`machine_speed`).
 HEAD_EPOCH_OVERHEAD_S = 0.02

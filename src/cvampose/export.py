@@ -22,14 +22,23 @@ concatenations) does not need.
 from __future__ import annotations
 
 import hashlib
+import warnings
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from cvampose.checks import check_output_file, heads_name, run_inputs
+from cvampose.devices import resolve_device
 from cvampose.errors import CvamInputError
 from cvampose.fileio import atomic_path, read_json, write_json
+from cvampose.models.coding import HeadCoding
+from cvampose.models.rotation import rot6d_to_rotmat
+from cvampose.run import read_run
+from cvampose.train.checkpoint import coding_to_dict, load_cvae, load_trained_heads
+from cvampose.version import __version__
 
 __all__ = ["PoseGraph", "export_onnx", "ensure_export", "parity_check", "OnnxPoseSession", "read_description", "sources_of",
            "OPSET", "INPUTS", "OUTPUTS"]
@@ -87,8 +96,6 @@ def check_export_output(run_dir: str | Path, out: Path, flag: str = "--out") -> 
     its ``.json`` equal to (or inside) the run's own files, its store or the dataset the store was cut from
     (:func:`cvampose.checks.run_inputs`), and an existing ``.json`` / ``.onnx`` pair that is not an earlier
     export (``--out DATA/models/models_info.onnx`` would replace the dataset's models_info.json)."""
-    from cvampose.checks import check_output_file, run_inputs
-
     companion = out.with_suffix(".json")
     check_output_file(out, flag, inputs=run_inputs(run_dir, with_export=False), companions=(companion,))
     if out.parent.resolve() == (Path(run_dir) / "export").resolve():
@@ -113,10 +120,33 @@ _DECODE = {
 }
 
 
+@dataclass(frozen=True)
+class RunNetworks:
+    """A run's best CVAE and trained heads on one device, with what the graph is made for."""
+
+    cvae: torch.nn.Module
+    heads: torch.nn.Module
+    coding: Any
+    objects: list[int]
+    crop_size: int
+    border: str
+    device: torch.device
+
+
+def load_run_networks(run_dir: str | Path, heads: str = "heads",
+                      device: str | torch.device | None = "cpu") -> RunNetworks:
+    """``RUN/config.json`` (checked as :meth:`cvampose.predict.Predictor.from_run` checks it), the best CVAE
+    and ``RUN/<heads>/`` on ``device`` (cpu, cuda, cuda:N), eval mode."""
+    dev = resolve_device(device)
+    objects, crop_size, border = read_run(run_dir).crop_values()
+    heads_name(heads)
+    cvae = load_cvae(run_dir, device=dev)
+    head_module, coding = load_trained_heads(run_dir, heads, dev)
+    return RunNetworks(cvae.to(dev).eval(), head_module.to(dev).eval(), coding, objects, crop_size, border, dev)
+
+
 def _description(predictor: Any, cvae_cfg: Any) -> dict[str, Any]:
     """The JSON that says how to feed and decode the graph."""
-    from cvampose.train.checkpoint import coding_to_dict
-
     coding = predictor.coding
     s, L = predictor.crop_size, len(predictor.objects)
     return {
@@ -178,17 +208,12 @@ def export_onnx(run_dir: str | Path, out_path: str | Path, heads: str = "heads",
 
     Both files are written atomically (graph first, description last). Returns the description.
     """
-    import warnings
-
-    from cvampose import __version__
-    from cvampose.predict import Predictor
-
     out = Path(out_path)
     if out.suffix.lower() != ".onnx":
         raise CvamInputError(out, None, "the output file must end in .onnx")
     check_export_output(run_dir, out)
     sources = sources_of(run_dir, heads)
-    pred = Predictor.from_run(run_dir, device=device, heads=heads)
+    pred = load_run_networks(run_dir, heads, device)
     graph = PoseGraph(pred.cvae, pred.heads).eval()
     s, L = pred.crop_size, len(pred.objects)
     args = tuple(a.to(pred.device) for a in (torch.rand(2, 3, s, s), torch.eye(L)[torch.arange(2) % L], torch.randn(2, 4)))
@@ -214,8 +239,6 @@ class OnnxPoseSession:
     """An exported graph under ONNX Runtime (CPU), fed and decoded as its JSON says."""
 
     def __init__(self, onnx_path: str | Path, threads: int | None = None) -> None:
-        from cvampose.models.coding import HeadCoding
-
         ort = _ort()
         self.path = Path(onnx_path)
         self.meta = read_description(self.path)
@@ -245,8 +268,6 @@ class OnnxPoseSession:
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Crops (B,S,S,3) uint8 RGB, label indices (B,), boxes (B,4) px, K → R_m2c (B,3,3), centre (B,2) px,
         t_m2c (B,3) mm, float64, decoded as :func:`cvampose.predict._run_heads` decodes the torch heads."""
-        from cvampose.models.rotation import rot6d_to_rotmat
-
         x = np.asarray(crops_uint8, np.float32).transpose(0, 3, 1, 2) / np.float32(255.0)
         y = np.eye(len(self.objects), dtype=np.float32)[np.asarray(labels, np.int64)]
         bbox = np.asarray(bbox_xywh, np.float64).reshape(-1, 4)
@@ -354,9 +375,7 @@ def parity_check(run_dir: str | Path, onnx_path: str | Path, heads: str = "heads
         import onnxruntime  # noqa: F401
     except ImportError:
         return None
-    from cvampose.predict import Predictor
-
-    pred = Predictor.from_run(run_dir, device=device, heads=heads)
+    pred = load_run_networks(run_dir, heads, device)
     g = torch.Generator().manual_seed(seed)
     s, L = pred.crop_size, len(pred.objects)
     x = torch.rand(n, 3, s, s, generator=g)

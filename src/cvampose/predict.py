@@ -19,22 +19,21 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
+from cvampose.baselines.lut import LutBaseline
+from cvampose.bop.images import check_image_size, read_rgb
+from cvampose.bop.records import PoseEstimate
+from cvampose.checks import check_intrinsics, heads_name, integer
+from cvampose.data.crop import CropError, crop_and_resize
 from cvampose.devices import resolve_device
 from cvampose.errors import CvamInputError
-from cvampose.fileio import read_json
+from cvampose.export import OnnxPoseSession, ensure_export
+from cvampose.models.heads import heads_poses
+from cvampose.run import read_run, run_config_value
+from cvampose.train.checkpoint import load_cvae, load_trained_heads
 
 __all__ = ["Predictor", "run_config_value", "pinhole_translation"]
-
-
-def run_config_value(cfg: dict, key: str, path: Any = None, default: Any = ...) -> Any:
-    """``cfg[key]`` of a run config (``RUN/config.json``, as ``train cvae`` writes it); else ``default``,
-    or a CvamInputError where none is given."""
-    if key not in cfg:
-        if default is not ...:
-            return default
-        raise CvamInputError(path, key, "missing key in run config")
-    return cfg[key]
 
 
 def pinhole_translation(centre: np.ndarray, tz: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -112,30 +111,18 @@ class Predictor:
         ``onnx_path`` if given (it must have been exported from this run's current weights), else
         ``RUN/export/<heads>.onnx``, exported there when missing or made from other weights.
         """
-        from cvampose.train.checkpoint import check_run_values, load_cvae
-
         dev = resolve_device(device)  # cpu, cuda, cuda:N or None; anything else: one CvamInputError line
-        run_dir = Path(run_dir)
-        cfg_path = run_dir / "config.json"
-        if not cfg_path.is_file():
-            raise CvamInputError(cfg_path, None, "missing: not a run folder (train the CVAE first)")
-        cfg = read_json(cfg_path)
-        objects, crop_size, border = check_run_values(
-            run_config_value(cfg, "objects", cfg_path),
-            run_config_value(cfg, "crop_size", cfg_path),
-            run_config_value(cfg, "border", cfg_path, default="pad"), cfg_path)
+        run = read_run(run_dir)
+        run_dir = run.folder
+        objects, crop_size, border = run.crop_values()
         if method == "cvam":
-            from cvampose.checks import heads_name
-
             heads_name(heads)
         session = _onnx_session(run_dir, heads, method, dev, backend, onnx_path)
         cvae = load_cvae(run_dir, device=dev)
         head_module, coding, lut = None, None, None
         if method == "cvam":
-            head_module, coding = _load_heads(run_dir, heads, dev)
+            head_module, coding = load_trained_heads(run_dir, heads, dev)
         elif method == "lut":
-            from cvampose.baselines.lut import LutBaseline
-
             lut = LutBaseline.from_run(run_dir, device=dev)
         else:
             raise CvamInputError(None, "method", f"must be 'cvam' or 'lut', not {method!r}")
@@ -213,13 +200,9 @@ class Predictor:
         head its one rotation at probability 1.
         """
         self._check_hypotheses(hypotheses)
-        from cvampose.data.crop import CropError, crop_and_resize
-
         rgb = np.asarray(rgb)
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
             raise CvamInputError(None, "rgb", f"expected an H×W×3 uint8 image, got {rgb.dtype} {rgb.shape}")
-        from cvampose.checks import check_intrinsics
-
         K = check_intrinsics(K, None, "K")
         if isinstance(detections, (str, bytes, dict)) or not isinstance(detections, Iterable):
             raise CvamInputError(None, "detections", f"expected a list of dicts, got {type(detections).__name__}")
@@ -266,8 +249,6 @@ class Predictor:
 
     def _check_hypotheses(self, hypotheses: int) -> None:
         """CvamInputError for a hypotheses count this Predictor cannot give (before any work)."""
-        from cvampose.checks import integer
-
         integer(hypotheses, "hypotheses", low=0)
         if hypotheses and (self.method != "cvam" or self.onnx is not None):
             raise CvamInputError(None, "hypotheses", "pose hypotheses come from the rotation head: use the cvam "
@@ -308,11 +289,6 @@ class Predictor:
         self._check_hypotheses(hypotheses)
         if hypotheses and hypotheses_out is None:
             raise ValueError("hypotheses: pass a list as hypotheses_out to receive them")
-        from tqdm import tqdm
-
-        from cvampose.bop.images import check_image_size, read_rgb
-        from cvampose.bop.records import PoseEstimate
-
         per_image: dict[tuple[int, int], list] = {}
         for det in detections:
             if int(det.obj_id) not in self.label_of:
@@ -385,23 +361,9 @@ def _onnx_session(run_dir: Path, heads: str, method: str, device: torch.device, 
         raise CvamInputError(None, "--backend", "onnx runs the regression heads: use it with --method cvam")
     if device.type != "cpu":
         raise CvamInputError(None, "--backend", f"onnx runs on the CPU (ONNX Runtime), not on {device}")
-    from cvampose.export import OnnxPoseSession, ensure_export
-
     return OnnxPoseSession(ensure_export(run_dir, heads, onnx_path))
-
-
-def _load_heads(run_dir: Path, heads: str, device: torch.device):
-    """(PoseHeads, coding) from ``RUN/<heads>/`` via :func:`cvampose.train.checkpoint.load_heads`."""
-    from cvampose.train import checkpoint
-
-    heads_dir = run_dir / heads
-    if not (heads_dir / "model.safetensors").is_file():
-        raise CvamInputError(heads_dir / "model.safetensors", None, "missing: train the heads first")
-    return checkpoint.load_heads(run_dir, device=device, name=heads)
 
 
 def _run_heads(heads, coding, mu: torch.Tensor, y: torch.Tensor, bbox: np.ndarray, K: np.ndarray):
     """Heads forward + the coding's decoding → R (B,3,3), centre (B,2) px, t (B,3) mm (float64 numpy)."""
-    from cvampose.models.heads import heads_poses
-
     return heads_poses(heads, coding, mu, y, bbox, K)

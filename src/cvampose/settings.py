@@ -1,13 +1,11 @@
 """One definition per setting: a stage's settings are one dataclass, and everything else is generated.
 
 Each field of a settings dataclass is declared with :func:`setting` (default, one line of help, optional
-choices). From that one declaration come the ``cvampose`` flags (:func:`add_setting_flags`, help text with
+choices). From that one declaration come the ``cvampose`` flags (:mod:`cvampose.settings_cli`, help text with
 the default and the recipes' values), the parsing and type checks of ``--config FILE`` (JSON or YAML) and
-of recipe files (:func:`coerce_values`), and the saved ``RUN/config.json`` (:func:`settings_dict`).
-
-Precedence, lowest first: the dataclass defaults < the recipe (``--recipe``, :mod:`cvampose.recipes`) <
-a resumed run's saved settings < ``--config FILE`` < the flags typed on the command line
-(:func:`resolve_settings`). This module imports nothing heavy, so ``cvampose --help`` stays instant.
+of recipe files (:func:`coerce_values`), and the saved ``RUN/config.json`` (:func:`settings_dict`). This
+module is the field machinery only: flags, ``--print-config`` and the resolution against the recipes are
+:mod:`cvampose.settings_cli`. It imports nothing heavy, so ``cvampose --help`` stays instant.
 
 Settings say how the method is trained, never where files go or how a run runs: store, run, output and
 heads folders, ``--resume``, ``--quiet``, ``--device``, ``--threads`` and worker counts are plain arguments
@@ -17,18 +15,17 @@ than :data:`MAX_NESTING` are one-line CvamInputErrors.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import functools
 import json
 import typing
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Mapping
 
 from cvampose.errors import CvamInputError
 
-_NONE_WORDS = ("none", "null")
+NONE_WORDS = ("none", "null")
 
 
 class _TypedNone:
@@ -154,7 +151,7 @@ def read_settings_file(path: str | Path) -> dict[str, Any]:
     """The top-level mapping of a JSON file, or of a YAML file (suffix ``.yaml``/``.yml``)."""
     path = Path(path)
     if path.suffix.lower() not in (".yaml", ".yml"):
-        from cvampose.fileio import read_json  # (numpy: not on the path of `--help`)
+        from cvampose.fileio import read_json  # local: numpy, not on the path of `--help`
 
         obj = read_json(path, kind=None)
         _check_nesting(obj, path)
@@ -184,7 +181,7 @@ def _check_nesting(obj: Any, path: Path) -> None:
 
 
 def _read_yaml(path: Path) -> Any:
-    import yaml
+    import yaml  # local: PyYAML loads only when a settings file is read or written, not for --help
 
     try:
         text = path.read_text(encoding="utf-8")
@@ -204,7 +201,7 @@ def _read_yaml(path: Path) -> Any:
 def _check_yaml_events(text: str, path: Path) -> None:
     """Walk the YAML event stream (PyYAML's parser is not recursive): refuse nesting deeper than
     :data:`MAX_NESTING` and anchors/aliases (a settings file needs neither), before anything is built."""
-    import yaml
+    import yaml  # local: PyYAML loads only when a settings file is read or written, not for --help
 
     depth = 0
     for event in yaml.parse(text, Loader=yaml.SafeLoader):
@@ -218,89 +215,6 @@ def _check_yaml_events(text: str, path: Path) -> None:
             raise CvamInputError(path, None, "YAML anchors and aliases are not read in settings files")
 
 
-def config_file_values(path: str | Path, cls: type, section: str) -> dict[str, Any]:
-    """The settings of ``cls`` in a ``--config`` file: its top level, or its ``section`` (``train_cvae``...)
-    when it is laid out like a recipe (so ``cvampose recipes show NAME > FILE`` gives a valid config).
-
-    Strict: an unknown key, an unknown section (``train_cvea:``) or an unknown key in another stage's section
-    is a CvamInputError listing the known ones, and so is ``base:`` (only shipped recipes have a base: pass
-    it as ``--recipe NAME``, the file's values go over it)."""
-    from cvampose.recipes import SECTIONS, stage_classes
-
-    obj = read_settings_file(path)
-    if "base" in obj:
-        raise CvamInputError(path, "base", "a --config file has no base recipe: pass it as --recipe NAME "
-                             "(the file's values go over the recipe's)")
-    if not any(k in SECTIONS for k in obj):
-        return coerce_values(cls, obj, path)
-    known = CONFIG_HEADER_KEYS + SECTIONS
-    for key in obj:
-        if key not in known:
-            raise CvamInputError(path, str(key), f"unknown section (known: {', '.join(known)})")
-    classes = {**stage_classes(), section: cls}
-    values: dict[str, Any] = {}
-    for name in SECTIONS:
-        part = obj.get(name) or {}
-        if not isinstance(part, dict):
-            raise CvamInputError(path, name, "expected a mapping of settings")
-        checked = coerce_values(classes[name], part, path, section=name)  # every section: no typo ignored
-        if name == section:
-            values = checked
-    return values
-
-
-def add_setting_flags(parser: argparse.ArgumentParser, cls: type, section: str,
-                      skip: tuple[str, ...] = ()) -> None:
-    """One flag per setting of ``cls`` (default None, so typed flags are told apart), help from the field.
-
-    A bool gets only the switch that changes its default: ``--X`` where every recipe has it off,
-    ``--no-X`` where every recipe has it on, both where the recipes disagree. Settings declared with
-    ``lost=`` go under their own heading, :data:`EXPERIMENTAL_HEADING`, with the figure."""
-    from cvampose.recipes import recipe_help_values
-
-    shown = recipe_help_values(section)
-    experimental = None
-    for info in setting_infos(cls):
-        if not info.flag or info.name in skip:
-            continue
-        text = info.help + _defaults_text(info, shown)
-        target = parser
-        if info.lost:
-            if experimental is None:
-                experimental = parser.add_argument_group(EXPERIMENTAL_HEADING)
-            target, text = experimental, f"{text}; lost on validation: {info.lost}"
-        if info.type is bool:
-            _add_switch(target, info, {values.get(info.name, info.default) for values in shown.values()}, text)
-            continue
-        metavar = info.metavar or ("{" + ",".join(info.choices) + "}" if info.choices else None)
-        target.add_argument(info.flag_name, type=_flag_parser(info), default=None, metavar=metavar, help=text)
-
-
-def _add_switch(parser: Any, info: SettingInfo, defaults: set[Any], text: str) -> None:
-    """The switch(es) of a bool setting whose recipes give it ``defaults`` (see :func:`add_setting_flags`)."""
-    negative = "--no-" + info.flag_name[2:]
-    if defaults == {False}:
-        parser.add_argument(info.flag_name, action="store_const", const=True, default=None, dest=info.name,
-                            help=text)
-    elif defaults == {True}:
-        parser.add_argument(negative, action="store_const", const=False, default=None, dest=info.name, help=text)
-    else:
-        parser.add_argument(info.flag_name, action=argparse.BooleanOptionalAction, default=None, help=text)
-
-
-def _defaults_text(info: SettingInfo, shown: Mapping[str, Mapping[str, Any]]) -> str:
-    """`` (default: X; recipe cpu: Y)``: the default recipe's value and every recipe that differs."""
-    from cvampose.recipes import DEFAULT_RECIPE
-
-    default = shown.get(DEFAULT_RECIPE, {}).get(info.name, info.default)
-    parts = [f"default: {format_value(default)}"] if default != "" else []
-    for name, values in shown.items():  # a recipe that does not name a setting keeps the field's default
-        value = values.get(info.name, info.default)
-        if name != DEFAULT_RECIPE and value != default:
-            parts.append(f"recipe {name}: {format_value(value)}")
-    return " (" + "; ".join(parts) + ")" if parts else ""
-
-
 def format_value(value: Any) -> str:
     """A value as it is typed on the command line (``none`` for None)."""
     if value is None:
@@ -310,46 +224,6 @@ def format_value(value: Any) -> str:
     return str(value)
 
 
-def _flag_parser(info: SettingInfo) -> Callable[[str], Any]:
-    """argparse ``type=`` for one setting: its type, ``none`` where None is allowed, choices checked."""
-
-    def parse(text: str) -> Any:
-        if info.optional and text.strip().lower() in _NONE_WORDS:
-            return TYPED_NONE
-        try:
-            value = info.type(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected {info.type.__name__}, got {text!r}") from None
-        if info.choices is not None and value not in info.choices:
-            raise argparse.ArgumentTypeError(f"expected one of {', '.join(info.choices)}, got {text!r}")
-        return value
-
-    parse.__name__ = info.type.__name__
-    return parse
-
-
-def explicit_values(args: argparse.Namespace, cls: type) -> dict[str, Any]:
-    """The settings of ``cls`` that were typed on the command line (argparse leaves the others at None);
-    a flag typed as ``none`` (``--grad-clip none``) parsed to :data:`TYPED_NONE` and gives None."""
-    names = {i.name for i in setting_infos(cls)}
-    return {k: (None if v is TYPED_NONE else v) for k, v in vars(args).items() if k in names and v is not None}
-
-
-def resolve_settings(cls: type, section: str, recipe: str | None, explicit: Mapping[str, Any],
-                     config_file: str | Path | None = None, base: Mapping[str, Any] | None = None) -> Any:
-    """``cls`` from its defaults < recipe ``section`` < ``base`` (a resumed run) < config file < ``explicit``."""
-    from cvampose.recipes import load_recipe
-
-    values: dict[str, Any] = dict(load_recipe(recipe).section(section))
-    if base:
-        known = {i.name for i in setting_infos(cls)}
-        values.update({k: v for k, v in base.items() if k in known})
-    if config_file is not None:
-        values.update(config_file_values(config_file, cls, section))
-    values.update(explicit)
-    return cls(**values)
-
-
 def settings_dict(settings: Any) -> dict[str, Any]:
     """Settings as a JSON-able dict (the form saved in run folders and printed by ``--print-config``)."""
     return dataclasses.asdict(settings)
@@ -357,38 +231,8 @@ def settings_dict(settings: Any) -> dict[str, Any]:
 
 def dump_settings(values: Mapping[str, Any], header: str = "") -> str:
     """YAML text of a settings mapping (readable back by ``--config``), with an optional comment line."""
-    import yaml
+    import yaml  # local: PyYAML loads only when a settings file is read or written, not for --help
 
     text = yaml.safe_dump(json.loads(json.dumps(values)), sort_keys=False, default_flow_style=False)
     return (f"# {header}\n" if header else "") + text
 
-
-def add_stage_arguments(parser: argparse.ArgumentParser, cls: type, section: str,
-                        skip: tuple[str, ...] = ()) -> None:
-    """``--recipe``, ``--config``, ``--print-config`` and one flag per setting of ``cls``."""
-    from cvampose.recipes import DEFAULT_RECIPE, recipe_names
-
-    parser.add_argument("--recipe", metavar="NAME",
-                        help=f"named settings for every stage ({', '.join(recipe_names())}; default "
-                        f"{DEFAULT_RECIPE}; `cvampose recipes show NAME`); --config and typed flags win over it")
-    parser.add_argument("--config", metavar="FILE",
-                        help="JSON or YAML file of settings (keys: setting or flag names, or sections laid out like "
-                        "a recipe; an unknown key or section is an error); typed flags win over it")
-    parser.add_argument("--print-config", action="store_true",
-                        help="print the resolved settings (YAML, readable by --config) and exit")
-    add_setting_flags(parser, cls, section, skip)
-
-
-def stage_settings(args: argparse.Namespace, cls: type, section: str,
-                   base: Mapping[str, Any] | None = None) -> Any:
-    """The settings a stage command runs with: recipe < ``base`` < ``--config`` < typed flags."""
-    return resolve_settings(cls, section, args.recipe, explicit_values(args, cls), args.config, base)
-
-
-def print_config(settings: Any, command: str, recipe: str | None) -> None:
-    """``--print-config``: the resolved settings (derived defaults filled in) as YAML on stdout."""
-    from cvampose.recipes import load_recipe
-
-    r = load_recipe(recipe)
-    print(dump_settings(settings_dict(settings.resolved()), f"cvampose {command}: recipe {r.name} "
-                        f"(version {r.version}), then --config and typed flags"), end="")

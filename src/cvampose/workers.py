@@ -15,6 +15,7 @@ import functools
 import multiprocessing
 import pickle
 import signal
+import sys
 from typing import Any, Callable, Iterable, Iterator
 
 _INIT_ERROR: BaseException | None = None
@@ -64,8 +65,13 @@ def _safe_call(fn: Callable, task: Any) -> Any:
 
 
 def start_method() -> str:
-    """``fork`` where the platform has it (no re-import of the caller's ``__main__``, no start-up cost)."""
-    return "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+    """``fork`` where the platform has it and the process has not loaded torch (no re-import, no start-up
+    cost); ``forkserver`` once torch is loaded (an in-process caller such as the demo or a test suite): torch's
+    OpenMP threads make a forked child hang, now and then, on a lock a thread held at the fork."""
+    methods = multiprocessing.get_all_start_methods()
+    if "fork" in methods and "torch" not in sys.modules:
+        return "fork"
+    return "forkserver" if "forkserver" in methods else "spawn"
 
 
 class WorkerPool:

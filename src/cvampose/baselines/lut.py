@@ -25,8 +25,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from cvampose.data.store import load_meta
+from cvampose.devices import resolve_device
 from cvampose.errors import CvamInputError
-from cvampose.fileio import read_json
+from cvampose.models.view_ray import to_allocentric, to_camera
+from cvampose.run import read_run
+from cvampose.train.latents import load_latents
 
 __all__ = ["LutBaseline", "nearest_same_object", "lut_translation"]
 
@@ -115,9 +119,6 @@ class LutBaseline:
     @classmethod
     def from_run(cls, run_dir: str | Path, device: str | torch.device | None = None) -> "LutBaseline":
         """Codebook from ``RUN/latents/train.safetensors`` (mu, index) + the run's training store meta."""
-        from cvampose.data.store import load_meta
-        from cvampose.train.latents import load_latents
-
         run_dir = Path(run_dir)
         lat_path = run_dir / "latents" / "train.safetensors"
         if not lat_path.is_file():
@@ -125,15 +126,14 @@ class LutBaseline:
         lat = load_latents(run_dir, "train")
         mu = lat["mu"].float()
         index = lat["index"].long().numpy()
-        store_dir = _train_store_dir(run_dir)
+        store = read_run(run_dir).store_root()
+        store_dir = store / "train" if (store / "train").is_dir() else store
         meta_path = store_dir / "meta.npz"
         if not meta_path.is_file():
             raise CvamInputError(meta_path, None, "missing: the LUT baseline needs the training store's meta")
         meta = load_meta(meta_path, columns=("obj_id", "R", "t", "bbox", "K"))
         if index.max(initial=-1) >= len(meta["obj_id"]):
             raise CvamInputError(lat_path, "index", f"points past the training store ({len(meta['obj_id'])} rows)")
-        from cvampose.devices import resolve_device
-
         dev = resolve_device(device) if device is not None else torch.device("cpu")
         return cls(
             codes=mu.to(dev),
@@ -171,26 +171,6 @@ class LutBaseline:
             j = idx[valid]
             R[valid] = self.R[j]
             if self.allocentric:
-                from cvampose.models.view_ray import to_allocentric, to_camera
-
                 R[valid] = to_camera(to_allocentric(self.R[j], self.K[j], self.bbox[j]), K[valid], np.asarray(bbox)[valid])
             t[valid] = lut_translation(self.t[j], self.bbox[j], self.K[j], np.asarray(bbox)[valid], K[valid])
         return R, t, valid
-
-
-def _train_store_dir(run_dir: Path) -> Path:
-    """The training store folder a run was trained on (from ``RUN/config.json``)."""
-    from cvampose.predict import run_config_value
-
-    cfg_path = run_dir / "config.json"
-    if not cfg_path.is_file():
-        raise CvamInputError(cfg_path, None, "missing: not a run folder")
-    cfg = read_json(cfg_path)
-    store = run_config_value(cfg, "store", cfg_path)
-    if not isinstance(store, str) or not store:
-        raise CvamInputError(cfg_path, "store", f"expected the store folder as a string, got {store!r:.40}")
-    store = Path(store)
-    if not store.is_absolute():
-        cand = (run_dir / store).resolve()
-        store = cand if cand.exists() else store
-    return store / "train" if (store / "train").is_dir() else store

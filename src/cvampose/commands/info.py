@@ -23,7 +23,7 @@ def collect() -> dict:
 
     import torch
 
-    from cvampose import __version__
+    from cvampose.version import __version__
 
     cuda = torch.cuda.is_available()
     return {

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 
+from cvampose.settings_cli import add_stage_arguments, print_config, stage_settings
+
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -28,7 +30,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     from cvampose.data.config import PreprocessConfig
-    from cvampose.settings import add_stage_arguments
     from cvampose.threads import add_threads_argument
 
     p.add_argument("dataset", metavar="DATASET", nargs="?",
@@ -66,7 +67,6 @@ def run(args: argparse.Namespace) -> int:
     from cvampose.checks import check_input_file, check_output_dir, integer
     from cvampose.data.config import PreprocessConfig
     from cvampose.errors import CvamInputError
-    from cvampose.settings import print_config, stage_settings
 
     config = stage_settings(args, PreprocessConfig, "preprocess")
     if args.print_config:

@@ -12,6 +12,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from cvampose.settings_cli import add_stage_arguments, print_config, stage_settings
+
 _CVAE_EXAMPLE = """Example: cvampose train cvae demo_out/store --out demo_out/run --epochs 30
 As published (GPU): cvampose train cvae STORE --out RUN --recipe paper --device cuda --bf16
 Continue a killed run: cvampose train cvae --out RUN --resume   (STORE: the run's own)
@@ -28,7 +30,6 @@ _HEADS_EXAMPLE = ("Example: cvampose train heads demo_out/run   (the default rec
 def add_parser(sub: argparse._SubParsersAction) -> None:
     """Register ``train cvae`` and ``train heads``."""
     from cvampose.devices import add_device_argument
-    from cvampose.settings import add_stage_arguments
     from cvampose.threads import add_threads_argument
     from cvampose.train.config import CvaeTrainSettings, HeadsTrainSettings
 
@@ -101,7 +102,6 @@ def _saved_run(args: argparse.Namespace) -> dict | None:
 
 def resolve_cvae(args: argparse.Namespace):
     """The CvaeTrainSettings of a parsed ``train cvae`` command (a resumed run's saved ones under its flags)."""
-    from cvampose.settings import stage_settings
     from cvampose.train.config import CvaeTrainSettings
 
     saved = _saved_run(args)
@@ -110,7 +110,6 @@ def resolve_cvae(args: argparse.Namespace):
 
 def resolve_heads(args: argparse.Namespace):
     """The HeadsTrainSettings of a parsed ``train heads`` command."""
-    from cvampose.settings import stage_settings
     from cvampose.train.config import HeadsTrainSettings
 
     return stage_settings(args, HeadsTrainSettings, "train_heads")
@@ -126,8 +125,6 @@ def _required(value, flag: str, what: str):
 
 def run(args: argparse.Namespace) -> int:
     """Train what ``args.what`` names (or print its settings with ``--print-config``)."""
-    from cvampose.settings import print_config
-
     if args.what == "cvae":
         settings = resolve_cvae(args)
         if args.print_config:

@@ -93,8 +93,8 @@ def _preprocess_gt(
     ``split`` and ``dataset_name`` resolve as in :class:`~cvampose.bop.dataset.BopDataset` (grey images become
     three channels; K per image from ``scene_camera.json``).
     """
-    from cvampose import __version__
     from cvampose.bop.dataset import BopDataset
+    from cvampose.version import __version__
 
     config = config or PreprocessConfig()
     config.validate()
@@ -141,9 +141,9 @@ def _preprocess_test(
     """Crop, for every target of ``test_targets_bop19.json``, that object's best detections (up to
     ``inst_count``, score >= score_min) into ``OUT/test``; targets without one are misses
     (``misses.json``). Returns the manifest."""
-    from cvampose import __version__
     from cvampose.bop.dataset import BopDataset
     from cvampose.bop.detections import read_detections
+    from cvampose.version import __version__
 
     config = config or PreprocessConfig()
     config.validate()

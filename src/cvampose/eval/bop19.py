@@ -29,11 +29,18 @@ from dataclasses import dataclass
 from typing import Any, Sequence
 
 import numpy as np
+from tqdm import tqdm
 
+from cvampose.bop import layout
+from cvampose.bop.dataset import BopDataset
+from cvampose.bop.images import read_depth
 from cvampose.bop.records import Detection, PoseEstimate, TestTarget
 from cvampose.errors import CvamInputError
 from cvampose.eval import pose_error as pe
+from cvampose.eval.context import ErrorContext, project_centre
 from cvampose.eval.matching import assign_unthresholded, greedy_match, valid_gt_mask
+from cvampose.eval.paper import evaluate_paper
+from cvampose.workers import WorkerPool
 
 PROTOCOLS = ("bop", "paper")
 N_VSD = len(pe.VSD_TAUS) * len(pe.VSD_THRESHOLDS)
@@ -63,50 +70,12 @@ class _ImageJob:
 # ----------------------------------------------------------------------------------------------------------
 # Per-image error computation (runs in worker processes).
 
-class _ErrorContext:
-    """What computing errors needs, built once per process: the dataset, eval models, symmetries, BVHs."""
-
-    def __init__(self, dataset, vsd_delta: float, max_sym_disc_step: float):
-        self.dataset = dataset
-        self.vsd_delta = vsd_delta
-        self.max_sym_disc_step = max_sym_disc_step
-        self._objects: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, float]] = {}
-        self._render_models: dict[int, Any] = {}
-
-    def object(self, obj_id: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-        """(vertices (N,3) mm, R_syms (S,3,3), t_syms (S,3), diameter mm) of an eval model."""
-        if obj_id not in self._objects:
-            from cvampose.bop.symmetries import symmetry_transforms
-
-            info = self.dataset.eval_models_info.get(obj_id)
-            if info is None:
-                raise CvamInputError(self.dataset.root, f"models_info obj_id {obj_id}", "object not in models_info.json")
-            model = self.dataset.load_model(obj_id, eval=True)
-            R_syms, t_syms = symmetry_transforms(info, max_sym_disc_step=self.max_sym_disc_step)
-            self._objects[obj_id] = (
-                np.asarray(model.vertices, dtype=np.float64),
-                np.asarray(R_syms, dtype=np.float64).reshape(-1, 3, 3),
-                np.asarray(t_syms, dtype=np.float64).reshape(-1, 3),
-                float(info.diameter),
-            )
-        return self._objects[obj_id]
-
-    def render_model(self, obj_id: int):
-        if obj_id not in self._render_models:
-            from cvampose.render.raycast import RenderModel
-
-            self._render_models[obj_id] = RenderModel(self.dataset.load_model(obj_id, eval=True))
-        return self._render_models[obj_id]
-
-
-_CONTEXT: _ErrorContext | None = None
+_CONTEXT: ErrorContext | None = None
 
 
 def _init_worker(root: str, split: str, name: str, vsd_delta: float, max_sym_disc_step: float) -> None:
     global _CONTEXT
-    from cvampose.bop.dataset import BopDataset
-
-    _CONTEXT = _ErrorContext(BopDataset(root, split=split, dataset_name=name), vsd_delta, max_sym_disc_step)
+    _CONTEXT = ErrorContext(BopDataset(root, split=split, dataset_name=name), vsd_delta, max_sym_disc_step)
 
 
 def _worker_run(job: _ImageJob) -> dict:
@@ -114,7 +83,7 @@ def _worker_run(job: _ImageJob) -> dict:
     return _image_errors(_CONTEXT, job)
 
 
-def _image_errors(ctx: _ErrorContext, job: _ImageJob) -> dict:
+def _image_errors(ctx: ErrorContext, job: _ImageJob) -> dict:
     """Errors of every kept estimate of one image against every GT instance of its object."""
     ds = ctx.dataset
     ann = ds.annotations(job.scene_id, job.im_id)
@@ -143,8 +112,6 @@ def _image_errors(ctx: _ErrorContext, job: _ImageJob) -> dict:
         if E and G:
             pts, R_syms, t_syms, diameter = ctx.object(group.obj_id)
             if depth_test is None:
-                from cvampose.bop.images import read_depth
-
                 depth_path = ds.depth_path(job.scene_id, job.im_id)
                 if depth_path is None or not os.path.exists(depth_path):
                     raise CvamInputError(depth_path, "depth", "test depth image missing: VSD needs it")
@@ -269,18 +236,11 @@ def _ar_from_recalls(recalls: np.ndarray) -> dict[str, float]:
     return {"AR": (ar_vsd + ar_mssd + ar_mspd) / 3.0, "AR_VSD": ar_vsd, "AR_MSSD": ar_mssd, "AR_MSPD": ar_mspd}
 
 
-def _project(K: np.ndarray, t: np.ndarray) -> list[float] | None:
-    if t[2] == 0 or not np.all(np.isfinite(t)):
-        return None
-    x = K @ t
-    return [float(x[0] / x[2]), float(x[1] / x[2])]
-
-
 def _none_if_not_finite(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 
 
-def _target_record(ctx: _ErrorContext, job: _ImageJob, res: dict, group: _Group, gerr: dict, j: int, e: int) -> dict:
+def _target_record(ctx: ErrorContext, job: _ImageJob, res: dict, group: _Group, gerr: dict, j: int, e: int) -> dict:
     """The record of valid GT ``gerr["gt_idx"][j]``: its pose and, if estimate ``e`` >= 0 is assigned to it
     (greedy on MSPD without threshold), that estimate's errors."""
     g = gerr["gt_idx"][j]
@@ -289,7 +249,7 @@ def _target_record(ctx: _ErrorContext, job: _ImageJob, res: dict, group: _Group,
         "scene_id": job.scene_id, "im_id": job.im_id, "obj_id": group.obj_id, "gt_idx": int(g),
         "visib_fract": float(res["gt_visib"][g]), "counted": True,
         "est_index": None, "score": None, "vsd": None, "mssd": None, "mspd": None,
-        "t_gt": [float(x) for x in t_gt], "t_est": None, "centre_gt": _project(K, t_gt), "centre_est": None,
+        "t_gt": [float(x) for x in t_gt], "t_est": None, "centre_gt": project_centre(K, t_gt), "centre_est": None,
     }
     if e < 0:
         return rec
@@ -303,7 +263,7 @@ def _target_record(ctx: _ErrorContext, job: _ImageJob, res: dict, group: _Group,
         est_index=int(group.est_index[e]), score=float(group.score[e]),
         vsd=[float(x) for x in gerr["vsd"][e, j]], mssd=_none_if_not_finite(mssd_val),
         mspd=_none_if_not_finite(float(gerr["mspd"][e, j])),
-        t_est=[float(x) for x in t_e], centre_est=_project(K, t_e),
+        t_est=[float(x) for x in t_e], centre_est=project_centre(K, t_e),
     )
     return rec
 
@@ -344,8 +304,6 @@ def evaluate_bop19(
                              "zero targets is no score)")
     require_ground_truth(dataset, {int(t.scene_id) for t in targets}, visibility=protocol == "bop")
     if protocol == "paper":
-        from cvampose.eval.paper import evaluate_paper
-
         return evaluate_paper(dataset, estimates, targets, detections, vsd_delta=vsd_delta,
                               max_sym_disc_step=max_sym_disc_step, progress=progress)
     targets_org = _organize_targets(targets)
@@ -361,7 +319,7 @@ def evaluate_bop19(
     obj_tp: dict[int, np.ndarray] = {}
     obj_n: dict[int, int] = {}
     records: list[dict] = []
-    rec_ctx = _ErrorContext(dataset, vsd_delta, max_sym_disc_step)
+    rec_ctx = ErrorContext(dataset, vsd_delta, max_sym_disc_step)
     for job, res in zip(jobs, results):
         inst_counts = {g.obj_id: g.inst_count for g in job.groups}
         valid = valid_gt_mask(res["gt_obj_ids"], res["gt_visib"], inst_counts)
@@ -393,8 +351,6 @@ def require_ground_truth(dataset, scene_ids, visibility: bool = True) -> None:
     """Refuse, before any work, to evaluate scenes whose ``scene_gt.json`` (and, with ``visibility``,
     ``scene_gt_info.json``) is not there (a BOP-challenge test split hides its GT): one CvamInputError naming
     the first missing file."""
-    from cvampose.bop import layout
-
     for scene_id in sorted(scene_ids):
         needed = [(layout.scene_gt_path(dataset.root, dataset.split, scene_id), "the GT poses")]
         if visibility:
@@ -441,14 +397,10 @@ def _bop_result(obj_tp: dict, obj_n: dict, records: list[dict], n_kept: int, n_t
 
 
 def _run_jobs(dataset, jobs: list[_ImageJob], workers: int, progress: bool, vsd_delta: float, step: float) -> list[dict]:
-    from tqdm import tqdm
-
     bar = dict(total=len(jobs), desc="evaluate", unit="img", disable=not progress, dynamic_ncols=True)
     if workers <= 1:
-        ctx = _ErrorContext(dataset, vsd_delta, step)
+        ctx = ErrorContext(dataset, vsd_delta, step)
         return [_image_errors(ctx, job) for job in tqdm(jobs, **bar)]
-    from cvampose.workers import WorkerPool
-
     chunk = max(1, min(8, len(jobs) // (4 * workers)))
     init_args = (str(dataset.root), str(dataset.split), dataset.name, vsd_delta, step)
     with WorkerPool(workers, _init_worker, init_args) as pool:  # the first worker error stops every worker

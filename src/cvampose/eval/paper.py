@@ -27,10 +27,13 @@ from __future__ import annotations
 from typing import Sequence
 
 import numpy as np
+from tqdm import tqdm
 
+from cvampose.bop.images import read_depth
 from cvampose.bop.records import Detection, PoseEstimate, TestTarget
 from cvampose.errors import CvamInputError
 from cvampose.eval import pose_error as pe
+from cvampose.eval.context import ErrorContext, project_centre
 
 SCORE_ABOVE = 0.9  # the authors keep detections with score > 0.9
 
@@ -78,8 +81,6 @@ def kept_targets(
 
 def _sample_errors(ctx, ann, depth_test, obj_id: int, est: PoseEstimate | None) -> list[dict]:
     """One record per GT instance of ``obj_id`` in the image: its errors against ``est`` (None: a miss)."""
-    from cvampose.eval.bop19 import _project
-
     K = np.asarray(ann.camera.K, dtype=np.float64)
     out = []
     for g, gt in enumerate(ann.gts):
@@ -90,7 +91,7 @@ def _sample_errors(ctx, ann, depth_test, obj_id: int, est: PoseEstimate | None) 
         visib = float(ann.gt_infos[g].visib_fract) if ann.gt_infos is not None else float("nan")
         rec = {"scene_id": ann.scene_id, "im_id": ann.im_id, "obj_id": obj_id, "gt_idx": g, "visib_fract": visib,
                "counted": True, "est_index": None, "score": None, "vsd": None, "mssd": None, "mspd": None,
-               "t_gt": t_g.tolist(), "t_est": None, "centre_gt": _project(K, t_g), "centre_est": None}
+               "t_gt": t_g.tolist(), "t_est": None, "centre_gt": project_centre(K, t_g), "centre_est": None}
         if est is not None:
             pts, R_syms, t_syms, diameter = ctx.object(obj_id)
             R_e = np.asarray(est.R_m2c, dtype=np.float64).reshape(3, 3)
@@ -99,7 +100,7 @@ def _sample_errors(ctx, ann, depth_test, obj_id: int, est: PoseEstimate | None) 
                        ctx.render_model(obj_id))
             rec.update(score=float(est.score), vsd=[float(x) for x in v], t_est=t_e.tolist(),
                        mssd=float(pe.mssd(R_e, t_e, R_g, t_g, pts, R_syms, t_syms)),
-                       mspd=float(pe.mspd(R_e, t_e, R_g, t_g, K, pts, R_syms, t_syms)), centre_est=_project(K, t_e))
+                       mspd=float(pe.mspd(R_e, t_e, R_g, t_g, K, pts, R_syms, t_syms)), centre_est=project_centre(K, t_e))
         out.append(rec)
     return out
 
@@ -131,13 +132,8 @@ def evaluate_paper(
 ) -> dict:
     """Score ``estimates`` on ``dataset`` as the authors' scripts do (module doc); the same keys as
     :func:`cvampose.eval.bop19.evaluate_bop19`, ``recalls["vsd"]`` being the ten diagonal recalls."""
-    from tqdm import tqdm
-
-    from cvampose.bop.images import read_depth
-    from cvampose.eval.bop19 import _ErrorContext
-
     vsd_delta = float(dataset.vsd_delta if vsd_delta is None else vsd_delta)
-    ctx = _ErrorContext(dataset, vsd_delta, max_sym_disc_step)
+    ctx = ErrorContext(dataset, vsd_delta, max_sym_disc_step)
     rows = best_rows(estimates)
     keys = kept_targets(targets, estimates, detections)
     if not keys:

@@ -19,6 +19,7 @@ import numpy as np
 
 from cvampose.errors import CvamInputError
 from cvampose.fileio import read_json, write_json, write_text
+from cvampose.run import store_path
 
 __all__ = ["build_report", "render_store_targets", "METHODS"]
 log = logging.getLogger(__name__)
@@ -61,8 +62,6 @@ def _section(page: _Page, name: str, fn, *args) -> Any:
     """Run one section. A broken input (CvamInputError: a corrupt checkpoint, a malformed dataset) stops the
     report with its one-line error before report.md is written; any other failure is stated on the page and
     as one warning line on stderr, never a traceback."""
-    from cvampose.errors import CvamInputError
-
     try:
         return fn(*args)
     except CvamInputError:
@@ -112,7 +111,7 @@ def _dataset_root(run: Path, cfg: dict | None, dataset: str | Path | None) -> Pa
     store = (cfg or {}).get("store")
     for split in ("test", "train"):
         if store:
-            man, _ = _read_json(Path(store) / split / "manifest.json")
+            man, _ = _read_json(store_path(run, store) / split / "manifest.json")
             src = ((man or {}).get("source") or {}).get("dataset")
             if src and Path(src).is_dir():
                 return Path(src)
@@ -326,10 +325,12 @@ def _box_plots(page: _Page, records: dict[str, list[dict]], out: Path, summary: 
 
 
 def _reconstructions(page: _Page, run: Path, cfg: dict, ds: Any, out: Path, n: int, summary: dict) -> None:
+    # local: torch, which only this section of the report needs
     from cvampose.predict import Predictor
     from cvampose.train.checkpoint import load_cvae
 
-    store_root = Path(cfg.get("store", ""))
+    store = cfg.get("store", "")
+    store_root = store_path(run, store) if store else Path(store)
     pred = Predictor(load_cvae(run, device="cpu"), None, None, cfg["objects"], cfg["crop_size"],
                      cfg.get("border", "pad"), device="cpu")
     made = _val_grid(page, pred, store_root / "val", out, n, summary)

@@ -8,7 +8,7 @@ import importlib
 from typing import Any
 
 _EXPORTS = {
-    "CvaeConfig": "presets", "PRESETS": "presets", "build_cvae": "presets", "preset_config": "presets",
+    "CvaeConfig": "presets", "PRESETS": "presets", "build_cvae": "cvae", "preset_config": "presets",
     "Cvae": "cvae", "count_parameters": "cvae",
     "HeadsConfig": "heads", "PoseHeads": "heads",
     "rot6d_to_rotmat": "rotation", "rotmat_to_rot6d": "rotation",

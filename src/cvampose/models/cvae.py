@@ -20,7 +20,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from cvampose.models.presets import CvaeConfig
+from cvampose.models.presets import CvaeConfig, preset_config
 
 
 def _label_maps(y: Tensor, like: Tensor) -> Tensor:
@@ -248,3 +248,13 @@ class Cvae(nn.Module):
 def count_parameters(module: nn.Module) -> int:
     """Number of trainable parameters (BatchNorm running stats excluded)."""
     return sum(p.numel() for p in module.parameters() if p.requires_grad)
+
+
+def build_cvae(preset: str, num_labels: int, **overrides: Any):
+    """Build the Cvae of a named preset (``paper``, ``compact``, ``smoke``) for ``num_labels`` objects.
+
+    ``overrides`` replace CvaeConfig fields (e.g. ``latent_dim=128, label_embedding="input"``); None
+    values are ignored so CLI flags can be passed through unchanged.
+    """
+    overrides = {k: v for k, v in overrides.items() if v is not None}
+    return Cvae(preset_config(preset, num_labels, **overrides))

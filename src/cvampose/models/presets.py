@@ -165,16 +165,4 @@ def preset_config(preset: str, num_labels: int, **overrides: Any) -> CvaeConfig:
     return CvaeConfig(**values)
 
 
-def build_cvae(preset: str, num_labels: int, **overrides: Any):
-    """Build the Cvae of a named preset (``paper``, ``compact``, ``smoke``) for ``num_labels`` objects.
-
-    ``overrides`` replace CvaeConfig fields (e.g. ``latent_dim=128, label_embedding="input"``); None
-    values are ignored so CLI flags can be passed through unchanged.
-    """
-    from cvampose.models.cvae import Cvae
-
-    overrides = {k: v for k, v in overrides.items() if v is not None}
-    return Cvae(preset_config(preset, num_labels, **overrides))
-
-
-__all__ = ["CvaeConfig", "PRESETS", "LABEL_EMBEDDINGS", "preset_config", "build_cvae"]
+__all__ = ["CvaeConfig", "PRESETS", "LABEL_EMBEDDINGS", "preset_config"]

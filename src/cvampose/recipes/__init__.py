@@ -15,7 +15,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from cvampose.data.config import PreprocessConfig
 from cvampose.errors import CvamInputError
+from cvampose.settings import coerce_values, dump_settings, read_settings_file, settings_dict
+from cvampose.train.config import CvaeTrainSettings, HeadsTrainSettings
 
 RECIPE_DIR = Path(__file__).resolve().parent
 DEFAULT_RECIPE = "cpu"
@@ -25,9 +28,6 @@ _HEADER_KEYS = ("name", "version", "description", "base")
 
 def stage_classes() -> dict[str, type]:
     """The settings dataclass of every recipe section."""
-    from cvampose.data.config import PreprocessConfig
-    from cvampose.train.config import CvaeTrainSettings, HeadsTrainSettings
-
     return {"preprocess": PreprocessConfig, "train_cvae": CvaeTrainSettings, "train_heads": HeadsTrainSettings}
 
 
@@ -62,8 +62,6 @@ def recipe_names() -> list[str]:
 @functools.lru_cache(maxsize=None)
 def load_recipe(name: str | None = None) -> Recipe:
     """Recipe ``name`` (None: the default one), checked against the settings dataclasses."""
-    from cvampose.settings import coerce_values, read_settings_file
-
     name = DEFAULT_RECIPE if name is None else name
     if name not in recipe_names():
         raise CvamInputError(None, "--recipe", f"unknown recipe {name!r} (known: {', '.join(recipe_names())})")
@@ -100,8 +98,6 @@ def recipe_help_values(section: str) -> dict[str, dict[str, Any]]:
 def show_recipe(name: str) -> str:
     """``cvampose recipes show NAME``: the recipe's header and every stage's resolved settings, as YAML
     that ``--config`` reads back."""
-    from cvampose.settings import dump_settings, settings_dict
-
     recipe = load_recipe(name)
     body = {section: settings_dict(recipe.resolved(section)) for section in SECTIONS}
     header = f"recipe {recipe.name} (version {recipe.version}): {recipe.description}"

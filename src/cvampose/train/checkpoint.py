@@ -130,21 +130,6 @@ def _dataclass_from_dict(cls: type, d: Any, path: Path, field: str):
         raise CvamInputError(path, where, problem if problem and name.isidentifier() else str(exc)) from None
 
 
-BORDERS = ("pad", "clip")
-
-
-def check_run_values(objects: Any, crop_size: Any, border: Any, path: Path) -> tuple[list[int], int, str]:
-    """A run config's object ids (distinct ints), crop size (int 1..4096) and border (pad | clip), checked."""
-    if (not isinstance(objects, list) or not objects or len(set(map(repr, objects))) != len(objects)
-            or not all(isinstance(o, int) and not isinstance(o, bool) and o >= 0 for o in objects)):
-        raise CvamInputError(path, "objects", f"expected a non-empty list of distinct obj ids, got {objects!r:.60}")
-    if isinstance(crop_size, bool) or not isinstance(crop_size, int) or not 1 <= crop_size <= 4096:
-        raise CvamInputError(path, "crop_size", f"expected an integer in 1..4096, got {crop_size!r:.40}")
-    if border not in BORDERS:
-        raise CvamInputError(path, "border", f"must be one of {', '.join(BORDERS)}, got {border!r:.40}")
-    return list(objects), int(crop_size), str(border)
-
-
 def file_sha1(path: str | os.PathLike) -> str | None:
     """SHA-1 of a file's bytes (None if it does not exist): what a later artifact records it was made from."""
     import hashlib
@@ -224,3 +209,10 @@ def load_heads(run_dir: str | os.PathLike, device: str | torch.device | None = N
         raise CvamInputError(cfg_path, "coding", f"cannot rebuild the head coding ({exc})") from None
     return heads.eval(), coding
 
+
+def load_trained_heads(run_dir: str | os.PathLike, heads: str = "heads", device: str | torch.device | None = None):
+    """(PoseHeads, coding) of ``RUN/<heads>/`` (:func:`load_heads`); no trained heads there is a CvamInputError."""
+    heads_dir = Path(run_dir) / heads
+    if not (heads_dir / "model.safetensors").is_file():
+        raise CvamInputError(heads_dir / "model.safetensors", None, "missing: train the heads first")
+    return load_heads(run_dir, device=device, name=heads)

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from cvampose.errors import CvamInputError
+from cvampose.hardware import native_bf16
 from cvampose.settings import setting
 
 # Epoch caps per CVAE preset when --epochs is not given. The paper trains until the early-stop rule
@@ -25,7 +26,7 @@ ROTATION_HEADS = ("regress", "grid", "hypotheses")  # as cvampose.models.heads.R
 
 
 def _cuda_available() -> bool:
-    import torch
+    import torch  # local: the settings are read on `--help` and `--print-config`, which need no torch
 
     return torch.cuda.is_available()
 
@@ -76,8 +77,6 @@ class CvaeTrainSettings:
         natively (:func:`cvampose.hardware.native_bf16`)."""
         if self.bf16 is not None:
             return bool(self.bf16)
-        from cvampose.hardware import native_bf16
-
         if device_type is None:
             device_type = "cuda" if _cuda_available() else "cpu"
         return native_bf16(device_type)
@@ -89,7 +88,7 @@ class CvaeTrainSettings:
 
     def validate(self) -> None:
         """Refuse, before anything is written, a setting outside its range (CvamInputError naming the flag)."""
-        from cvampose import checks
+        from cvampose import checks  # local: numpy, not on the path of `--help` (recipes read this module)
 
         for name, low in (("epochs", 1), ("latent_dim", 1)):
             checks.integer(getattr(self, name), _flag(name), low=low, allow_none=True)
@@ -159,7 +158,7 @@ class HeadsTrainSettings:
 
     def validate(self) -> None:
         """Refuse, before anything is written, a setting outside its range (CvamInputError naming the flag)."""
-        from cvampose import checks
+        from cvampose import checks  # local: numpy, not on the path of `--help` (recipes read this module)
 
         checks.integer(self.epochs, "--epochs", low=1)
         checks.integer(self.translation_epochs, "--translation-epochs", low=1, allow_none=True)

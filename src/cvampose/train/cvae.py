@@ -19,6 +19,7 @@ import torch
 from cvampose.errors import CvamInputError
 from cvampose.fileio import holds_run_lock, write_json
 from cvampose.settings import settings_dict
+from cvampose.train.common import rotation_symmetries
 from cvampose.train.config import CvaeTrainSettings
 from cvampose.train.distributed import DistContext, barrier, init_distributed, shutdown, wrap_ddp
 from cvampose.train.fit import FitConfig, epoch_generator, fit, seed_everything
@@ -97,7 +98,6 @@ def _crop_loader(dataset, indices_sampler, batch_size: int, workers: int, pin: b
 def _pose_setup(settings: CvaeTrainSettings, store: Path, train_store, cvae, num_labels: int) -> dict[str, Any]:
     """The pose-aware training's parts (:mod:`cvampose.train.pose_aware`): the wrapped model, the batch
     target coder, the symmetries and the record for ``RUN/config.json``."""
-    from cvampose.train.heads import rotation_symmetries
     from cvampose.train.pose_aware import PoseAwareCvae, PoseTargets, pose_heads_record
 
     targets = PoseTargets.fitted_on(train_store.meta)

@@ -34,55 +34,16 @@ import torch
 
 from cvampose.errors import CvamInputError
 from cvampose.fileio import holds_run_lock, read_json, write_json
+from cvampose.run import RunConfig, read_run
 from cvampose.settings import settings_dict
-from cvampose.train.checkpoint import check_run_values, file_sha1, save_module
+from cvampose.train.checkpoint import file_sha1, save_module
+from cvampose.train.common import gt_pose_rows, rotation_symmetries
 from cvampose.train.config import HeadsTrainSettings
 from cvampose.train.fit import FitConfig, fit, seed_everything, write_metrics_csv
 from cvampose.train.latents import load_latents
 
 HEAD_NAMES = ("rotation", "centre", "distance")
 log = logging.getLogger(__name__)
-
-
-def rotation_symmetries(store_root: Path, objects: list[int], step_deg: float = 10.0) -> tuple[list[torch.Tensor], str]:
-    """Per label the (S_l, 3, 3) symmetry rotations (identity first) from the store's source dataset's
-    models_info, and a note. Continuous symmetries are sampled every ``step_deg``. Without models_info
-    (e.g. a moved dataset) every object gets the identity only: the published plain L1."""
-    from cvampose.bop import layout
-    from cvampose.bop.files import read_models_info
-    from cvampose.bop.symmetries import symmetry_transforms
-
-    eye = [torch.eye(3)[None] for _ in objects]
-    try:
-        source = read_json(store_root / "train" / "manifest.json").get("source", {})
-        root = Path(source["dataset"])
-    except (CvamInputError, KeyError, TypeError):
-        return eye, "no source dataset in the store manifest: no symmetries known"
-    info_path = layout.find_models_info(root)
-    if info_path is None:
-        return eye, f"{root}: no models_info.json: no symmetries known"
-    infos = read_models_info(info_path)
-    per = [torch.from_numpy(symmetry_transforms(infos[o], np.radians(step_deg) / 2)[0]).float()
-           if o in infos else torch.eye(3)[None] for o in objects]
-    n_sym = sum(len(r) > 1 for r in per)
-    return per, f"symmetry-aware rotation loss and angles ({n_sym} symmetric objects, from {info_path})"
-
-
-def _run_store_root(run: Path, cfg: dict) -> Path:
-    store = cfg.get("store")
-    if not store:
-        raise CvamInputError(run / "config.json", "store", "missing key in run config")
-    store = Path(store)
-    if not store.is_absolute():
-        store = (run / store).resolve()
-    return store
-
-
-def gt_pose_rows(R: np.ndarray, t: np.ndarray, centre: np.ndarray, bbox: np.ndarray, label: np.ndarray) -> np.ndarray:
-    """(N,) bool: the store rows the heads (and the pose-aware CVAE) can learn from: a finite GT rotation,
-    translation, projected centre and box, and a known object."""
-    return (np.isfinite(R).all((1, 2)) & np.isfinite(t).all(1) & np.isfinite(centre).all(1)
-            & np.isfinite(bbox).all(1) & (label >= 0))
 
 
 def _split_tensors(run: Path, store_root: Path, split: str, coding, num_labels: int, device) -> dict[str, torch.Tensor]:
@@ -281,21 +242,13 @@ def rotation_recall_loss(rotation, m, b) -> dict[str, torch.Tensor]:
     return {"loss": 1.0 - out["recall"], "deg": out["deg"], "train_loss": out["loss"].detach()}
 
 
-def _read_run(run: Path) -> tuple[dict, list[int], int]:
+def _read_run(run: Path) -> tuple[RunConfig, list[int], int]:
     """(run config, objects, latent size) of a CVAE run folder."""
-    if not run.is_dir():
-        raise CvamInputError(run, None, "no such run folder (train the CVAE first)")
-    cfg_path = run / "config.json"
-    cfg = read_json(cfg_path)
+    cfg = read_run(run)
     for key in ("objects", "cvae"):
-        if key not in cfg:
-            raise CvamInputError(cfg_path, key, "missing key in run config")
-    objects, _, _ = check_run_values(cfg["objects"], cfg.get("crop_size", 1), cfg.get("border", "pad"), cfg_path)
-    try:
-        latent_dim = int(cfg["cvae"]["latent_dim"])
-    except (KeyError, TypeError, ValueError):
-        raise CvamInputError(cfg_path, "cvae.latent_dim", "missing or not an integer") from None
-    return cfg, list(objects), latent_dim
+        cfg.value(key)
+    cfg.check_recorded()
+    return cfg, cfg.objects, cfg.latent_dim
 
 
 def _coded_splits(run: Path, store_root: Path, settings: HeadsTrainSettings, num_labels: int, latent_dim: int,
@@ -373,7 +326,7 @@ def train_heads(settings: HeadsTrainSettings, run: str | Path, name: str = "head
     translation_hidden = parse_widths(settings.translation_hidden, "translation-hidden")
     run = Path(run)
     cfg, objects, latent_dim = _read_run(run)
-    store_root = _run_store_root(run, cfg)
+    store_root = cfg.store_root()
     device = resolve_device(device)
     coding, train_b, val_b, val_raw = _coded_splits(run, store_root, settings, len(objects), latent_dim, device)
 

@@ -13,7 +13,10 @@ from pathlib import Path
 import torch
 
 from cvampose.checks import check_finite_tensors
+from cvampose.data.store import manifest_fingerprints
 from cvampose.errors import CvamInputError
+from cvampose.fileio import read_json
+from cvampose.run import store_path
 from cvampose.train.checkpoint import check_made_from, file_sha1, load_tensors, save_tensors
 
 SPLITS = ("train", "val", "test")
@@ -73,9 +76,6 @@ def check_store_unchanged(run_dir: str | os.PathLike, split: str) -> None:
     records the SHA-1 of each split's manifest (``store_manifests``); the latents of a rebuilt split describe
     other crops (even with the same counts). Runs without the record, or whose store cannot be found, pass
     (their readers report what is missing)."""
-    from cvampose.data.store import manifest_fingerprints
-    from cvampose.fileio import read_json
-
     run_dir = Path(run_dir)
     try:
         cfg = read_json(run_dir / "config.json")
@@ -84,7 +84,7 @@ def check_store_unchanged(run_dir: str | os.PathLike, split: str) -> None:
     recorded, store = cfg.get("store_manifests"), cfg.get("store")
     if not isinstance(recorded, dict) or split not in recorded or not isinstance(store, str) or not store:
         return
-    store = Path(store) if Path(store).is_absolute() else run_dir / store
+    store = store_path(run_dir, store)
     now = manifest_fingerprints(store).get(split)
     if now is not None and now != recorded[split]:
         raise CvamInputError(store / split / "manifest.json", None,

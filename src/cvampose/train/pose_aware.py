@@ -22,6 +22,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from cvampose.train.common import gt_pose_rows
+
 POSE_HIDDEN = (256, 128)
 """Hidden widths of the three auxiliary heads: small next to the encoder (their job is the gradient)."""
 
@@ -65,7 +67,6 @@ class PoseTargets:
     def fitted_on(cls, meta: dict[str, np.ndarray]) -> "PoseTargets":
         """Targets with the normalised coding fitted on a store's rows (its ``meta``) that have a GT pose."""
         from cvampose.models.coding import HeadCoding
-        from cvampose.train.heads import gt_pose_rows
 
         ok = gt_pose_rows(meta["R"], meta["t"], meta["centre"], meta["bbox"], meta["label"])
         coding = HeadCoding(mode="normalized", rotation="allocentric")
