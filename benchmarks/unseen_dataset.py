@@ -107,8 +107,10 @@ def run_pipeline(out: Path, train_images: int, seed: int, cvae_flags: list[str],
         result[method] = {k: scores[k] for k in ("AR", "AR_VSD", "AR_MSSD", "AR_MSPD")}
     manifest = json.loads((store / "train" / "manifest.json").read_text())
     result["train_crops_per_object"] = manifest["per_object"]
-    heads = json.loads((run / "heads" / "config.json").read_text())["results"]
+    heads_cfg = json.loads((run / "heads" / "config.json").read_text())
+    heads = heads_cfg["results"]
     result["heads_val"] = {k: {m: v for m, v in r.items() if m.startswith("val_")} for k, r in heads.items()}
+    result["val_score"] = heads_cfg.get("val_score")  # AR_MSSD / AR_MSPD on val: heads and LUT
     result["stage_seconds"] = seconds
     return result
 

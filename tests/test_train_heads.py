@@ -216,3 +216,13 @@ def test_published_heads_full_batch_and_bad_widths(tmp_path, capsys):
     capsys.readouterr()
     assert cli.main(["train", "heads", str(run), "--recipe", "cpu", "--rotation-hidden", "512,x", "--quiet"]) == 2
     assert "rotation-hidden" in capsys.readouterr().err
+
+
+def test_translation_epochs_cap_the_centre_and_distance_heads_only(tmp_path):
+    run = _toy_run(tmp_path, n_train=32, n_val=16)
+    assert cli.main(["train", "heads", str(run), "--recipe", "quick", "--epochs", "4", "--translation-epochs", "2",
+                     "--quiet"]) == 0
+    epochs = {}
+    for r in _rows(run / "heads" / "metrics.csv"):
+        epochs[r["head"]] = max(epochs.get(r["head"], 0), int(r["epoch"]))
+    assert epochs == {"rotation": 4, "centre": 2, "distance": 2}
