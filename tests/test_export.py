@@ -79,7 +79,8 @@ def test_graph_and_description(exported):
 def test_onnx_runtime_matches_pytorch_on_the_same_crops(exported, n):
     """Same uint8 crops, labels and boxes through the torch Predictor's path and through ONNX Runtime."""
     from cvampose.export import OnnxPoseSession
-    from cvampose.predict import Predictor, _run_heads
+    from cvampose.models.heads import heads_poses
+    from cvampose.predict import Predictor
 
     _, run, out = exported
     pred = Predictor.from_run(run, device="cpu")
@@ -94,7 +95,7 @@ def test_onnx_runtime_matches_pytorch_on_the_same_crops(exported, n):
     with torch.inference_mode():
         mu, _ = pred.cvae.encode(pred._to_input(crops), pred._labels_onehot(labels))
         ref = pred.heads.predict(mu, torch.as_tensor(feat, dtype=torch.float32), pred._labels_onehot(labels))
-        R_ref, c_ref, t_ref = _run_heads(pred.heads, pred.coding, mu, pred._labels_onehot(labels), boxes, K)
+        R_ref, c_ref, t_ref = heads_poses(pred.heads, pred.coding, mu, pred._labels_onehot(labels), boxes, K)
     for a, b in zip(got, (ref["r6"], ref["centre"], ref["dist"])):
         assert a.shape == tuple(b.shape)
         np.testing.assert_allclose(a, b.numpy(), atol=1e-4, rtol=0)

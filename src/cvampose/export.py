@@ -267,7 +267,7 @@ class OnnxPoseSession:
     def poses(self, crops_uint8: np.ndarray, labels: np.ndarray, bbox_xywh: np.ndarray, K: np.ndarray
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Crops (B,S,S,3) uint8 RGB, label indices (B,), boxes (B,4) px, K → R_m2c (B,3,3), centre (B,2) px,
-        t_m2c (B,3) mm, float64, decoded as :func:`cvampose.predict._run_heads` decodes the torch heads."""
+        t_m2c (B,3) mm, float64, decoded as :func:`cvampose.models.heads.heads_poses` decodes the torch heads."""
         x = np.asarray(crops_uint8, np.float32).transpose(0, 3, 1, 2) / np.float32(255.0)
         y = np.eye(len(self.objects), dtype=np.float32)[np.asarray(labels, np.int64)]
         bbox = np.asarray(bbox_xywh, np.float64).reshape(-1, 4)

@@ -180,7 +180,7 @@ class Predictor:
         if self.heads is None:
             raise ValueError("this Predictor has no heads (an encoder-only Predictor cannot predict poses)")
         y = self._labels_onehot(labels)
-        R, _, t = _run_heads(self.heads, self.coding, mu, y, bbox, K)
+        R, _, t = heads_poses(self.heads, self.coding, mu, y, bbox, K)
         return R, t
 
     # ------------------------------------------------------------------ prediction
@@ -362,8 +362,3 @@ def _onnx_session(run_dir: Path, heads: str, method: str, device: torch.device, 
     if device.type != "cpu":
         raise CvamInputError(None, "--backend", f"onnx runs on the CPU (ONNX Runtime), not on {device}")
     return OnnxPoseSession(ensure_export(run_dir, heads, onnx_path))
-
-
-def _run_heads(heads, coding, mu: torch.Tensor, y: torch.Tensor, bbox: np.ndarray, K: np.ndarray):
-    """Heads forward + the coding's decoding → R (B,3,3), centre (B,2) px, t (B,3) mm (float64 numpy)."""
-    return heads_poses(heads, coding, mu, y, bbox, K)

@@ -136,16 +136,14 @@ def render_image(objects: ObjectCache, rgb: np.ndarray, ann: Any, estimates: Seq
     model = objects.render_model
     est = [(model(int(p["est"].obj_id)), p["est"].R_m2c, p["est"].t_m2c) for p in pairs]
     gts = [(model(int(p["gt"].obj_id)), p["gt"].R_m2c, p["gt"].t_m2c) for p in pairs if p["gt"] is not None]
-    hyps, lines = [], [_line(p) for p in pairs]
-    for i, p in enumerate(pairs):
-        found = (hypotheses or {}).get(estimate_key(p["est"]), []) if hypotheses else []
+    hyps = []
+    for p in pairs:
+        found = hypotheses.get(estimate_key(p["est"]), []) if hypotheses else []
         hyps += [(model(int(p["est"].obj_id)), h["R"], h["t"]) for h in found[1:]]
-        if found:
-            lines[i] += "  p " + " ".join(f"{h['probability']:.2f}" for h in found)
-        p["line"] = lines[i]
+        p["line"] = _line(p) + ("  p " + " ".join(f"{h['probability']:.2f}" for h in found) if found else "")
     overlay = draw_pose_overlay(rgb, K, est, gts, hypotheses=hyps)
     tags = [(m, R, t, str(int(p["est"].obj_id))) for (m, R, t), p in zip(est, pairs)]
-    return annotate_overlay(overlay, K, tags, lines, title), pairs
+    return annotate_overlay(overlay, K, tags, [p["line"] for p in pairs], title), pairs
 
 
 def _index_html(csv_name: str, rows: list[tuple[str, tuple[int, int], list[dict]]]) -> str:
@@ -158,7 +156,7 @@ def _index_html(csv_name: str, rows: list[tuple[str, tuple[int, int], list[dict]
     for png, (scene, im), pairs in rows:
         parts.append(f"<h2>scene {scene} image {im}</h2><img src='{html.escape(png)}' alt='scene {scene} "
                      f"image {im}'><ul>")
-        parts += [f"<li>{html.escape(p.get('line') or _line(p))}</li>" for p in pairs]
+        parts += [f"<li>{html.escape(p['line'])}</li>" for p in pairs]
         parts.append("</ul>")
     parts.append("</body></html>")
     return "\n".join(parts) + "\n"

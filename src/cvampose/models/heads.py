@@ -9,11 +9,23 @@ bbox features stay. What the bbox features and the targets are is defined in ``c
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
 
+import numpy as np
 import torch
 from torch import Tensor, nn
+
+from cvampose.models.rotation import rot6d_to_rotmat, rotmat_to_rot6d
+from cvampose.models.rotation_grid import (
+    grid_neighbours,
+    mean_neighbour_deg,
+    quaternion_to_rotmat,
+    refine_argmax,
+    super_fibonacci_quaternions,
+    top_modes,
+)
 
 _ACTIVATIONS = {"silu": nn.SiLU, "relu": nn.ReLU, "gelu": nn.GELU, "tanh": nn.Tanh}
 ROTATION_HEADS = ("regress", "grid", "hypotheses")
@@ -113,8 +125,6 @@ class _RotationHead(ConditionedMLP):
         super().__init__(in_dim, cond_dim, hidden, out_dim, activation)
         self.kind, self.num_hypotheses = kind, int(hypotheses)
         if kind == "grid":
-            from cvampose.models.rotation_grid import grid_neighbours, mean_neighbour_deg, super_fibonacci_quaternions
-
             quats = super_fibonacci_quaternions(int(cells))
             self.register_buffer("grid_quats", quats.float(), persistent=False)
             self.register_buffer("grid_neighbours", grid_neighbours(quats, GRID_NEIGHBOURS), persistent=False)
@@ -130,9 +140,6 @@ class _RotationHead(ConditionedMLP):
 
     def r6(self, raw: Tensor) -> Tensor:
         """(B, 6): the 6D code of the one rotation the head chooses."""
-        from cvampose.models.rotation import rotmat_to_rot6d
-        from cvampose.models.rotation_grid import quaternion_to_rotmat, refine_argmax
-
         if self.kind == "regress":
             return raw
         if self.kind == "grid":
@@ -143,9 +150,6 @@ class _RotationHead(ConditionedMLP):
     def hypotheses(self, raw: Tensor, k: int) -> tuple[Tensor, Tensor]:
         """The ``k`` most likely rotations: (R (B, k, 3, 3), probability (B, k)), most likely first.
         A regression head has one, with probability 1 (k > 1 repeats it at probability 0)."""
-        from cvampose.models.rotation import rot6d_to_rotmat
-        from cvampose.models.rotation_grid import quaternion_to_rotmat, top_modes
-
         k = int(k)
         if self.kind == "regress":
             R = rot6d_to_rotmat(raw.float())[:, None].expand(-1, k, 3, 3)
@@ -153,8 +157,6 @@ class _RotationHead(ConditionedMLP):
             p[:, 0] = 1.0
             return R, p
         if self.kind == "grid":
-            import math
-
             radius = math.radians(2.5 * self.grid_resolution_deg)
             q, p = top_modes(raw.float(), self.grid_quats, self.grid_neighbours, k, radius)
             return quaternion_to_rotmat(q), p
@@ -220,10 +222,6 @@ def heads_poses(heads: PoseHeads, coding: Any, mu: Tensor, y: Tensor, bbox: Any,
     or (B,3,3). Features are coded in float64 and fed as the heads' dtype; outputs are decoded in float64,
     so T_x = (c_x − p_x) T_z / f_x holds to float64 precision.
     """
-    import numpy as np
-
-    from cvampose.models.rotation import rot6d_to_rotmat
-
     bbox = np.asarray(bbox, np.float64).reshape(-1, 4)
     K = np.asarray(K, np.float64)
     feat, dfeat = coding.encode_inputs(bbox, K)

@@ -4,13 +4,14 @@ The grid is a super-Fibonacci spiral on the unit quaternions (Alexa, "Super-Fibo
 Low-Discrepancy Sampling of SO(3)", CVPR 2022): cell i's quaternion follows in closed form from i and the
 cell count, so any count is possible, the grid needs no package and no file, and a run stores only its
 count. (A HEALPix × in-plane grid comes only in counts 72 · 8^k and would add a compiled dependency for
-what is 10 lines here.) With 4,096 cells the nearest neighbour of a cell is ~12° away on average.
+what is 10 lines here.) With 4,096 cells the nearest neighbour of a cell is ~11° away on average.
 
 What the head does with it:
 
 - training: soft labels p_j ∝ exp(−θ_j² / 2σ²), θ_j the geodesic angle from cell j to the closest
-  symmetric equivalent of the ground truth (:func:`soft_labels`), against the head's logits by
-  cross-entropy; a symmetric object gets one peak per equivalent;
+  symmetric equivalent of the ground truth, kept on the cells nearest to it (:func:`sparse_soft_labels`;
+  :func:`soft_labels` is the dense reference), against the head's logits by cross-entropy
+  (:func:`soft_label_cross_entropy`); a symmetric object gets one peak per equivalent;
 - prediction: the arg-max cell, refined as the probability-weighted mean of the quaternions of it and its
   nearest cells (:func:`refine_argmax`): a real rotation near the most likely cell, never the average of
   two distant look-alikes;

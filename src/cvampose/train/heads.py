@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import time
 from pathlib import Path
 from typing import Any
@@ -112,8 +113,6 @@ def grid_targets(head, R: torch.Tensor, label: torch.Tensor, syms: list[torch.Te
                  chunk: int = 1024) -> tuple[torch.Tensor, torch.Tensor]:
     """The grid head's sparse soft labels (cells (N, k), p (N, k)) of N rows, in chunks (the (chunk, cells)
     angle blocks are the costly part; computed once per row instead of once per step)."""
-    import math
-
     from cvampose.models.rotation_grid import sparse_soft_labels
 
     cells, probs = [], []
@@ -229,8 +228,6 @@ def rotation_recall(deg: torch.Tensor) -> torch.Tensor:
     object's radius d/2 by d sin(θ/2), so that is where its MSSD alone stays under τ d. Where ``deg`` are angles to
     the closest symmetric equivalent, it rewards picking the right look-alike and punishes an average that
     is none of them, as MSSD does, which a mean angle cannot see."""
-    import math
-
     limits = torch.tensor([2.0 * math.degrees(math.asin(0.05 * i)) for i in range(1, 11)], device=deg.device)
     return (deg.reshape(-1, 1) < limits).float().mean()
 
