@@ -159,6 +159,28 @@ def test_val_score_errors_match_the_reference_mssd_mspd():
             assert d_mspd[i] == pytest.approx(ref_p, rel=1e-5)
 
 
+def test_val_score_pruned_search_over_many_symmetries_is_exact():
+    """A continuous symmetry discretised in 90 steps: the bounds prune most symmetries, the errors stay the
+    reference's (a pruned symmetry that held the minimum would give a larger error here)."""
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(-40, 40, (700, 3)) * np.array([1.0, 1.0, 1.8])
+    R_s = Rotation.from_euler("z", np.arange(90)[:, None] * 4.0, degrees=True).as_matrix()
+    diameter = float(np.linalg.norm(pts[:, None] - pts[None], axis=-1).max())
+    g = ObjectGeometry(torch.as_tensor(pts), torch.as_tensor(R_s), torch.zeros(len(R_s), 3), diameter)
+    K = np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1.0]])
+    n = 24
+    R_g = Rotation.random(n, random_state=11).as_matrix()
+    R_e = R_g @ Rotation.from_rotvec(rng.normal(0, 0.8, (n, 3))).as_matrix()
+    t_g = np.stack([rng.uniform(-80, 80, n), rng.uniform(-80, 80, n), rng.uniform(600, 1200, n)], 1)
+    t_e = t_g + rng.normal(0, 20, (n, 3))
+    d_mssd, d_mspd = mssd_mspd(R_e, t_e, R_g, t_g, np.tile(K, (n, 1, 1)), g)
+    for i in range(n):
+        ref_s = pe.mssd(R_e[i], t_e[i], R_g[i], t_g[i], pts, R_s, np.zeros((len(R_s), 3)))
+        ref_p = pe.mspd(R_e[i], t_e[i], R_g[i], t_g[i], K, pts, R_s, np.zeros((len(R_s), 3)))
+        assert d_mssd[i] == pytest.approx(ref_s, rel=1e-5)
+        assert d_mspd[i] == pytest.approx(ref_p, rel=1e-5)
+
+
 def test_val_score_is_one_at_the_gt_zero_far_off_and_symmetry_aware():
     rng = np.random.default_rng(1)
     g = _geometry(rng, symmetric=True)

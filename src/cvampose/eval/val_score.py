@@ -20,7 +20,9 @@ import torch
 
 from cvampose.eval import pose_error as pe
 
-_CHUNK = 2_000_000  # rows x symmetries x vertices per block (~24 MB of float32 xyz)
+_CHUNK = 2_000_000  # (row, symmetry) pairs x vertices per block (~24 MB of float32 xyz)
+_BOUND_POINTS = 128  # spread vertices (spread_points) of the lower bounds that prune symmetries
+_ROUND = 4  # symmetries per row computed in full per round of the pruned search
 
 
 @dataclass
@@ -53,35 +55,83 @@ def load_geometry(dataset_root: str | Path, obj_ids: list[int]) -> tuple[dict[in
 
 def mssd_mspd(R_e: np.ndarray, t_e: np.ndarray, R_g: np.ndarray, t_g: np.ndarray, K: np.ndarray,
               geometry: ObjectGeometry) -> tuple[np.ndarray, np.ndarray]:
-    """(MSSD mm (B,), MSPD px (B,)) of B estimates of one object; MSSD is inf where ‖t_e − t_g‖ ≥ diameter.
+    """(MSSD mm (B,), MSPD px (B,)) of B estimates of one object; MSSD is inf where ‖t_e − t_g‖ ≥ the diameter.
 
-    In float32 (errors of ~1e-4 mm at 1 m, far below any threshold) and in blocks of rows × symmetries, the GT
-    points of each block serving both errors."""
+    Exact (in float32: errors of ~1e-4 mm at 1 m, far below any threshold), and fast where an object has
+    many symmetries (a continuous one is ~300): both errors are a minimum over symmetries of a maximum over
+    vertices, and the maximum over a subset of the vertices (:data:`_BOUND_POINTS`) bounds it from below.
+    So each error is computed in full in the order of the bounds, and only at the
+    symmetries whose bound is below the best value found so far: any other one cannot be the minimum."""
     f32 = lambda a: torch.as_tensor(np.asarray(a, np.float64), dtype=torch.float32)  # noqa: E731
     R_e, t_e, R_g, t_g, K = f32(R_e), f32(t_e), f32(R_g), f32(t_g), f32(K)
     pts, R_s, t_s = f32(geometry.pts), f32(geometry.R_syms), f32(geometry.t_syms)
-    n_pts, n_syms = len(pts), len(R_s)
-    rows = max(1, _CHUNK // max(1, n_pts * n_syms))
-    step = max(1, _CHUNK // max(1, rows * n_pts))
-    mssd, mspd = [], []
-    for r0 in range(0, len(R_e), rows):
-        sl = slice(r0, r0 + rows)
-        est = pts[None] @ R_e[sl].transpose(1, 2) + t_e[sl, None]  # (b, N, 3)
-        est_uv = _project(est, K[sl])
-        best_s = torch.full((len(est),), float("inf"))
-        best_p = torch.full((len(est),), float("inf"))
-        for s0 in range(0, n_syms, step):
-            Rgs = R_g[sl, None] @ R_s[None, s0:s0 + step]  # (b, s, 3, 3)
-            tgs = (R_g[sl, None] @ t_s[None, s0:s0 + step, :, None])[..., 0] + t_g[sl, None]  # (b, s, 3)
-            gt = pts[None, None] @ Rgs.transpose(-1, -2) + tgs[:, :, None]  # (b, s, N, 3)
-            best_s = torch.minimum(best_s, (gt - est[:, None]).norm(dim=-1).amax(dim=-1).amin(dim=1))
-            uv = _project(gt, K[sl, None])
-            best_p = torch.minimum(best_p, (uv - est_uv[:, None]).norm(dim=-1).amax(dim=-1).amin(dim=1))
-        best_s[(t_e[sl] - t_g[sl]).norm(dim=1) >= geometry.diameter] = float("inf")
-        mssd.append(best_s)
-        mspd.append(best_p)
-    cat = lambda parts: torch.cat(parts).double().numpy() if parts else np.zeros(0)  # noqa: E731
-    return cat(mssd), cat(mspd)
+    n, n_syms = len(R_e), len(R_s)
+    R_gs = R_g[:, None] @ R_s[None]  # (B, S, 3, 3): the GT's symmetric equivalents
+    t_gs = (R_g[:, None] @ t_s[None, :, :, None])[..., 0] + t_g[:, None]  # (B, S, 3)
+    if n_syms == 1 or len(pts) <= _BOUND_POINTS:
+        rows, syms = torch.arange(n).repeat_interleave(n_syms), torch.arange(n_syms).repeat(n)
+        d3, d2 = _pair_errors(R_e, t_e, K, R_gs, t_gs, rows, syms, pts)
+        mssd, mspd = d3.reshape(n, n_syms).amin(dim=1), d2.reshape(n, n_syms).amin(dim=1)
+    else:
+        mssd, mspd = _pruned_errors(R_e, t_e, K, R_gs, t_gs, pts)
+    mssd[(t_e - t_g).norm(dim=1) >= geometry.diameter] = float("inf")
+    return mssd.double().numpy(), mspd.double().numpy()
+
+
+def _pruned_errors(R_e: torch.Tensor, t_e: torch.Tensor, K: torch.Tensor, R_gs: torch.Tensor, t_gs: torch.Tensor,
+                   pts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(MSSD (B,), MSPD (B,)) over the (B, S) GT equivalents: lower bounds from :data:`_BOUND_POINTS` spread
+    vertices rank each row's symmetries; the full errors are computed in that order, a few symmetries at a
+    time, only where a bound is below the best error found so far."""
+    n, n_syms = R_gs.shape[:2]
+    every = (torch.arange(n).repeat_interleave(n_syms), torch.arange(n_syms).repeat(n))
+    lb3, lb2 = (d.reshape(n, n_syms) for d in _pair_errors(R_e, t_e, K, R_gs, t_gs, *every, spread_points(pts, _BOUND_POINTS)))
+    mssd, mspd = torch.full((n,), float("inf")), torch.full((n,), float("inf"))
+    done = torch.zeros((n, n_syms), dtype=torch.bool)
+    for bound in (lb3, lb2):  # each error's own ranking; a pair computed once serves both
+        order = bound.argsort(dim=1)
+        for start in range(0, n_syms, _ROUND):
+            cand = order[:, start:start + _ROUND]
+            need = (lb3.gather(1, cand) < mssd[:, None]) | (lb2.gather(1, cand) < mspd[:, None])
+            need &= ~done.gather(1, cand)
+            if not need.any():
+                break
+            r, j = torch.nonzero(need, as_tuple=True)
+            s = cand[r, j]
+            done[r, s] = True
+            d3, d2 = _pair_errors(R_e, t_e, K, R_gs, t_gs, r, s, pts)
+            mssd = mssd.scatter_reduce(0, r, d3, reduce="amin")
+            mspd = mspd.scatter_reduce(0, r, d2, reduce="amin")
+    return mssd, mspd
+
+
+def spread_points(pts: torch.Tensor, k: int) -> torch.Tensor:
+    """``k`` of ``pts`` (N, 3) spread over the shape by farthest-point sampling (from the point farthest from
+    the centroid), deterministic: the extremes that the largest deviations come from."""
+    if len(pts) <= k:
+        return pts
+    chosen = [int((pts - pts.mean(dim=0)).norm(dim=1).argmax())]
+    dist = (pts - pts[chosen[0]]).norm(dim=1)
+    for _ in range(k - 1):
+        chosen.append(int(dist.argmax()))
+        dist = torch.minimum(dist, (pts - pts[chosen[-1]]).norm(dim=1))
+    return pts[chosen]
+
+
+def _pair_errors(R_e: torch.Tensor, t_e: torch.Tensor, K: torch.Tensor, R_gs: torch.Tensor, t_gs: torch.Tensor,
+                 rows: torch.Tensor, syms: torch.Tensor, pts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per (row, symmetry) pair: the largest 3D distance (mm) and the largest projected distance (px) over
+    ``pts`` between estimate ``row`` and the GT equivalent ``R_gs[row, sym]``; in blocks of ``_CHUNK`` points."""
+    step = max(1, _CHUNK // max(1, len(pts)))
+    d3, d2 = [], []
+    for p0 in range(0, len(rows), step):
+        r, s = rows[p0:p0 + step], syms[p0:p0 + step]
+        est = pts[None] @ R_e[r].transpose(1, 2) + t_e[r, None]  # (p, N, 3)
+        gt = pts[None] @ R_gs[r, s].transpose(1, 2) + t_gs[r, s, None]
+        d3.append((gt - est).square().sum(dim=-1).amax(dim=-1).sqrt())
+        d2.append((_project(gt, K[r]) - _project(est, K[r])).square().sum(dim=-1).amax(dim=-1).sqrt())
+    empty = torch.zeros(0)
+    return (torch.cat(d3) if d3 else empty), (torch.cat(d2) if d2 else empty)
 
 
 def _project(xyz: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
