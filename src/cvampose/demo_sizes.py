@@ -27,14 +27,23 @@ drifts makes it off by as much.
 
 from __future__ import annotations
 
+import dataclasses
+import logging
 import math
 import os
+import random
+import shutil
+import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Mapping
 
+from cvampose.devices import resolve_device
 from cvampose.errors import CvamInputError
+from cvampose.hardware import cpu_ticks
+from cvampose.recipes import load_recipe
+from cvampose.threads import available_cores, configure_threads
 
 BASE_TRAIN_IMAGES = 2500  # the 1x size: the demo's training images before sizes existed
 TEST_IMAGES = 100  # the demo preset's test split, the same at every size
@@ -149,8 +158,7 @@ class _KeptState:
     generators (CUDA's too where initialised), torch's and OpenCV's thread counts."""
 
     def __enter__(self) -> "_KeptState":
-        import random
-
+        # local: numpy and torch load when calibrating, not when `cvampose demo` builds its parser (sizes table)
         import numpy as np
         import torch
 
@@ -160,7 +168,7 @@ class _KeptState:
         self.cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_available() and torch.cuda.is_initialized() else None
         self.threads = torch.get_num_threads()
         try:
-            import cv2
+            import cv2  # local: OpenCV is slow to import; loads only when calibrating, and may be missing
 
             self.cv2 = cv2.getNumThreads()
         except ImportError:  # pragma: no cover - a dependency
@@ -168,8 +176,7 @@ class _KeptState:
         return self
 
     def __exit__(self, *exc) -> None:
-        import random
-
+        # local: numpy and torch load when calibrating (__enter__ loaded them), not when the parser is built
         import numpy as np
         import torch
 
@@ -180,7 +187,7 @@ class _KeptState:
             torch.cuda.set_rng_state_all(self.cuda)
         torch.set_num_threads(self.threads)
         if self.cv2 is not None:
-            import cv2
+            import cv2  # local: OpenCV, loaded by __enter__ already; slow to import at the module's top
 
             cv2.setNumThreads(self.cv2)
 
@@ -197,7 +204,7 @@ def _others_busy_cores(ticks0: list[int], ticks1: list[int], own_cpu_s: float, w
 
 
 def _cpu_seconds() -> float:
-    import resource
+    import resource  # local: Unix only, so that the module (and the CLI parser) imports everywhere
 
     return sum(getattr(resource.getrusage(w), f) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)
                for f in ("ru_utime", "ru_stime"))
@@ -207,8 +214,7 @@ def _synth_figures(tmp: Path, preset: str, images: int) -> dict[str, float]:
     """Seconds per image and fixed seconds of the generator (one process), from two datasets of 2 and
     ``images`` images (the first images of the same seed: the second holds the first's and ``images - 2``
     more), after a 1-image run that loads every module it needs."""
-    from dataclasses import replace
-
+    # local: numpy and the generator load when calibrating, not when the CLI builds its parser
     from cvampose.synth.generate import SynthConfig, generate_dataset
 
     def run(folder: str, n: int) -> float:
@@ -227,6 +233,7 @@ def _synth_figures(tmp: Path, preset: str, images: int) -> dict[str, float]:
 def _crop_figures(tmp: Path, preprocess) -> tuple[dict[str, float], Path]:
     """Seconds per crop (train/val crops with their clean targets, one process) and fixed seconds of
     ``preprocess`` on the small and big calibration datasets; returns them and the big store's folder."""
+    # local: numpy and the cropping load when calibrating, not when the CLI builds its parser
     from cvampose.data.preprocess import preprocess_gt
     from cvampose.data.store import read_manifest
 
@@ -256,6 +263,7 @@ def _cvae_figures(store: Path, cvae_settings, device, steps: int, warmup: int, t
     """Crops/s of a CVAE training step, of a validation batch and of the latents' encoder, a fresh network
     as ``train cvae`` builds it, through :func:`cvampose.train.fit.fit` (one epoch of ``warmup`` + up to
     ``steps`` batches, fewer once past ``deadline``, at least 1); returns the figures and the latent size."""
+    # local: torch and the training code load when calibrating, not when the CLI builds its parser
     import torch
 
     from cvampose.data.loader import CropDataset
@@ -316,8 +324,7 @@ def heads_config_for(heads_settings, latent_dim: int, num_labels: int):
     """The :class:`~cvampose.models.heads.HeadsConfig` of a ``train_heads`` settings object: every field the
     two share (widths parsed from ``W,W,...``), whatever fields they are, so that calibration trains the
     heads the recipe asks for."""
-    import dataclasses
-
+    # local: torch (the heads' modules), not when the CLI builds its parser
     from cvampose.models.heads import HeadsConfig
     from cvampose.train.heads import parse_widths
 
@@ -339,13 +346,14 @@ def _heads_figures(store: Path, heads_settings, latent_dim: int, device, steps: 
     epoch's posterior draw and shuffle, of the rotation head and of the centre head (the distance head has
     the centre head's widths), each trained with its loss through :func:`cvampose.train.fit.fit` (``warmup``
     + up to ``steps`` steps, fewer once past ``deadline``, at least 1)."""
+    # local: torch and the training code load when calibrating, not when the CLI builds its parser
     import torch
 
     from cvampose.data.store import CropStore
     from cvampose.models.heads import PoseHeads
     from cvampose.train.common import rotation_symmetries
     from cvampose.train.fit import FitConfig, fit, seed_everything
-    from cvampose.train.heads import minibatches, posterior_sample, rotation_loss_fn
+    from cvampose.train.heads import add_grid_targets, minibatches, posterior_sample, rotation_loss_fn
 
     train_store = CropStore(store / "train")
     meta, objects = train_store.meta, list(train_store.objects)
@@ -370,8 +378,6 @@ def _heads_figures(store: Path, heads_settings, latent_dim: int, device, steps: 
 
     train_b, val_b = batch(rows), batch(val_rows)
     if cfg.rotation_head == "grid":  # as train heads: the soft labels are computed once per row, not per step
-        from cvampose.train.heads import add_grid_targets
-
         for b in (train_b, val_b):
             add_grid_targets(b, heads.rotation, syms, float(heads_settings.grid_sigma))
     rotation_loss = rotation_loss_fn(heads.rotation, syms, heads_settings.rotation_loss == "symmetric",
@@ -410,9 +416,10 @@ def _val_score_figures(store: Path, rows: int = 32) -> dict[str, Any]:
     """Seconds per val crop of the heads' val score (AR_MSSD/AR_MSPD of one pose per crop, run twice by
     ``train heads``: the heads' poses and the LUT's) and of loading the objects' geometry, on the
     calibration's val crops; None where the val score's code cannot run here (then the model leaves it out)."""
-    import numpy as np
+    import numpy as np  # local: numpy loads when calibrating, not when the CLI builds its parser
 
     try:
+        # local: torch, when calibrating; inside the try, so a val score that cannot import counts as absent
         from cvampose.data.store import CropStore
         from cvampose.eval.val_score import load_geometry, pose_ar
 
@@ -439,15 +446,6 @@ def calibrate(recipe: str = "cpu", synth_preset: str = "demo", threads: int | No
     processes the synthesis and cropping stages use, the calibration's own seconds and how many cores other
     processes kept busy meanwhile). The training steps stop early where the whole would pass ``budget_s``.
     ``quick``: the fewest images and steps (a test of the code path; rough figures)."""
-    import logging
-    import shutil
-    import tempfile
-
-    from cvampose.devices import resolve_device
-    from cvampose.hardware import cpu_ticks
-    from cvampose.recipes import load_recipe
-    from cvampose.threads import available_cores, configure_threads
-
     images, cvae_steps, heads_steps = (4, 2, 2) if quick else (14, 6, 10)
     start, cpu0, ticks0 = time.perf_counter(), _cpu_seconds(), cpu_ticks()
     r = load_recipe(recipe)
@@ -489,31 +487,32 @@ HEADS = ("rotation", "centre", "distance")
 # The reference: the run and calibration the constants below were fitted on (the cpu recipe v2: 3 CVAE
 # epochs, the grid rotation head and the 512,...,16 translation heads for 30 epochs of minibatches of 1,024).
 REFERENCE_RUNS: dict[str, dict[str, Any]] = {
-    # `cvampose demo --out demo_out` (recipe cpu v2, size 1x) on a 2-core Intel Xeon (Ice Lake) @ 2.60GHz, KVM,
-    # no bf16, 2 threads; its calibration measured on the idle machine right after it
+    # `cvampose demo --out demo_out` (recipe cpu v3, size 1x) on a 2-core AMD EPYC (Zen 3, family 25 model 1,
+    # AVX2, no AVX-512, no bf16), KVM, 2 threads, nothing else running; the calibration is the run's own
     "1x": {
         "train_images": 2500, "cvae_epochs": 3, "head_epochs": 30,
-        "stage_seconds": {"synth": 138.65, "preprocess-train": 70.68, "preprocess-test": 1.09, "train-cvae": 358.45,
-                          "train-heads": 105.08, "predict-cvam": 4.0, "predict-lut": 5.47, "evaluate-cvam": 11.05,
-                          "evaluate-lut": 11.58, "report": 4.57},
-        "calibration": {"device": "cpu", "synth_workers": 2, "crop_workers": 2, "threads": 2, "bf16": False,
-                        "synth_s_per_image": 0.1149, "synth_fixed_s": 0.2319, "crop_s_per_crop": 0.009817,
-                        "crop_fixed_s": 0.1151, "cvae_train_crops_per_s": 234.9, "cvae_val_crops_per_s": 712.2,
-                        "cvae_encode_crops_per_s": 1441.0, "cvae_epoch_overhead_s": 0.4827,
-                        "heads_rotation_s_per_row": 7.829e-05, "heads_rotation_val_s_per_row": 4.468e-05,
-                        "heads_centre_s_per_row": 2.159e-05, "heads_centre_val_s_per_row": 6.379e-06,
-                        "heads_draw_s_per_row": 5.592e-06, "heads_val_score_s_per_crop": 0.006414,
-                        "heads_geometry_s": 0.04883, "seconds": 20.89, "others_busy_cores": 0.22},
+        "stage_seconds": {"synth": 102.14, "preprocess-train": 58.87, "preprocess-test": 1.08, "train-cvae": 302.56,
+                          "train-heads": 68.02, "predict-cvam": 2.97, "predict-lut": 3.6, "evaluate-cvam": 10.77,
+                          "evaluate-lut": 10.56, "report": 4.75},
+        "calibration": {"device": "cpu", "synth_workers": 2, "crop_workers": 2, "threads": 2, "synth_s_per_image": 0.08167,
+                        "synth_fixed_s": 0.2334, "crop_s_per_crop": 0.005207, "crop_fixed_s": 0.119, "bf16": False,
+                        "cvae_train_crops_per_s": 186.7, "cvae_val_crops_per_s": 645.2, "cvae_encode_crops_per_s": 821.2,
+                        "cvae_epoch_overhead_s": 0.139, "heads_rotation_s_per_row": 6.929e-05,
+                        "heads_rotation_val_s_per_row": 5.506e-05, "heads_centre_s_per_row": 1.947e-05,
+                        "heads_centre_val_s_per_row": 5.263e-06, "heads_draw_s_per_row": 3.918e-06,
+                        "heads_val_score_s_per_crop": 0.002037, "heads_geometry_s": 0.04734, "seconds": 16.27,
+                        "others_busy_cores": 0.02},
     },
 }
 # The machine the fixed tail's seconds are scaled from: the 1x reference.
-REFERENCE: dict[str, Any] = {"machine": "2-core Intel Xeon (Ice Lake) @ 2.60GHz, KVM, no bf16, 2 threads",
+REFERENCE: dict[str, Any] = {"machine": "2-core AMD EPYC (Zen 3), KVM, AVX2, no bf16, 2 threads",
                              **REFERENCE_RUNS["1x"]}
 # Per stage: measured / modelled seconds of the reference, what the calibration's few steps of one process
-# miss in a whole stage (the pool's processes sharing memory bandwidth and the disk, the data loader, page
-# cache, the checkpoints and logs). Earlier fits on runs with other jobs beside them (1.10, 1.85, 1.45, 1.40)
-# overpredicted an idle 1x run by 17 %.
-STAGE_FACTORS: dict[str, float] = {"synth": 0.93, "preprocess-train": 0.81, "train-cvae": 1.59, "train-heads": 1.15}
+# miss in a whole stage (the pool's processes starting and sharing memory bandwidth and the disk, the data
+# loader, page cache, the checkpoints and logs). An earlier fit on a 2-core Ice Lake Xeon (recipe v2) gave
+# 0.93, 0.81, 1.59 and 1.15, from a calibration taken apart from its run on a virtual machine whose speed
+# drifted up to 2x within the hour: a prediction is as good as its calibration's moment is typical.
+STAGE_FACTORS: dict[str, float] = {"synth": 0.96, "preprocess-train": 1.27, "train-cvae": 1.05, "train-heads": 0.98}
 # Seconds per head and epoch that do not scale with the rows (the fit loop, checkpoints, the metrics file),
 # at the reference's speed (scaled by :func:`machine_speed`).
 HEAD_EPOCH_OVERHEAD_S = 0.02
@@ -540,8 +539,6 @@ def workload(train_images: int, recipe: str = "cpu", cvae_epochs: int | None = N
              head_epochs: int | None = None) -> Workload:
     """The images, crops and epochs of a demo with ``train_images`` synthetic training images (the epochs:
     the recipe's, or as given)."""
-    from cvampose.recipes import load_recipe
-
     r = load_recipe(recipe)
     return Workload(train_images=int(train_images), images=int(train_images) + TEST_IMAGES,
                     train_crops=TRAIN_CROPS_PER_IMAGE * train_images, val_crops=VAL_CROPS_PER_IMAGE * train_images,

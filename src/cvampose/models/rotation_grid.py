@@ -27,6 +27,7 @@ from torch import Tensor
 
 # psi: the real root of psi^4 = psi + 4 (Alexa 2022), the second irrational of the spiral (the first is sqrt 2).
 _PSI = 1.5337511687552042
+_SYM_BLOCK = 16  # symmetric equivalents per block of the cell-angle maximum (memory traffic, not FLOPs)
 
 
 def super_fibonacci_quaternions(n: int) -> Tensor:
@@ -99,8 +100,11 @@ def _best_dots(quats: Tensor, R_gt: Tensor, label: Tensor, syms: list[Tensor]) -
         if len(S) < 2:
             continue
         rows = torch.nonzero(label == lab, as_tuple=True)[0]
-        q_eq = rotmat_to_quaternion(R_gt[rows].unsqueeze(1) @ S.to(R_gt)[None])  # (b, S, 4)
-        best[rows] = torch.maximum(best[rows], (q_eq.to(quats) @ quats.T).abs().amax(dim=1))
+        q_eq = rotmat_to_quaternion(R_gt[rows].unsqueeze(1) @ S.to(R_gt)[None]).to(quats)  # (b, S, 4)
+        part = best[rows]
+        for s0 in range(0, q_eq.shape[1], _SYM_BLOCK):  # (b, block, n) at a time: a continuous symmetry has ~300
+            part = torch.maximum(part, (q_eq[:, s0:s0 + _SYM_BLOCK] @ quats.T).abs().amax(dim=1))
+        best[rows] = part
     return best
 
 
@@ -127,8 +131,10 @@ def sparse_soft_labels(quats: Tensor, R_gt: Tensor, label: Tensor, syms: list[Te
 
 
 def soft_label_cross_entropy(logits: Tensor, cells: Tensor, p: Tensor) -> Tensor:
-    """(B,) cross-entropy of the softmax of ``logits`` (B, n) against the sparse targets (cells, p)."""
-    return torch.logsumexp(logits, dim=1) - (p * logits.gather(1, cells)).sum(dim=1)
+    """(B,) cross-entropy of the softmax of ``logits`` (B, n) against the sparse targets (cells, p), whose
+    rows sum to 1. Through ``log_softmax``, one fused kernel each way on a CPU: logsumexp's max, subtract and
+    exp ran as separate passes over the (B, n) logits and cost half of the grid head's training step."""
+    return -(p * torch.log_softmax(logits, dim=1).gather(1, cells)).sum(dim=1)
 
 
 def refine_argmax(logits: Tensor, quats: Tensor, neighbours: Tensor) -> Tensor:

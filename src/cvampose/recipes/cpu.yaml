@@ -3,13 +3,14 @@
 # (docs/design.md, docs/experiments/), never on test targets.
 # Bump `version` when a value changes: run folders record the recipe's name and version.
 name: cpu
-version: 2
+version: 3
 description: >
   The demo's settings for a CPU budget: 64 px padded crops with pixel-aligned (crop) targets, the compact
   preset for 3 epochs (bf16 where native), lr 1e-3, the plain reconstruction sum, gradient clipping at
-  1000 and the ELBO as validation loss; 4x wider heads on shuffled minibatches of 1024 for 30 epochs, the
-  rotation as a classification over a 4,096-cell grid about the viewing ray (soft labels up to symmetry,
-  validated on the rotation recall), trained on posterior draws, normalized coding.
+  1000 and the ELBO as validation loss; 4x (rotation) and 2x (translation) wider heads on shuffled
+  minibatches of 1024 for 30 epochs, the rotation as a classification over a 4,096-cell grid about the
+  viewing ray (soft labels up to symmetry, validated on the rotation recall), trained on posterior draws,
+  normalized coding.
 preprocess:
   size: 64                 # the compact preset's input
   border: pad              # keeps the aspect of truncated objects (and is what crop targets align with)
@@ -29,7 +30,7 @@ train_heads:
   epochs: 30               # with the grid head: val AR_MSSD/MSPD 0.196 vs 0.199 at 80 epochs, 2.7x cheaper
   batch_size: 1024
   rotation_hidden: 512,256,128,64
-  translation_hidden: 512,256,128,64,32,16
+  translation_hidden: 256,128,64,32,16,8   # val AR_MSSD/MSPD 0.120/0.316 vs 0.119/0.315 at 4x the published widths, 1.5x cheaper
   coding: normalized
   rotation_loss: symmetric
   rotation_frame: allocentric

@@ -137,6 +137,8 @@ class HeadsTrainSettings:
                                 "on val: 6 and 10 worse, 15 to 25 best)", metavar="DEG")
     rotation_hypotheses: int = setting(6, "K of --rotation-head hypotheses", metavar="K")
     lr: float = setting(3e-3, "learning rate (AdamW)")
+    lr_schedule: str = setting("plateau", "plateau: ReduceLROnPlateau on the val loss (published); cosine: "
+                               "half-cosine decay to --min-lr at each head's epoch cap", choices=LR_SCHEDULES)
     patience: int | None = setting(None, "ReduceLROnPlateau patience in epochs (none: 500 full batch, "
                                    "20 with minibatches)")
     early_stop: int | None = setting(None, "early-stop window once lr is minimal (none: 1000 full batch, "
@@ -176,6 +178,7 @@ class HeadsTrainSettings:
         checks.integer(self.rotation_cells, "--rotation-cells", low=2)
         checks.integer(self.rotation_hypotheses, "--rotation-hypotheses", low=1)
         checks.finite_number(self.grid_sigma, "--grid-sigma", low=0, low_open=True)
+        _choice(self.lr_schedule, "--lr-schedule", LR_SCHEDULES)
 
 
 def _flag(name: str) -> str:
