@@ -107,6 +107,21 @@ def test_diameter_is_exact_max_vertex_distance():
     assert model_diameter(flat) == pytest.approx(max_pairwise_distance(flat), abs=1e-12)
 
 
+def test_diameter_of_round_and_elongated_point_sets_is_the_all_pairs_maximum(monkeypatch):
+    """The bound drops points (elongated) or none (on a sphere, every point is extreme); small blocks make
+    the all-pairs pass cross many block edges; either way the brute-force maximum to float64 rounding."""
+    import cvampose.bop.models as models
+
+    monkeypatch.setattr(models, "_PAIR_BLOCK_BYTES", 8 * 700 * 7)
+    rng = np.random.default_rng(5)
+    sphere = rng.normal(size=(700, 3))
+    sphere = 60.0 * sphere / np.linalg.norm(sphere, axis=1, keepdims=True)
+    rod = rng.normal(size=(700, 3)) * [3.0, 3.0, 90.0]
+    for pts in (sphere, rod, sphere + [1e5, -2e5, 3e5]):  # far from the origin: centred before the products
+        naive = np.sqrt(max(((pts[i] - pts) ** 2).sum(1).max() for i in range(len(pts))))
+        assert max_pairwise_distance(pts) == pytest.approx(naive, rel=1e-12)
+
+
 def test_compute_object_info():
     sym = np.diag([-1.0, -1.0, 1.0, 1.0])
     o = compute_object_info(ObjectModel(4, V, F), symmetries_discrete=[sym.reshape(-1)],

@@ -17,6 +17,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import time
 import warnings
 from pathlib import Path
 
@@ -564,3 +565,56 @@ def test_sweep_of_worker_and_onnx_mutations(tiny, exported, tmp_path, capsys):
             path.write_bytes(original)
         assert not output.exists(), what
     assert len(cases) >= 30
+
+
+def test_an_interrupt_stops_training_with_loader_workers_even_when_started_ignoring_it(tiny, tmp_path):
+    """Classes 5 and 10: Ctrl-C (SIGINT to the process group) during `train cvae --loader-workers 2`, the
+    command started as a shell without job control starts `cmd &` (SIGINT ignored): exit 130, one line, no
+    traceback from a worker, no process of the group left, nothing that looks finished, and --resume goes on."""
+    run = tmp_path / "run"
+    argv = [sys.executable, "-m", "cvampose", "train", "cvae", str(tiny["store"]), "--out", str(run), "--preset",
+            "smoke", "--epochs", "100000", "--patience", "100000", "--early-stop", "100000", "--loader-workers", "2",
+            "--threads", "1", "--quiet"]
+    err_file = tmp_path / "stderr.txt"
+    with open(err_file, "w") as err_out:  # a file, not a pipe: nothing blocks on a full pipe meanwhile
+        proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=err_out, start_new_session=True,
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+        try:
+            with within(240):
+                while not (run / "cvae" / "state.safetensors").exists() and proc.poll() is None:
+                    time.sleep(0.05)
+                assert proc.poll() is None, err_file.read_text()
+                os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C does: every process of the group gets it
+                proc.wait()
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+    err = err_file.read_text()
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert proc.returncode == 130, err
+    assert lines == ["cvampose train: interrupted"], err
+    with pytest.raises(ProcessLookupError):  # the loader workers went with it
+        for _ in range(100):
+            os.killpg(proc.pid, 0)
+            time.sleep(0.05)
+    assert not (run / "cvae" / "summary.json").exists() and not (run / "latents").exists()  # not finished
+    resumed = subprocess.run([*argv[:argv.index("--epochs") + 1], "2", "--loader-workers", "2", "--threads", "1",
+                              "--quiet", "--resume"], capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0, resumed.stderr
+    assert (run / "cvae" / "summary.json").exists() and (run / "latents" / "train.safetensors").exists()
+
+
+def test_loader_workers_train_the_same_network_as_the_main_process(tiny, tmp_path):
+    """`train cvae --loader-workers 2` (workers started by forkserver, the store sent by its path) gives the
+    CVAE that the batches cut in the main process give, to the bit."""
+    import safetensors.numpy
+
+    models = []
+    for workers in ("0", "2"):
+        run = tmp_path / f"run{workers}"
+        assert main(["train", "cvae", str(tiny["store"]), "--out", str(run), "--preset", "smoke", "--epochs", "2",
+                     "--loader-workers", workers, "--threads", "1", "--quiet"]) == 0
+        models.append(safetensors.numpy.load_file(str(run / "cvae" / "model.safetensors")))
+    assert models[0].keys() == models[1].keys()
+    for key in models[0]:
+        assert np.array_equal(models[0][key], models[1][key]), key

@@ -130,3 +130,33 @@ def test_encode_and_reconstruct_shapes():
     assert mu.shape == (3, 8) and mu.dtype == np.float32
     rec = pred.reconstruct(crops, [0, 1, 0])
     assert rec.shape == (3, 16, 16, 3) and rec.dtype == np.uint8
+
+
+def test_an_image_with_many_detections_goes_through_the_networks_a_chunk_at_a_time(monkeypatch):
+    """Memory bounded by the chunk (issue 22, class 7): the encoder never sees more than PREDICT_CHUNK crops
+    at once, and the poses are the ones a single batch gives, in input order, skipped boxes included."""
+    import cvampose.predict as predict_module
+
+    torch.manual_seed(0)
+    heads = PoseHeads(HeadsConfig(latent_dim=8, num_labels=2, rotation_hidden=(16,), translation_hidden=(8,)))
+    cvae = build_cvae("smoke", 2)
+    pred = Predictor(cvae, heads, HeadCoding(mode="paper"), [1, 5], crop_size=16, border="pad", device="cpu")
+    K = np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1]])
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
+    dets = [{"obj_id": [1, 5][i % 2], "bbox": [float(rng.integers(0, 100)), float(rng.integers(0, 60)), 20.0, 25.0],
+             "score": 0.5} for i in range(23)]
+    dets[7]["bbox"] = [500.0, 500.0, 10.0, 10.0]  # outside the image: skipped with a warning
+    with pytest.warns(UserWarning, match="detection 7"):
+        whole = pred.predict(rgb, dets, K)
+    sizes: list[int] = []
+    encode = cvae.encode
+    monkeypatch.setattr(cvae, "encode", lambda x, y: (sizes.append(len(x)), encode(x, y))[1])
+    monkeypatch.setattr(predict_module, "PREDICT_CHUNK", 5)
+    with pytest.warns(UserWarning, match="detection 7"):
+        chunked = pred.predict(rgb, dets, K)
+    assert max(sizes) <= 5 and sum(sizes) == 22
+    assert len(chunked) == len(whole) == 22
+    for a, b in zip(whole, chunked):
+        assert np.allclose(a["R"], b["R"], atol=1e-5) and np.allclose(a["t"], b["t"], atol=1e-3)
+        assert np.array_equal(a["bbox"], b["bbox"])

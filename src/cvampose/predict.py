@@ -3,7 +3,8 @@
 Per detection: square crop of side max(w, h) around the box (the run's crop size and border mode), the CVAE
 encoder's mean code ``mu`` (no sampling), the heads' rotation (6D → R), projected centre (c_x, c_y) px and
 distance T_z mm, then ``T_x = (c_x − p_x) T_z / f_x``, ``T_y = (c_y − p_y) T_z / f_y`` (pinhole).
-All detections of one image go through the networks as one batch under ``torch.inference_mode()``.
+The detections of one image go through the networks in batches of up to :data:`PREDICT_CHUNK` under
+``torch.inference_mode()``, so memory stays bounded however many boxes an image has.
 ``method="lut"`` replaces the heads by the AAE-style lookup table of :mod:`cvampose.baselines.lut`.
 ``backend="onnx"`` runs encoder + heads as the ONNX graph of :mod:`cvampose.export` under ONNX Runtime
 (CPU) instead of PyTorch, with the same cropping and decoding.
@@ -32,6 +33,10 @@ from cvampose.export import OnnxPoseSession, ensure_export
 from cvampose.models.heads import heads_poses
 from cvampose.run import read_run, run_config_value
 from cvampose.train.checkpoint import load_cvae, load_trained_heads
+
+# Detections of one image that go through the networks together: an image with 100,000 boxes is cropped and
+# encoded a chunk at a time (~3 MB of 64 px crops), not all at once. Real images have far fewer.
+PREDICT_CHUNK = 256
 
 __all__ = ["Predictor", "run_config_value", "pinhole_translation"]
 
@@ -206,10 +211,18 @@ class Predictor:
         K = check_intrinsics(K, None, "K")
         if isinstance(detections, (str, bytes, dict)) or not isinstance(detections, Iterable):
             raise CvamInputError(None, "detections", f"expected a list of dicts, got {type(detections).__name__}")
+        parsed = [_parse_detection(i, det) for i, det in enumerate(detections)]  # every detection checked first
+        out: list[dict] = []
+        for c0 in range(0, len(parsed), PREDICT_CHUNK):  # memory bounded by the chunk, not the detections
+            out.extend(self._predict_chunk(rgb, parsed[c0:c0 + PREDICT_CHUNK], c0, K, hypotheses))
+        return out
+
+    def _predict_chunk(self, rgb: np.ndarray, parsed: list[tuple[int, np.ndarray, float]], first: int,
+                       K: np.ndarray, hypotheses: int) -> list[dict]:
+        """:meth:`predict` on detections ``first, first + 1, ...`` (parsed): crops, codes and poses."""
         kept: list[dict] = []
         crops, labels = [], []
-        for i, det in enumerate(detections):
-            obj, box, score = _parse_detection(i, det)
+        for i, (obj, box, score) in enumerate(parsed, start=first):
             if obj not in self.label_of:
                 warnings.warn(f"detection {i}: obj_id {obj} is not one of the run's objects {self.objects}; skipped")
                 continue

@@ -40,13 +40,26 @@ def portable(exc: BaseException) -> BaseException:
     return RuntimeError(f"{type(exc).__module__}.{type(exc).__qualname__} in a worker process: {first}")
 
 
+def leave_interrupts_to_parent(_worker_id: int | None = None) -> None:
+    """In a worker process (a pool's, or a DataLoader's as its ``worker_init_fn``): ignore SIGINT. Ctrl-C
+    reaches the whole process group; the parent alone answers it (stopping its workers, exit 130), where a
+    worker would print a KeyboardInterrupt traceback of its own."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def honour_interrupts() -> None:
+    """In the command's own process: SIGINT raises KeyboardInterrupt even where it was ignored at start-up
+    (a shell without job control starts ``cmd &`` with SIGINT ignored, and Python then leaves it so): an
+    interrupt sent to a command stops it, exit 130, wherever it was started from."""
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 def _safe_init(initializer: Callable | None, initargs: tuple) -> None:
     """Pool initializer that never raises: the error is kept and raised by the worker's first task."""
     global _INIT_ERROR
     _INIT_ERROR = None
-    # Ctrl-C reaches the whole process group: the parent alone answers it (terminating the pool, exit 130);
-    # a worker idle in the pool's queue would otherwise print a KeyboardInterrupt traceback of its own
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    leave_interrupts_to_parent()
     if initializer is None:
         return
     try:

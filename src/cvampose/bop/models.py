@@ -9,14 +9,18 @@ toolkit's ``inout.load_ply``, MeshLab and trimesh read.
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+from tqdm import tqdm
 
 from cvampose import fileio
 from cvampose.bop.records import ObjectInfo, ObjectModel
 from cvampose.errors import CvamInputError
+
+_PAIR_BLOCK_BYTES = 64 << 20  # float64 pair distances per block of the diameter's all-pairs pass
 
 PathLike = str | os.PathLike
 
@@ -28,7 +32,7 @@ def load_model(path: PathLike, obj_id: int) -> ObjectModel:
 
     Textured models get per-vertex colours sampled from the texture; untextured, uncoloured ones None.
     """
-    import trimesh
+    import trimesh  # local: trimesh is slow to import; only reading a mesh file needs it
 
     path = Path(path)
     if not path.is_file():
@@ -105,19 +109,44 @@ def save_model_ply(path: PathLike, model: ObjectModel) -> None:
     fileio.write_bytes(path, data)
 
 
-def max_pairwise_distance(points: np.ndarray) -> float:
-    """The exact maximum distance between two of ``points`` (N,3); O(N^2) in chunks, so pass hull vertices."""
+def max_pairwise_distance(points: np.ndarray, progress: bool | None = None) -> float:
+    """The maximum distance between two of ``points`` (N,3), exact to float64 rounding; pass hull vertices.
+
+    A lower bound from two farthest-point sweeps first; a point whose distance to the centroid plus the
+    largest such distance stays under it can be in no longer pair and is dropped (for an elongated shape,
+    nearly all). The rest are compared all against all as |a|² + |b|² − 2a·b in blocks of bounded memory
+    (a matrix product per block), the best pair of each block recomputed as |a − b|². A round object keeps
+    every hull vertex: 160k of them take about a minute, shown by a progress bar (``progress``: None, on a
+    terminal with more than 20,000 of them)."""
     p = np.asarray(points, dtype=np.float64)
-    chunk = max(1, int(2_000_000 // max(len(p), 1)))  # about 50 MB of differences at a time
-    best = 0.0
-    for s in range(0, len(p), chunk):
-        d = p[s : s + chunk, None, :] - p[None, s:, :]  # pairs (i, j) with j >= s cover every pair once
-        best = max(best, float(np.max(np.einsum("ijk,ijk->ij", d, d))))
+    if len(p) < 2:
+        return 0.0
+    q = p - p.mean(axis=0)
+    r = np.linalg.norm(q, axis=1)
+    i = int(r.argmax())
+    j = int(np.linalg.norm(q - q[i], axis=1).argmax())
+    k = int(np.linalg.norm(q - q[j], axis=1).argmax())
+    best = max(float(np.sum((q[i] - q[j]) ** 2)), float(np.sum((q[j] - q[k]) ** 2)))
+    q = q[r + r.max() >= np.sqrt(best) * (1.0 - 1e-9)]  # the rest cannot reach the bound with any partner
+    sq = np.einsum("ij,ij->i", q, q)
+    rows = max(1, _PAIR_BLOCK_BYTES // (8 * len(q)))
+    starts = range(0, len(q), rows)
+    if progress is None:
+        progress = len(q) > 20_000 and sys.stderr.isatty()
+    for s in tqdm(starts, desc=f"diameter of {len(q):,} hull vertices", unit="block", disable=not progress,
+                  leave=False, file=sys.stderr):
+        block = q[s:s + rows] @ q[s:].T  # pairs (i, j >= s) cover every pair once
+        block *= -2.0
+        block += sq[s:s + rows, None]
+        block += sq[None, s:]
+        a_, b_ = np.unravel_index(int(block.argmax()), block.shape)
+        best = max(best, float(np.sum((q[s + a_] - q[s + b_]) ** 2)))
     return float(np.sqrt(best))
 
 
 def model_diameter(vertices: np.ndarray) -> float:
     """Max distance between two vertices (mm), exact: the farthest pair lies on the convex hull."""
+    # local: SciPy is slow to import; only a new model's diameter needs it
     from scipy.spatial import ConvexHull, QhullError
 
     v = np.unique(np.asarray(vertices, dtype=np.float64), axis=0)

@@ -15,15 +15,18 @@ from __future__ import annotations
 import contextlib
 import datetime as _dt
 import errno
+import hashlib
 import os
 import shutil
+import zipfile
 from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
 
+from cvampose.checks import ROTATION_TOL
 from cvampose.errors import CvamInputError
-from cvampose.fileio import atomic_path, read_json, write_json
+from cvampose.fileio import atomic_path, read_json, write_error, write_json
 
 FORMAT_VERSION = 1
 
@@ -65,8 +68,6 @@ def is_complete(split_dir: str | os.PathLike) -> bool:
 def manifest_fingerprints(store_root: str | os.PathLike) -> dict[str, str]:
     """``{split: SHA-1 of its manifest.json}`` of each finished split of a store. A rebuilt split (other
     crops, even with the same counts) has another one: its manifest records when and from what it was made."""
-    import hashlib
-
     out = {}
     for split in ("train", "val", "test"):
         path = Path(store_root) / split / MANIFEST
@@ -119,8 +120,6 @@ def _check_context(manifest: dict, size: int, path: Path) -> tuple[float, int, i
 def load_meta(meta_path: Path, n: int | None = None, columns: Any = None) -> dict[str, np.ndarray]:
     """``meta.npz`` as a dict of arrays, every column of :data:`META_COLUMNS` (or ``columns``) present with
     its dtype kind and trailing shape (and ``n`` rows if given); anything else is a CvamInputError."""
-    import zipfile
-
     if not meta_path.is_file():
         raise CvamInputError(meta_path, None, "missing file of a finished store")
     names = list(columns if columns is not None else META_COLUMNS)
@@ -145,8 +144,6 @@ def load_meta(meta_path: Path, n: int | None = None, columns: Any = None) -> dic
 def check_meta_geometry(meta: dict[str, np.ndarray], meta_path: Path) -> None:
     """Rows with a GT instance (``gt_idx >= 0``) have a finite t in front of the camera and an R that is a
     rotation (the targets the heads and the LUT learn from)."""
-    from cvampose.checks import ROTATION_TOL
-
     def refuse(column: str, rows: np.ndarray, problem: str) -> None:
         if len(rows):
             raise CvamInputError(meta_path, column, f"row {int(rows[0])}: {problem}")
@@ -221,6 +218,14 @@ class CropStore:
             raise CvamInputError(path, None, f"shape {arr.shape} {arr.dtype}, expected {expected} uint8")
         return arr
 
+    def __getstate__(self) -> dict:
+        """Pickled as its folder (a DataLoader worker started by forkserver gets it so): the worker opens its
+        own memmaps instead of receiving a copy of every crop."""
+        return {"path": str(self.path)}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["path"])
+
     @property
     def has_targets(self) -> bool:
         """True for train/val stores (clean reconstruction targets present)."""
@@ -237,7 +242,7 @@ class CropStore:
 def store_lock(store_root: str | os.PathLike) -> Iterator[None]:
     """Hold an exclusive lock on ``STORE/.lock`` while writing a store: a second writer of the same store
     gets a CvamInputError at once instead of racing on the same temporary files."""
-    import fcntl
+    import fcntl  # local: POSIX only; the store stays readable where fcntl is missing
 
     root = Path(store_root)
     root.mkdir(parents=True, exist_ok=True)
@@ -333,8 +338,6 @@ def preallocate_npy(path: Path, shape: tuple[int, ...], final: Path | None = Non
     kills the process with SIGBUS (no message, no cleanup). Allocating up front (``posix_fallocate``, or a
     free-space check where the file system cannot) turns a shortage into one CvamInputError naming ``final``
     (the file being made), before any work, and removes the partial file."""
-    from cvampose.fileio import write_error
-
     final = final or path
     try:
         path.parent.mkdir(parents=True, exist_ok=True)

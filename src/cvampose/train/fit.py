@@ -26,12 +26,13 @@ from typing import Any, Callable, Iterable
 import numpy as np
 import torch
 from torch import nn
+from tqdm.auto import tqdm
 
 from cvampose.checks import check_finite_tensors
 from cvampose.errors import CvamInputError, TrainingDiverged
 from cvampose.fileio import write_json, write_text
-from cvampose.train.checkpoint import load_tensors, save_module, save_tensors
-from cvampose.train.distributed import DistContext, all_reduce_sums, broadcast_buffers
+from cvampose.train.checkpoint import load_module_weights, load_tensors, save_module, save_tensors
+from cvampose.train.distributed import DistContext, all_reduce_sums, barrier, broadcast_buffers
 
 LossFn = Callable[[nn.Module, Any], dict[str, torch.Tensor]]
 """``loss_fn(net, batch) -> {"loss": scalar tensor, other scalar terms...}`` (batch already on device)."""
@@ -200,6 +201,7 @@ class _Logger:
         self.tb_rows = 0
         if enabled and tensorboard:
             try:
+                # local: TensorBoard is slow to import and optional; it loads only for a run that logs to it
                 from torch.utils.tensorboard import SummaryWriter
 
                 self.tb = SummaryWriter(log_dir=str(out_dir / "tb"))
@@ -335,8 +337,6 @@ def _resume_from(state_path: Path, model: nn.Module, optimizer, scheduler, confi
 
 def _one_epoch(loop: _Loop, epoch: int) -> dict[str, float]:
     """Train and validate one epoch; its metrics row (train_*, val_*, lr, seconds, crops_per_s)."""
-    from tqdm.auto import tqdm
-
     config, dist = loop.config, loop.dist
     seed_everything(config.seed, epoch, dist.rank)
     if config.schedule == "cosine":
@@ -346,10 +346,12 @@ def _one_epoch(loop: _Loop, epoch: int) -> dict[str, float]:
     loop.model.train()
     bar = (tqdm(total=loop.train_size, desc=f"{loop.desc} {epoch}/{config.max_epochs}", unit="crop", leave=False)
            if loop.bar else None)
-    tr_sums, tr_n = _run_batches(loop.net, loop.train_batches(epoch), loop.train_loss, loop.device, train=True,
-                                 optimizer=loop.optimizer, bf16=config.bf16, bar=bar, grad_clip=config.grad_clip)
-    if bar is not None:
-        bar.close()
+    try:
+        tr_sums, tr_n = _run_batches(loop.net, loop.train_batches(epoch), loop.train_loss, loop.device, train=True,
+                                     optimizer=loop.optimizer, bf16=config.bf16, bar=bar, grad_clip=config.grad_clip)
+    finally:  # an interrupt's one line then starts on a line of its own, not after the bar
+        if bar is not None:
+            bar.close()
     train_seconds = time.perf_counter() - t0
     broadcast_buffers(dist, loop.model)
     loop.model.eval()
@@ -388,8 +390,6 @@ def _say_epoch(row: dict[str, float], progress: _Progress, ebar, show_line: bool
         ebar.set_postfix(val=f"{row['val_loss']:.4g}", best=f"{progress.best_val:.4g}", lr=f"{row['lr']:.1e}",
                          refresh=False)
     elif show_line:
-        from tqdm.auto import tqdm
-
         terms = " ".join(f"{k}={v:.4g}" for k, v in row.items() if k.endswith("loss"))
         tqdm.write(f"{desc} epoch {int(row['epoch'])}: {terms} lr={row['lr']:.2g} ({row['seconds']:.1f} s)")
 
@@ -428,8 +428,6 @@ def fit(
     full-batch heads, whose epochs take milliseconds. ``epoch_bar`` shows one bar over epochs instead of
     a bar per epoch plus a line per epoch.
     """
-    from tqdm.auto import tqdm
-
     dist = dist or DistContext()
     out_dir, main = Path(out_dir), dist.is_main
     optimizer, scheduler = _optimizer_and_scheduler(model, parameters, config)
@@ -479,13 +477,9 @@ def fit(
 def _finish(model: nn.Module, out_dir: Path, dist: DistContext, st: _Progress) -> FitResult:
     """Load the best weights into ``model`` (every rank reads the file rank 0 wrote) and sum up."""
     if dist.enabled:
-        from cvampose.train.distributed import barrier
-
         barrier(dist)
     best_file = out_dir / "model.safetensors"
     if best_file.is_file():
-        from cvampose.train.checkpoint import load_module_weights
-
         load_module_weights(best_file, model)
     return FitResult(epochs=len(st.history), best_epoch=st.best_epoch, best_val=st.best_val,
                      stop_reason=st.stop_reason or "max_epochs", history=st.history)
