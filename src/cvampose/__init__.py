@@ -8,8 +8,8 @@ __all__ = ["__version__", "Predictor"]
 
 
 def __getattr__(name: str):
-    # Lazy so that `import cvampose` (and `cvampose --help`) does not pay for torch.
     if name == "Predictor":
+        # lazy, so that `import cvampose` (and `cvampose --help`) does not pay for torch
         from cvampose.predict import Predictor
 
         return Predictor

@@ -9,10 +9,11 @@ records live in the demo's ``stages.json``, so whatever the demo finished is not
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from cvampose.demo import DATASET_NAME, METRIC_KEYS, DemoSettings, demo_stages
+from cvampose.demo import DATASET_NAME, METRIC_KEYS, DemoSettings, demo_stages, read_size_record
+from cvampose.demo_sizes import QUICK
 from cvampose.fileio import read_json, write_json, write_text
 from cvampose.pipeline import Stage, StageRunner
 
@@ -117,9 +118,6 @@ def ablation_table(name: str, evals: dict[str, dict]) -> str:
 def _demo_size_settings(demo_dir: Path) -> DemoSettings:
     """The demo settings of the size the demo folder holds (``demo_size.json``; 1x for a new folder), so
     that the ablation reuses that demo's dataset and store rather than asking for another size's."""
-    from cvampose.demo import read_size_record
-    from cvampose.demo_sizes import QUICK
-
     record = read_size_record(demo_dir)
     return DemoSettings.for_size(record["size"]) if record and record["size"] != QUICK else DemoSettings()
 
@@ -129,8 +127,6 @@ def run_ablation(name: str, demo_dir: str | Path, epochs: int | None = None, qui
     """Run (or resume) ablation ``name``; write ``DEMO/ablations/NAME.md`` and ``.json``; return the numbers.
     ``threads`` / ``device`` go to the stages that compute with torch, as the demo's ``--threads`` / ``--device``
     (the demo's own stages are reused where the demo ran with the same ones)."""
-    from dataclasses import replace
-
     demo_dir = Path(demo_dir)
     settings = replace(DemoSettings.quick() if quick else _demo_size_settings(demo_dir), threads=threads,
                        device=device)

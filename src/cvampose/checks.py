@@ -9,12 +9,14 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import re
 from pathlib import Path
 from typing import Any, Iterable
 
 import numpy as np
 
 from cvampose.errors import CvamInputError
+from cvampose.fileio import read_json
 
 PathLike = str | os.PathLike
 
@@ -168,7 +170,6 @@ def run_inputs(run_dir: PathLike | None, with_export: bool = True) -> list[Path]
     with contextlib.suppress(OSError):
         out += [d for d in run.iterdir() if d.is_dir() and d.name not in RUN_OUTPUT_FOLDERS + ("export",)
                 and ((d / "config.json").is_file() or (d / "model.safetensors").is_file())]
-    from cvampose.fileio import read_json
 
     try:
         store = read_json(run / "config.json").get("store")
@@ -183,7 +184,6 @@ def store_inputs(store_dir: PathLike | None) -> list[Path]:
     """A crop store folder and the dataset folders its split manifests name (``source.dataset``)."""
     if store_dir is None:
         return []
-    from cvampose.fileio import read_json
 
     store = Path(store_dir)
     out = [store]
@@ -209,7 +209,7 @@ def check_input_file(path: PathLike, flag: str | None, what: str = "file") -> Pa
 
 def check_finite_tensors(tensors: dict, path: PathLike) -> None:
     """Refuse a checkpoint or latent file holding NaN or infinite floating-point values (names the tensor)."""
-    import torch
+    import torch  # local: torch, for checkpoint files only (the CLI's checks run without it)
 
     for name, t in tensors.items():
         if isinstance(t, torch.Tensor) and t.is_floating_point() and not bool(torch.isfinite(t).all()):
@@ -242,8 +242,6 @@ def integer(value: Any, flag: str, *, low: int | None = None, allow_none: bool =
 def heads_name(value: Any, flag: str = "--heads") -> str:
     """The name of a heads folder inside a run (``--heads NAME`` of the writer and of every reader): a plain
     folder name, not one of the run's own folders; else a CvamInputError naming ``flag``."""
-    import re
-
     if not isinstance(value, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", value) \
             or value in ("cvae", "latents", "export", "results", "eval", "report"):
         raise CvamInputError(None, flag, "must be a plain folder name other than cvae, latents, export, results, "

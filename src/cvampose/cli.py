@@ -18,7 +18,9 @@ import logging
 import sys
 
 from cvampose.errors import CvamInputError, TrainingDiverged
+from cvampose.threads import prefer_passive_wait
 from cvampose.version import __version__
+from cvampose.workers import honour_interrupts
 
 # Order is the order of the pipeline, as shown by `cvampose --help`.
 COMMANDS = (
@@ -96,9 +98,8 @@ def _show_log_messages() -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script; returns the process exit code."""
-    from cvampose.threads import prefer_passive_wait
-
     prefer_passive_wait()  # before anything loads torch's OpenMP runtime
+    honour_interrupts()  # Ctrl-C or kill -INT stops the command even when it was started as `cmd &` by a script
     args = _shared_parser().parse_args(argv)
     _show_log_messages()
     notes = _NoteCollector()

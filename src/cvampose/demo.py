@@ -13,9 +13,12 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
+from cvampose import demo_sizes
+from cvampose.demo_sizes import QUICK, SIZE_NAMES, SIZES, size_named, size_of_train_images
 from cvampose.errors import CvamInputError
 from cvampose.fileio import read_json, write_json
-from cvampose.pipeline import Stage, StageRunner
+from cvampose.pipeline import Stage, StageFailed, StageRunner
+from cvampose.recipes import load_recipe
 
 DATASET_NAME = "synlmo"  # the folder name, hence the DATASET part of the BOP results file names
 METRIC_KEYS = ("AR", "AR_VSD", "AR_MSSD", "AR_MSPD")
@@ -50,15 +53,11 @@ class DemoSettings:
     @classmethod
     def for_size(cls, name: str) -> "DemoSettings":
         """The demo of a size of the ladder (``1x`` ... ``16x``, :mod:`cvampose.demo_sizes`) or ``quick``."""
-        from cvampose.demo_sizes import QUICK, size_named
-
         return cls.quick() if name == QUICK else cls(train_images=size_named(name).train_images)
 
     def size_name(self) -> str | None:
         """The ladder's name of these settings (``quick`` for the tiny version), None for other workloads
         (e.g. ``benchmarks/accuracy_budget.py``'s 0.5x)."""
-        from cvampose.demo_sizes import QUICK, size_of_train_images
-
         if self == replace(DemoSettings.quick(), threads=self.threads, device=self.device):
             return QUICK
         size = size_of_train_images(self.train_images)
@@ -67,14 +66,10 @@ class DemoSettings:
 
     def cvae_epochs(self) -> int:
         """The CVAE epoch cap of the recipe."""
-        from cvampose.recipes import load_recipe
-
         return load_recipe(self.recipe).resolved("train_cvae").resolved_epochs()
 
     def pose_weight(self) -> float:
         """The pose-aware loss weight of the recipe."""
-        from cvampose.recipes import load_recipe
-
         return load_recipe(self.recipe).resolved("train_cvae").pose_weight
 
 
@@ -183,8 +178,6 @@ def read_size_record(out: str | Path) -> dict | None:
     """What ``OUT/demo_size.json`` records (the size, and the calibration and predictions it was chosen
     on), or, for a folder of an older demo without one, its size read from the synth stage of
     ``OUT/stages.json``; None for a new folder. A record naming no known size is a CvamInputError."""
-    from cvampose.demo_sizes import QUICK, SIZE_NAMES, size_of_train_images
-
     out = Path(out)
     path = out / SIZE_RECORD
     if path.is_file():
@@ -232,9 +225,6 @@ def format_calibration(cal: Mapping[str, Any]) -> str:
 
 def format_ladder(ladder_minutes: Mapping[str, float], recipe: str = "cpu", chosen: str | None = None) -> str:
     """One line per size: name, training images, CVAE crop-steps, predicted minutes."""
-    from cvampose.demo_sizes import SIZES
-    from cvampose.recipes import load_recipe
-
     epochs = load_recipe(recipe).resolved("train_cvae").resolved_epochs()
     lines = []
     for s in SIZES:
@@ -254,8 +244,6 @@ def plan_size(out: str | Path, size: str | None = None, minutes: float = DEFAULT
     ``calibrate`` (default: only when choosing by ``minutes``) measures the machine first
     (:func:`cvampose.demo_sizes.calibrate`), unless a ``calibration`` is given; with one, the predicted
     minutes of every size are printed (``say``) and recorded. Returns the record."""
-    from cvampose import demo_sizes
-
     out = Path(out)
     requested = demo_sizes.QUICK if quick else (demo_sizes.size_named(size).name if size is not None else None)
     record = read_size_record(out)
@@ -301,8 +289,6 @@ def plan_size(out: str | Path, size: str | None = None, minutes: float = DEFAULT
 def main_demo(out: str | Path, quick: bool, threads: int | None = None, device: str | None = None,
               size: str | None = None, minutes: float = DEFAULT_MINUTES, calibrate: bool = False) -> int:
     """CLI body of ``cvampose demo``."""
-    from cvampose.pipeline import StageFailed
-
     record = plan_size(out, size, minutes, quick=quick, calibrate=calibrate or None, threads=threads, device=device)
     settings = replace(DemoSettings.for_size(record["size"]), threads=threads, device=device)
     try:

@@ -26,7 +26,7 @@ def add_device_argument(parser: argparse.ArgumentParser | Any, help: str = DEVIC
 def resolve_device(spec: Any = None, flag: str = "--device"):
     """The :class:`torch.device` of ``spec`` (a string, a ``torch.device`` or None), checked against this
     machine; a CvamInputError naming ``flag`` for anything that is not cpu, cuda or cuda:N that exists."""
-    import torch
+    import torch  # local: every command's parser imports this module (--device), torch only resolves it
 
     if spec is None:
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")

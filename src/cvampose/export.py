@@ -229,7 +229,7 @@ def export_onnx(run_dir: str | Path, out_path: str | Path, heads: str = "heads",
 
 def _ort():
     try:
-        import onnxruntime
+        import onnxruntime  # local: optional (cvampose[onnx]), loaded only for the ONNX backend
     except ImportError:
         raise CvamInputError(None, "--backend", "onnx needs ONNX Runtime: pip install 'cvampose[onnx]'") from None
     return onnxruntime
@@ -372,6 +372,7 @@ def parity_check(run_dir: str | Path, onnx_path: str | Path, heads: str = "heads
     """Largest absolute difference between the ONNX graph (ONNX Runtime) and PyTorch on ``device`` on ``n``
     random crops, labels and box features, over all three outputs; None when ONNX Runtime is not installed."""
     try:
+        # local: ONNX Runtime is optional (cvampose[onnx]); without it there is nothing to check against
         import onnxruntime  # noqa: F401
     except ImportError:
         return None

@@ -7,8 +7,11 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import functools
+import inspect
 import json
 import os
+import shutil
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -32,8 +35,6 @@ def write_error(path: str | os.PathLike, exc: BaseException) -> CvamInputError:
     else:
         reason = getattr(exc, "strerror", None) or (str(exc).splitlines() or [type(exc).__name__])[0]
         with contextlib.suppress(OSError):
-            import shutil
-
             if shutil.disk_usage(_existing_folder(Path(path))).free < 1 << 20:
                 reason += " (the disk is full)"
     return CvamInputError(path, None, f"cannot write it: {reason}")
@@ -150,7 +151,7 @@ def folder_lock(folder: str | os.PathLike, busy: str, shared: bool = False) -> I
     """Hold a lock on ``FOLDER/.lock`` (made if needed): exclusive for the one writer, ``shared`` for readers
     that must not see the folder rewritten under them. Taken at once or refused: a CvamInputError naming the
     folder with ``busy`` as its problem (no waiting). Released when the block ends (or the process dies)."""
-    import fcntl
+    import fcntl  # local: POSIX only; fileio stays importable where fcntl is missing
 
     root = Path(folder)
     made = not root.exists()
@@ -197,9 +198,6 @@ def holds_run_lock(command: str, run_arg: str, store_arg: str | None = None):
     """Decorator: the function (``train_cvae``, ``train_heads``) holds :func:`run_lock` on its argument
     ``run_arg`` while it runs (rank 0 only under torchrun) and, with ``store_arg``, a shared lock on that
     crop store, so that ``preprocess`` cannot rebuild the store while the training reads it."""
-    import functools
-    import inspect
-
     def decorate(fn):
         sig = inspect.signature(fn)
 

@@ -29,7 +29,7 @@ def cpu_flags(cpuinfo: str | Path = "/proc/cpuinfo") -> set[str]:
 def native_bf16(device: str = "cpu", flags: set[str] | None = None) -> bool:
     """True where bf16 arithmetic is native: a CUDA GPU that supports it, or a CPU with AMX/AVX512_BF16."""
     if device == "cuda":
-        import torch
+        import torch  # local: for a CUDA device only; train.config, read on --help, imports this module
 
         return bool(torch.cuda.is_available() and torch.cuda.is_bf16_supported())
     flags = cpu_flags() if flags is None else flags

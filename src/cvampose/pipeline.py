@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+from cvampose import cli
 from cvampose.errors import CvamInputError
 from cvampose.fileio import read_json, write_json
 
@@ -47,8 +48,6 @@ class StageRunner:
 
     def run(self, stage: Stage, index: int, total: int) -> float:
         """Run ``stage`` unless finished; return its wall time (the recorded one when skipped)."""
-        from cvampose import cli
-
         if self.is_done(stage):
             seconds = float(self.state["stages"][stage.name]["seconds"])
             self.log(f"[{index}/{total}] {stage.name}: done already ({seconds:.0f} s), skipped")

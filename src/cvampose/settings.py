@@ -23,6 +23,8 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Mapping
 
+import yaml
+
 from cvampose.errors import CvamInputError
 
 NONE_WORDS = ("none", "null")
@@ -181,8 +183,6 @@ def _check_nesting(obj: Any, path: Path) -> None:
 
 
 def _read_yaml(path: Path) -> Any:
-    import yaml  # local: PyYAML loads only when a settings file is read or written, not for --help
-
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
@@ -201,8 +201,6 @@ def _read_yaml(path: Path) -> Any:
 def _check_yaml_events(text: str, path: Path) -> None:
     """Walk the YAML event stream (PyYAML's parser is not recursive): refuse nesting deeper than
     :data:`MAX_NESTING` and anchors/aliases (a settings file needs neither), before anything is built."""
-    import yaml  # local: PyYAML loads only when a settings file is read or written, not for --help
-
     depth = 0
     for event in yaml.parse(text, Loader=yaml.SafeLoader):
         if isinstance(event, (yaml.MappingStartEvent, yaml.SequenceStartEvent)):
@@ -231,8 +229,6 @@ def settings_dict(settings: Any) -> dict[str, Any]:
 
 def dump_settings(values: Mapping[str, Any], header: str = "") -> str:
     """YAML text of a settings mapping (readable back by ``--config``), with an optional comment line."""
-    import yaml  # local: PyYAML loads only when a settings file is read or written, not for --help
-
     text = yaml.safe_dump(json.loads(json.dumps(values)), sort_keys=False, default_flow_style=False)
     return (f"# {header}\n" if header else "") + text
 

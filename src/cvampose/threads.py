@@ -69,13 +69,13 @@ def configure_threads(threads: int | None = None, *, torch_threads: bool = True,
     prefer_passive_wait()
     n = int(threads) if threads is not None else default_threads()
     if torch_threads or "torch" in sys.modules:
-        import torch
+        import torch  # local: only commands that compute with torch load it (the CLI parser imports this module)
 
         torch.set_num_threads(n)
         n = torch.get_num_threads()
     if opencv:
         try:
-            import cv2
+            import cv2  # local: OpenCV is slow to import; only commands that use it set its threads
         except ImportError:  # pragma: no cover - a dependency
             pass
         else:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from cvampose.bop import files, layout
+from cvampose.bop import files, layout, models
 from cvampose.bop.conventions import DatasetConventions, SplitFolder, conventions_for, name_from_root
 from cvampose.bop.records import (
     Camera,
@@ -214,13 +214,11 @@ class BopDataset:
 
     def load_model(self, obj_id: int, eval: bool = False) -> ObjectModel:
         """The 3D model of ``obj_id`` (mm) from ``models/`` or ``models_eval/``, loaded once and cached."""
-        from cvampose.bop.models import load_model
-
         key = (int(obj_id), bool(eval))
         if key not in self._models:
             if obj_id not in self.models_info:
                 raise CvamInputError(self.models_info_path, f'["{obj_id}"]', "unknown obj_id")
-            self._models[key] = load_model(self.model_path(obj_id, eval), obj_id)
+            self._models[key] = models.load_model(self.model_path(obj_id, eval), obj_id)
         return self._models[key]
 
     def test_targets(self, filename: str = layout.TEST_TARGETS_BOP19) -> list[TestTarget]:

@@ -20,7 +20,7 @@ _WRITE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif")
 
 
 def _imread(path: PathLike, flags: int) -> np.ndarray:
-    import cv2
+    import cv2  # local: OpenCV is slow to import; it loads on the first image read
 
     path = Path(path)
     if not path.is_file():
@@ -56,7 +56,7 @@ def check_image_size(rgb: np.ndarray, width: int, height: int, path: PathLike) -
 
 
 def _imwrite(path: PathLike, img: np.ndarray, params: list[int] | None = None) -> None:
-    import cv2
+    import cv2  # local: OpenCV is slow to import; it loads on the first image write
 
     path = Path(path)
     if path.suffix.lower() not in _WRITE_SUFFIXES:
@@ -68,7 +68,7 @@ def _imwrite(path: PathLike, img: np.ndarray, params: list[int] | None = None) -
 
 def read_rgb(path: PathLike) -> np.ndarray:
     """An RGB uint8 (H,W,3) image from a jpg/png/tif (grey images, ITODD's, are expanded to three channels)."""
-    import cv2
+    import cv2  # local: OpenCV is slow to import; it loads on the first image read
 
     img = _imread(path, cv2.IMREAD_COLOR)
     return np.ascontiguousarray(img[:, :, ::-1])
@@ -76,7 +76,7 @@ def read_rgb(path: PathLike) -> np.ndarray:
 
 def write_rgb(path: PathLike, rgb: np.ndarray, jpeg_quality: int = 95) -> None:
     """Write an RGB uint8 (H,W,3) image as jpg or png, chosen by the suffix of ``path``."""
-    import cv2
+    import cv2  # local: OpenCV is slow to import; it loads on the first image write
 
     rgb = np.asarray(rgb)
     if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
@@ -88,7 +88,7 @@ def write_rgb(path: PathLike, rgb: np.ndarray, jpeg_quality: int = 95) -> None:
 def read_depth(path: PathLike, depth_scale: float) -> np.ndarray:
     """Depth in mm, float32 (H,W): the 16-bit PNG (or TIFF, 16-bit or float) value times ``depth_scale``
     (0 stays 0 = no data)."""
-    import cv2
+    import cv2  # local: OpenCV is slow to import; it loads on the first image read
 
     img = _imread(path, cv2.IMREAD_UNCHANGED)
     if img.ndim != 2 or img.dtype not in (np.uint16, np.uint8, np.float32):
@@ -113,7 +113,7 @@ def write_depth(path: PathLike, depth_mm: np.ndarray, depth_scale: float) -> Non
 
 def read_mask(path: PathLike) -> np.ndarray:
     """A mask PNG (0 = outside, anything else = inside) as bool (H,W)."""
-    import cv2
+    import cv2  # local: OpenCV is slow to import; it loads on the first image read
 
     img = _imread(path, cv2.IMREAD_UNCHANGED)
     if img.ndim == 3:

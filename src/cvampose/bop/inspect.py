@@ -16,9 +16,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from cvampose.bop import layout
 from cvampose.bop.dataset import BopDataset
+from cvampose.bop.detections import read_detections
+from cvampose.bop.images import check_image_size, read_rgb
 from cvampose.bop.symmetries import symmetry_kind
 from cvampose.errors import CvamInputError
 
@@ -88,8 +91,6 @@ def inspect_dataset(
                          f"obj_id {foreign[0]} is not an object of {ds.name} ({len(foreign)} such objects)")
     scenes = ds.scene_ids
     if progress:
-        from tqdm import tqdm
-
         scenes = tqdm(scenes, desc=f"inspect {split}", unit="scene", leave=False)
     for scene_id in scenes:
         _inspect_scene(ds, split, scene_id, problems, tally, rgb_sample)
@@ -239,8 +240,6 @@ def _tally_gt_info(ds: BopDataset, split: str, scene_id: int, gt: dict | None, i
 
 def _check_rgb(ds: BopDataset, problems: _Problems, scene_id: int, im_id: int) -> None:
     """The rgb file exists, decodes completely and has the camera's size."""
-    from cvampose.bop.images import check_image_size, read_rgb
-
     path = ds.find_image(scene_id, im_id)
     if path is None:
         f = ds.split_folder
@@ -321,8 +320,6 @@ def _inspect_targets(ds: BopDataset, problems: _Problems, images: set, gt_count:
 
 def _inspect_detections(ds: BopDataset, problems: _Problems, images: set,
                         detections: PathLike | list[PathLike] | None, is_test: bool) -> dict:
-    from cvampose.bop.detections import read_detections
-
     explicit = detections is not None
     if detections is None:
         paths = default_detection_files(ds.root)

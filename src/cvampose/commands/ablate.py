@@ -5,13 +5,13 @@ from __future__ import annotations
 import argparse
 import sys
 
+from cvampose.devices import add_device_argument, resolve_device
+from cvampose.threads import add_threads_argument
+
 NAMES = ("label-embedding", "alpha", "latent-dim", "pose-weight")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from cvampose.devices import add_device_argument
-    from cvampose.threads import add_threads_argument
-
     p = sub.add_parser(
         "ablate",
         help="run one of the paper's ablations (label embedding, alpha, latent size) on the demo data",
@@ -34,9 +34,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # local: numpy and the demo's stages load when the command runs, not when the CLI builds its parser
     from cvampose.ablate import ablation_table, run_ablation
     from cvampose.checks import check_output_dir, integer
-    from cvampose.devices import resolve_device
     from cvampose.pipeline import StageFailed
 
     check_output_dir(args.demo_dir, "--demo-dir")

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import argparse
 
+from cvampose.demo_sizes import SIZE_NAMES, size_named, sizes_table
+from cvampose.devices import add_device_argument, resolve_device
+from cvampose.errors import CvamInputError
+from cvampose.recipes import load_recipe
+from cvampose.threads import add_threads_argument
+
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from cvampose.demo_sizes import SIZE_NAMES, sizes_table
-    from cvampose.devices import add_device_argument
-    from cvampose.recipes import load_recipe
-    from cvampose.threads import add_threads_argument
-
     epochs = load_recipe("cpu").resolved("train_cvae").resolved_epochs()
     p = sub.add_parser(
         "demo",
@@ -47,11 +48,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # local: numpy and the demo's stages load when the command runs, not when the CLI builds its parser
     from cvampose.checks import check_output_dir, finite_number, integer
     from cvampose.demo import main_demo
-    from cvampose.demo_sizes import size_named
-    from cvampose.devices import resolve_device
-    from cvampose.errors import CvamInputError
 
     check_output_dir(args.out, "--out")
     integer(args.threads, "--threads", low=1, allow_none=True)

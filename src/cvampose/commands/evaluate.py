@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
+
+from cvampose.bop.conventions import DATASETS, name_from_root
+from cvampose.errors import CvamInputError
+from cvampose.threads import add_threads_argument, available_cores, configure_threads
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from cvampose.threads import add_threads_argument
-
     p = sub.add_parser(
         "evaluate",
         help="BOP19 evaluation of a results CSV: AR_VSD, AR_MSSD, AR_MSPD, AR per object",
@@ -71,9 +74,8 @@ def dataset_and_split(dataset_root: str, results: str, dataset_name: str | None,
     """The dataset name and split to evaluate ``results`` on: ``dataset_name``, else the CSV name's dataset
     part, else the folder's name; ``split``, else the name's split part, else ``test``. A CSV whose dataset part
     contradicts ``dataset_name`` or a folder named like a known BOP dataset is a CvamInputError."""
-    from cvampose.bop.conventions import DATASETS, name_from_root
+    # local: numpy, not when the CLI builds its parser
     from cvampose.bop.results import check_results_name_matches, results_name_parts
-    from cvampose.errors import CvamInputError
 
     parts = results_name_parts(results)
     folder = name_from_root(dataset_root)
@@ -111,17 +113,14 @@ def scores_bop19(result: dict, estimates) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
+    # local: numpy and the BOP readers load when the command runs, not when the CLI builds its parser
     from cvampose import fileio
     from cvampose.bop.dataset import BopDataset
     from cvampose.bop.detections import read_detections
     from cvampose.bop.files import read_test_targets
     from cvampose.bop.results import read_results_csv
     from cvampose.checks import check_input_file, check_output_dir, check_output_file
-    from cvampose.errors import CvamInputError
     from cvampose.eval.bop19 import evaluate_bop19, format_table, validate_estimates
-    from cvampose.threads import available_cores, configure_threads
 
     if args.workers is not None and args.workers < 1:
         raise CvamInputError(None, "--workers", f"must be at least 1, got {args.workers}")

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
+
+from cvampose.devices import add_device_argument, resolve_device
+from cvampose.threads import add_threads_argument, configure_threads
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from cvampose.devices import add_device_argument
-    from cvampose.threads import add_threads_argument
-
     p = sub.add_parser(
         "export",
         help="export the encoder + the three heads as one ONNX graph (FILE.onnx + FILE.json)",
@@ -36,12 +37,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
+    # local: torch and numpy load when the command runs, not when the CLI builds its parser
     from cvampose.checks import heads_name
-    from cvampose.devices import resolve_device
     from cvampose.export import export_onnx, parity_check
-    from cvampose.threads import configure_threads
 
     heads_name(args.heads)
     device = resolve_device(args.device if args.device is not None else "cpu")

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+
+from cvampose.version import __version__
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -19,11 +22,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def collect() -> dict:
     """What `cvampose info` reports, as a dict."""
-    import os
-
-    import torch
-
-    from cvampose.version import __version__
+    import torch  # local: `cvampose info` itself needs torch, the parser that lists the commands does not
 
     cuda = torch.cuda.is_available()
     return {

@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import json
+import sys
+
+from cvampose.errors import CvamInputError
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -40,11 +44,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import json
-    import sys
-
+    # local: numpy and the BOP readers load when the command runs, not when the CLI builds its parser
     from cvampose.bop.inspect import format_summary, inspect_dataset
-    from cvampose.errors import CvamInputError
 
     report = inspect_dataset(
         args.dataset,

@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import argparse
+import sys
+import warnings
 from pathlib import Path
+
+from cvampose.devices import add_device_argument, resolve_device
+from cvampose.errors import CvamInputError
+from cvampose.threads import add_threads_argument, configure_threads
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from cvampose.devices import add_device_argument
-    from cvampose.threads import add_threads_argument
-
     p = sub.add_parser(
         "predict",
         help="estimate poses for a BOP split from 2D detections (BOP19 results CSV)",
@@ -63,7 +66,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def output_path(out: str, method: str, dataset_name: str, split: str) -> Path:
     """Where the CSV goes: ``OUT`` itself, or ``OUT/METHOD_DATASET-SPLIT.csv`` if OUT is a folder or ends with /
     (``split`` is the name's SPLIT part: ``test`` for T-LESS' test_primesense, as the BOP toolkit reads it)."""
-    from cvampose.bop.results import results_filename
+    from cvampose.bop.results import results_filename  # local: numpy, not when the CLI builds its parser
 
     if out.endswith(("/", "\\")) or Path(out).is_dir():
         return Path(out) / results_filename(method, dataset_name, split)
@@ -71,17 +74,14 @@ def output_path(out: str, method: str, dataset_name: str, split: str) -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
-    import sys
-    import warnings
-
+    # local: torch and numpy load when the command runs, not when the CLI builds its parser
     from cvampose.bop.dataset import BopDataset
     from cvampose.bop.detections import read_detections, require_detections
     from cvampose.bop.results import write_results_csv
     from cvampose.checks import check_output_file, finite_number, run_inputs
-    from cvampose.devices import resolve_device
-    from cvampose.errors import CvamInputError
+    from cvampose.eval.paper import first_confident_detections
+    from cvampose.hypotheses import hypotheses_path, write_hypotheses
     from cvampose.predict import Predictor
-    from cvampose.threads import configure_threads
 
     resolve_device(args.device)  # refused before any work
     configure_threads(args.threads)
@@ -91,8 +91,6 @@ def run(args: argparse.Namespace) -> int:
     onnx = [args.onnx, Path(args.onnx).with_suffix(".json")] if args.onnx else []
     check_output_file(out, "--out", inputs=(args.dataset, args.detections, *onnx, *run_inputs(args.run)))
     if args.hypotheses:
-        from cvampose.hypotheses import hypotheses_path
-
         check_output_file(hypotheses_path(out), "--hypotheses",
                           inputs=(args.dataset, args.detections, *onnx, *run_inputs(args.run)))
     det_path = Path(args.detections)
@@ -100,8 +98,6 @@ def run(args: argparse.Namespace) -> int:
         raise CvamInputError(det_path, None, "detection file not found")
     detections = read_detections(det_path, known_obj_ids=dataset.obj_ids)
     if args.protocol == "paper":
-        from cvampose.eval.paper import first_confident_detections
-
         detections = [detections[i] for i in sorted(first_confident_detections(detections, dataset.test_targets()).values())]
     require_detections(detections, det_path, dataset.images(),
                        what="scoring > 0.9 for a target (--protocol paper)" if args.protocol == "paper" else "")
@@ -122,8 +118,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"cvampose predict: warning: ... {len(caught) - 20} more skipped detections", file=sys.stderr)
     write_results_csv(out, estimates)
     if args.hypotheses:
-        from cvampose.hypotheses import hypotheses_path, write_hypotheses
-
         write_hypotheses(hypotheses_path(out), estimates, hypotheses)
     n_img = len({(e.scene_id, e.im_id) for e in estimates})
     mean_t = sum({(e.scene_id, e.im_id): e.time for e in estimates}.values()) / max(n_img, 1)

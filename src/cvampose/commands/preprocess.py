@@ -5,7 +5,10 @@ from __future__ import annotations
 import argparse
 import json
 
+from cvampose.data.config import PreprocessConfig
+from cvampose.errors import CvamInputError
 from cvampose.settings_cli import add_stage_arguments, print_config, stage_settings
+from cvampose.threads import add_threads_argument, configure_threads
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -29,9 +32,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         ),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    from cvampose.data.config import PreprocessConfig
-    from cvampose.threads import add_threads_argument
-
     p.add_argument("dataset", metavar="DATASET", nargs="?",
                    help="BOP dataset folder (with camera.json, models/, SPLIT/)")
     p.add_argument("--split", default="train_pbr", help="split folder to crop (default: train_pbr)")
@@ -49,8 +49,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def _parse_objects(text: str | None) -> list[int] | None:
-    from cvampose.errors import CvamInputError
-
     if text is None or text.strip() == "":
         return None
     try:
@@ -64,9 +62,8 @@ def _parse_objects(text: str | None) -> list[int] | None:
 
 def run(args: argparse.Namespace) -> int:
     """Crop the split (train/val from GT, or test from --detections), or print the settings."""
+    # local: numpy, not when the CLI builds its parser
     from cvampose.checks import check_input_file, check_output_dir, integer
-    from cvampose.data.config import PreprocessConfig
-    from cvampose.errors import CvamInputError
 
     config = stage_settings(args, PreprocessConfig, "preprocess")
     if args.print_config:
@@ -79,8 +76,8 @@ def run(args: argparse.Namespace) -> int:
     check_output_dir(args.out, "--out", inputs=(args.dataset,))
     if args.detections is not None:
         check_input_file(args.detections, "--detections", "detection file")
+    # local: numpy, not when the CLI builds its parser
     from cvampose.data.preprocess import preprocess_gt, preprocess_test
-    from cvampose.threads import configure_threads
 
     configure_threads(args.threads, torch_threads=False)
     objects = _parse_objects(args.objects)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from cvampose.recipes import DEFAULT_RECIPE, load_recipe, recipe_names, show_recipe
+
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     """Register ``recipes`` and ``recipes show NAME``."""
@@ -25,8 +27,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """List the recipes (default marked) or print one."""
-    from cvampose.recipes import DEFAULT_RECIPE, load_recipe, recipe_names, show_recipe
-
     if args.action == "show":
         print(show_recipe(args.name), end="")
         return 0

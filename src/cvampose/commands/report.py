@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import argparse
 
+from cvampose.threads import add_threads_argument, configure_threads
+
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from cvampose.threads import add_threads_argument
-
     p = sub.add_parser(
         "report",
         help="write RUN/report/report.md with tables and figures (CVAM-Pose vs LUT)",
@@ -36,8 +36,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # local: numpy and the report's readers load when the command runs, not when the CLI builds its parser
     from cvampose.eval.report import build_report
-    from cvampose.threads import configure_threads
 
     configure_threads(args.threads)
     md = build_report(args.run, dataset=args.dataset, out_dir=args.out, split=args.split,

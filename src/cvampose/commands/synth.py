@@ -5,11 +5,13 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
+
+from cvampose.errors import CvamInputError
+from cvampose.threads import add_threads_argument, available_cores, configure_threads
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from cvampose.threads import add_threads_argument
-
     p = sub.add_parser(
         "synth",
         help="generate the embedded synthetic BOP dataset (8 objects, occlusion, clutter, symmetries)",
@@ -46,13 +48,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
+    # local: numpy and the generator load when the command runs, not when the CLI builds its parser
     from cvampose.checks import check_output_dir, check_output_file
-    from cvampose.errors import CvamInputError
     from cvampose.synth.generate import SynthConfig, generate_dataset
     from cvampose.synth.preview import contact_sheet
-    from cvampose.threads import available_cores, configure_threads
 
     for name in ("train_images", "test_images"):
         v = getattr(args, name)

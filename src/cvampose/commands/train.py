@@ -12,7 +12,12 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from cvampose.devices import add_device_argument, resolve_device
+from cvampose.errors import CvamInputError
+from cvampose.recipes import load_recipe
 from cvampose.settings_cli import add_stage_arguments, print_config, stage_settings
+from cvampose.threads import add_threads_argument, configure_threads
+from cvampose.train.config import CvaeTrainSettings, HeadsTrainSettings, check_resume
 
 _CVAE_EXAMPLE = """Example: cvampose train cvae demo_out/store --out demo_out/run --epochs 30
 As published (GPU): cvampose train cvae STORE --out RUN --recipe paper --device cuda --bf16
@@ -29,10 +34,6 @@ _HEADS_EXAMPLE = ("Example: cvampose train heads demo_out/run   (the default rec
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     """Register ``train cvae`` and ``train heads``."""
-    from cvampose.devices import add_device_argument
-    from cvampose.threads import add_threads_argument
-    from cvampose.train.config import CvaeTrainSettings, HeadsTrainSettings
-
     p = sub.add_parser(
         "train",
         help="train the CVAE (train cvae) and then the pose heads (train heads)",
@@ -91,8 +92,7 @@ def _saved_run(args: argparse.Namespace) -> dict | None:
     """With ``--resume --out RUN`` and RUN/config.json there: the run's record (store, ``train``, ...)."""
     if not (args.resume and args.out and (Path(args.out) / "config.json").is_file()):
         return None
-    from cvampose.errors import CvamInputError
-    from cvampose.fileio import read_json
+    from cvampose.fileio import read_json  # local: numpy, not when the CLI builds its parser
 
     saved = read_json(Path(args.out) / "config.json")
     if not isinstance(saved.get("train", {}), dict):
@@ -102,22 +102,16 @@ def _saved_run(args: argparse.Namespace) -> dict | None:
 
 def resolve_cvae(args: argparse.Namespace):
     """The CvaeTrainSettings of a parsed ``train cvae`` command (a resumed run's saved ones under its flags)."""
-    from cvampose.train.config import CvaeTrainSettings
-
     saved = _saved_run(args)
     return stage_settings(args, CvaeTrainSettings, "train_cvae", base=saved.get("train") if saved else None)
 
 
 def resolve_heads(args: argparse.Namespace):
     """The HeadsTrainSettings of a parsed ``train heads`` command."""
-    from cvampose.train.config import HeadsTrainSettings
-
     return stage_settings(args, HeadsTrainSettings, "train_heads")
 
 
 def _required(value, flag: str, what: str):
-    from cvampose.errors import CvamInputError
-
     if not value:
         raise CvamInputError(None, flag, f"is required ({what})")
     return value
@@ -139,11 +133,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run_cvae(args: argparse.Namespace, settings) -> int:
-    from cvampose.checks import check_output_dir, integer
-    from cvampose.devices import resolve_device
-    from cvampose.recipes import load_recipe
-    from cvampose.threads import configure_threads
-    from cvampose.train.config import check_resume
+    from cvampose.checks import check_output_dir, integer  # local: numpy, not when the CLI builds its parser
 
     out = _required(args.out, "--out", "the run folder to write")
     saved = _saved_run(args)
@@ -158,6 +148,7 @@ def _run_cvae(args: argparse.Namespace, settings) -> int:
     resolve_device(args.device)  # refused before any work
     # a resumed run keeps its thread count (another count sums in another order), unless --threads says
     threads = configure_threads(args.threads if args.threads is not None else recorded.get("threads"))
+    # local: torch loads when the command runs (not when the CLI builds its parser), after the checks
     from cvampose.train.cvae import train_cvae
 
     summary = train_cvae(settings, store, out, resume=args.resume, device=args.device, threads=threads,
@@ -171,9 +162,7 @@ def _run_cvae(args: argparse.Namespace, settings) -> int:
 
 
 def _run_heads(args: argparse.Namespace, settings) -> int:
-    from cvampose.checks import check_output_dir, heads_name
-    from cvampose.devices import resolve_device
-    from cvampose.threads import configure_threads
+    from cvampose.checks import check_output_dir, heads_name  # local: numpy, not when the CLI builds its parser
 
     run_dir = _required(args.run, "RUN", "the run folder written by `cvampose train cvae`")
     settings.validate()
@@ -181,6 +170,7 @@ def _run_heads(args: argparse.Namespace, settings) -> int:
     check_output_dir(Path(run_dir) / name, "--heads")
     resolve_device(args.device)
     threads = configure_threads(args.threads)
+    # local: torch loads when the command runs (not when the CLI builds its parser), after the checks
     from cvampose.train.heads import train_heads
 
     summary = train_heads(settings, run_dir, name, device=args.device, threads=threads, progress=not args.quiet)

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
+
+from cvampose.errors import CvamInputError
+from cvampose.threads import add_threads_argument, configure_threads
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from cvampose.threads import add_threads_argument
-
     p = sub.add_parser(
         "vis",
         help="draw a results CSV's poses over the test images: PNGs + index.html",
@@ -42,14 +44,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
+    # local: numpy and the renderer load when the command runs, not when the CLI builds its parser
     from cvampose.bop.dataset import BopDataset
     from cvampose.bop.results import read_results_csv
     from cvampose.checks import check_output_dir
-    from cvampose.errors import CvamInputError
     from cvampose.eval.vis import write_vis
-    from cvampose.threads import configure_threads
+    from cvampose.hypotheses import read_hypotheses
 
     configure_threads(args.threads, torch_threads=False)
     if args.image is not None and args.scene is None:
@@ -65,8 +65,6 @@ def run(args: argparse.Namespace) -> int:
     check_output_dir(args.out, "--out", inputs=(args.dataset, csv, *([hyp_path] if hyp_path else [])))
     dataset = BopDataset(args.dataset, split=args.split)
     estimates = read_results_csv(csv)
-    from cvampose.hypotheses import read_hypotheses
-
     hypotheses = read_hypotheses(hyp_path) if hyp_path is not None else None
     res = write_vis(dataset, estimates, args.out, n=args.n, scene=args.scene, image=args.image,
                     csv_name=csv.name, progress=not args.quiet, hypotheses=hypotheses)

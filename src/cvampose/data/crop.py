@@ -102,7 +102,7 @@ def crop_and_resize(
     """Cut the square around ``bbox_xywh`` out of ``image`` (H,W,C or H,W uint8) and resize it to
     ``(size, size, C)`` uint8. ``border``: ``pad`` (zeros outside the image) or ``clip`` (see module doc).
     Raises :class:`CropError` for a degenerate box."""
-    import cv2
+    import cv2  # local: OpenCV is slow to import; it loads on the first crop
 
     if border not in BORDER_MODES:
         raise ValueError(f"border must be one of {BORDER_MODES}, got {border!r}")
@@ -137,7 +137,7 @@ def crop_and_resize(
 
 
 def _cv2_flag(interpolation: str, side: int, size: int) -> int:
-    import cv2
+    import cv2  # local: OpenCV is slow to import; it loads on the first crop
 
     if interpolation == "auto":
         interpolation = "area" if side > 2 * size else "cubic"

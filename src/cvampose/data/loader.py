@@ -22,7 +22,10 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 import torch
 
+from cvampose.data.jitter import clamp_to_context, cut_windows
 from cvampose.data.store import CropStore
+from cvampose.errors import CvamInputError
+from cvampose.workers import leave_interrupts_to_parent, start_method
 
 Augment = Callable[[torch.Tensor, torch.Generator], torch.Tensor]
 
@@ -40,8 +43,6 @@ class CropDataset(torch.utils.data.Dataset):
         self.augment = augment
         self.jitter = jitter if jitter is not None and jitter.enabled else None
         if self.jitter is not None and self.store.context <= 1.0:
-            from cvampose.errors import CvamInputError
-
             raise CvamInputError(self.store.path / "manifest.json", "context",
                                  "box jitter needs context crops: preprocess the training split with --context 1.5")
         self.seed = int(seed)
@@ -119,8 +120,6 @@ class CropDataset(torch.utils.data.Dataset):
     def _cut(self, image: torch.Tensor, target: torch.Tensor | None, bbox: torch.Tensor):
         """The network's input (and a context-sized target) cut from context crops: the store box's own
         square, or with a jitter a randomly moved and scaled one; returns (image, target, window boxes)."""
-        from cvampose.data.jitter import clamp_to_context, cut_windows
-
         st = self.store
         store_box = bbox.double().numpy()
         if self.jitter is None:
@@ -177,4 +176,6 @@ def make_loader(
         num_workers=num_workers,
         pin_memory=pin_memory,
         persistent_workers=num_workers > 0,
+        worker_init_fn=leave_interrupts_to_parent if num_workers > 0 else None,
+        multiprocessing_context=start_method() if num_workers > 0 else None,  # no fork of a process running torch
     )

@@ -21,13 +21,20 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
-from cvampose.bop.images import read_rgb
+from cvampose.bop.dataset import BopDataset
+from cvampose.bop.detections import read_detections
+from cvampose.bop.images import check_image_size, read_rgb
 from cvampose.data.config import PreprocessConfig
-from cvampose.data.crop import CropError, check_box, crop_and_resize
-from cvampose.data.store import StoreWriter, clear_split, empty_meta, open_slots, read_manifest, store_lock
+from cvampose.data.crop import CropError, check_box, context_box, context_size, crop_and_resize
+from cvampose.data.store import CropStore, StoreWriter, clear_split, empty_meta, open_slots, read_manifest, store_lock
 from cvampose.errors import CvamInputError
 from cvampose.fileio import write_json
+from cvampose.render.object_view import render_target_view
+from cvampose.render.raycast import RenderModel
+from cvampose.version import __version__
+from cvampose.workers import WorkerPool
 
 TRAIN, VAL, TEST = "train", "val", "test"
 log = logging.getLogger(__name__)
@@ -93,9 +100,6 @@ def _preprocess_gt(
     ``split`` and ``dataset_name`` resolve as in :class:`~cvampose.bop.dataset.BopDataset` (grey images become
     three channels; K per image from ``scene_camera.json``).
     """
-    from cvampose.bop.dataset import BopDataset
-    from cvampose.version import __version__
-
     config = config or PreprocessConfig()
     config.validate()
     dataset = BopDataset(dataset_root, split=split, dataset_name=dataset_name)
@@ -141,10 +145,6 @@ def _preprocess_test(
     """Crop, for every target of ``test_targets_bop19.json``, that object's best detections (up to
     ``inst_count``, score >= score_min) into ``OUT/test``; targets without one are misses
     (``misses.json``). Returns the manifest."""
-    from cvampose.bop.dataset import BopDataset
-    from cvampose.bop.detections import read_detections
-    from cvampose.version import __version__
-
     config = config or PreprocessConfig()
     config.validate()
     dataset = BopDataset(dataset_root, split=split, dataset_name=dataset_name)
@@ -196,8 +196,6 @@ def _preprocess_test(
 
 def _train_objects(store_root: Path) -> list[int] | None:
     """The objects of a finished train split in the same store (the label space the test crops must use)."""
-    from cvampose.data.store import CropStore
-
     if not (store_root / TRAIN / "manifest.json").is_file():
         return None
     return list(CropStore(store_root / TRAIN).objects)
@@ -439,7 +437,7 @@ def _init_worker(dataset_root: str, split: str, name: str, slot_paths: dict, con
                  with_targets: bool) -> None:
     """Per-process state: the store memmaps (r+), crop settings and a lazy RenderModel cache."""
     try:
-        import cv2
+        import cv2  # local: OpenCV is slow to import; only a cropping process sets its threads
 
         cv2.setNumThreads(1)
     except ImportError:  # pragma: no cover
@@ -457,9 +455,6 @@ def _init_worker(dataset_root: str, split: str, name: str, slot_paths: dict, con
 def _render_model(obj_id: int):
     models = _W["models"]
     if obj_id not in models:
-        from cvampose.bop.dataset import BopDataset
-        from cvampose.render.raycast import RenderModel
-
         if _W["dataset"] is None:
             _W["dataset"] = BopDataset(_W["root"], split=_W["split"], dataset_name=_W["name"])
         models[obj_id] = RenderModel(_W["dataset"].load_model(obj_id))
@@ -475,8 +470,6 @@ def _work(task) -> tuple[list[tuple[str, int, str | None]], tuple[int, int] | No
     try:
         rgb = read_rgb(rgb_path)
         if _W.get("camera_wh") is not None:
-            from cvampose.bop.images import check_image_size
-
             check_image_size(rgb, *_W["camera_wh"], rgb_path)
     except Exception as exc:  # unreadable, missing or mis-sized image: an error unless --skip-broken
         if not cfg.get("skip_broken"):
@@ -486,8 +479,6 @@ def _work(task) -> tuple[list[tuple[str, int, str | None]], tuple[int, int] | No
     for s, slot, bbox, obj_id, pose in items:
         context = _split_context(cfg, s)
         if context > 1.0:
-            from cvampose.data.crop import context_box, context_size
-
             box, side = context_box(bbox, context), context_size(cfg["size"], context)
         else:
             box, side = bbox, cfg["size"]
@@ -515,8 +506,6 @@ def _render_target(obj_id: int, pose: tuple, bbox: np.ndarray, cfg: dict) -> np.
     onto the optical axis; ``camera`` the centred view at R_m2c, which two crops that look the same can see
     up to ~29° apart with the Linemod camera; ``crop`` the object alone, pixel-aligned with the input crop.
     """
-    from cvampose.render.object_view import render_target_view
-
     R, t, K = pose
     return render_target_view(_render_model(obj_id), cfg.get("target_view", "allocentric"), R, t, K, bbox,
                               cfg["size"], supersample=int(cfg["target_supersample"]))
@@ -525,13 +514,6 @@ def _render_target(obj_id: int, pose: tuple, bbox: np.ndarray, cfg: dict) -> np.
 def _execute(plan: _Plan, dataset, out: Path, config: PreprocessConfig, workers: int | None, progress: bool,
              with_targets: bool) -> dict[str, tuple]:
     """Preallocate each split, run the tasks (Pool over images), return (rows, keep, failed, writer)."""
-    from tqdm import tqdm
-
-    if with_targets:  # import once here so forked workers inherit it (not once per worker)
-        import cvampose.bop.models  # noqa: F401
-        import cvampose.render.object_view  # noqa: F401
-    import cvampose.bop.images  # noqa: F401
-
     writers = {s: StoreWriter(out / s, len(plan.rows[s]["obj_id"]), config.size, with_targets,
                               *_stored_sizes(config, s)) for s in plan.splits}
     slot_paths = {}
@@ -565,8 +547,6 @@ def _execute(plan: _Plan, dataset, out: Path, config: PreprocessConfig, workers:
             consume(map(_work, plan.tasks))
             _W.clear()
         else:
-            from cvampose.workers import WorkerPool
-
             chunk = max(1, min(8, len(plan.tasks) // (n_workers * 8)))
             with WorkerPool(n_workers, _init_worker, init_args) as pool:  # the first error stops every worker
                 consume(pool.imap(_work, plan.tasks, chunksize=chunk, ordered=False))
@@ -584,8 +564,6 @@ def _split_context(config: PreprocessConfig | dict, split: str) -> float:
 def _stored_sizes(config: PreprocessConfig, split: str) -> tuple[int, int]:
     """(input side, target side) in px of a split's stored crops: context crops for a ``train`` split with
     ``context`` > 1, and pixel-aligned (``crop``) targets over the same squares."""
-    from cvampose.data.crop import context_size
-
     side = context_size(config.size, _split_context(config, split))
     return side, side if config.target_view == "crop" else int(config.size)
 

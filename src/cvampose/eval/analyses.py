@@ -19,6 +19,11 @@ import math
 from typing import Any, Sequence
 
 import numpy as np
+from tqdm import tqdm
+
+from cvampose.bop.symmetries import symmetry_transforms
+from cvampose.eval.matching import assign_unthresholded, valid_gt_mask
+from cvampose.eval.pose_error import mspd
 
 __all__ = [
     "VISIB_BINS",
@@ -68,12 +73,6 @@ def per_target_records(dataset: Any, estimates: Sequence[Any], progress: bool = 
     Targets: ``dataset.test_targets()``; valid GTs as the toolkit (the inst_count most visible instances);
     per (scene, image, object) the top inst_count estimates by score, greedily attached by lowest MSPD.
     """
-    from tqdm import tqdm
-
-    from cvampose.bop.symmetries import symmetry_transforms
-    from cvampose.eval.matching import assign_unthresholded, valid_gt_mask
-    from cvampose.eval.pose_error import mspd
-
     by_key: dict[tuple[int, int, int], list[int]] = {}
     for i, e in enumerate(estimates):
         by_key.setdefault((int(e.scene_id), int(e.im_id), int(e.obj_id)), []).append(i)

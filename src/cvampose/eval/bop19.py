@@ -40,6 +40,7 @@ from cvampose.eval import pose_error as pe
 from cvampose.eval.context import ErrorContext, project_centre
 from cvampose.eval.matching import assign_unthresholded, greedy_match, valid_gt_mask
 from cvampose.eval.paper import evaluate_paper
+from cvampose.render.raycast import render_depth
 from cvampose.workers import WorkerPool
 
 PROTOCOLS = ("bop", "paper")
@@ -126,8 +127,6 @@ def _image_errors(ctx: ErrorContext, job: _ImageJob) -> dict:
                         continue  # never correct: VSD 1, MSSD/MSPD inf
                     if pe.sphere_projections_overlap(0.5 * diameter, t_e, t_g):
                         if g not in gt_depth_cache:
-                            from cvampose.render.raycast import render_depth
-
                             h, w = depth_test.shape
                             gt_depth_cache[g] = render_depth(ctx.render_model(group.obj_id), R_g, t_g, K, w, h)
                         vsd[i, j] = pe.vsd(

@@ -14,6 +14,7 @@ import numpy as np
 
 from cvampose.bop.symmetries import symmetry_transforms
 from cvampose.errors import CvamInputError
+from cvampose.render.raycast import RenderModel
 
 __all__ = ["ErrorContext", "project_centre"]
 
@@ -47,9 +48,6 @@ class ErrorContext:
     def render_model(self, obj_id: int):
         """The ray-casting model of an eval model (for VSD), built on first use."""
         if obj_id not in self._render_models:
-            # local: Embree (and trimesh) load only when VSD needs a rendering, not for MSSD/MSPD alone
-            from cvampose.render.raycast import RenderModel
-
             self._render_models[obj_id] = RenderModel(self.dataset.load_model(obj_id, eval=True))
         return self._render_models[obj_id]
 

@@ -12,6 +12,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from cvampose.render import render_depth
+
 __all__ = ["silhouette", "outline", "draw_pose_overlay", "annotate_overlay", "EST_COLOR", "GT_COLOR",
            "TAG_COLOR", "HYP_COLOR"]
 
@@ -26,14 +28,12 @@ _PANEL_MIN_WIDTH = 560
 
 def silhouette(model: Any, R: np.ndarray, t: np.ndarray, K: np.ndarray, width: int, height: int) -> np.ndarray:
     """(H, W) bool: where the model (a RenderModel) at pose R, t (mm) covers the image (un-occluded)."""
-    from cvampose.render import render_depth
-
     return render_depth(model, np.asarray(R, np.float64), np.asarray(t, np.float64), K, width, height) > 0
 
 
 def outline(mask: np.ndarray, thickness: int = 2) -> np.ndarray:
     """(H, W) bool: the boundary band of a mask, ``thickness`` px wide, inside the silhouette."""
-    import cv2
+    import cv2  # local: OpenCV is slow to import; it loads when an overlay is drawn
 
     m = np.ascontiguousarray(mask, dtype=np.uint8)
     if not m.any():
@@ -73,7 +73,7 @@ def draw_pose_overlay(
 
 def _text(img: np.ndarray, text: str, org: tuple[int, int], color=TAG_COLOR) -> None:
     """White (or ``color``) text with a 1 px black edge, baseline at ``org`` (x, y)."""
-    import cv2
+    import cv2  # local: OpenCV is slow to import; it loads when an overlay is drawn
 
     cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, _FONT_SCALE, (0, 0, 0), 3, cv2.LINE_AA)
     cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, _FONT_SCALE, color, 1, cv2.LINE_AA)
@@ -101,7 +101,7 @@ def annotate_overlay(
     panel, under a legend that names the colours. The image occupies rows 0..H-1 and columns 0..W-1 of the
     result unchanged apart from the tags; the result is at least :data:`_PANEL_MIN_WIDTH` wide (black).
     """
-    import cv2
+    import cv2  # local: OpenCV is slow to import; it loads when an overlay is drawn
 
     h, w = overlay.shape[:2]
     img = overlay.copy()

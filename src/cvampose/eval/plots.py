@@ -46,10 +46,10 @@ def _quiet(fn):
 
 
 def _plt():
-    import matplotlib
+    import matplotlib  # local: matplotlib is slow to import; it loads when the first figure is drawn
 
     matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # after use("Agg"): pyplot must not pick an interactive backend
 
     return plt
 

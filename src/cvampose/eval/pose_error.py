@@ -17,6 +17,8 @@ from typing import Sequence
 
 import numpy as np
 
+from cvampose.render.raycast import render_depth
+
 # The BOP19 settings (eval_bop19_pose.py): the floating-point values of np.arange, not rounded ones.
 VSD_TAUS: tuple[float, ...] = tuple(float(x) for x in np.arange(0.05, 0.51, 0.05))
 VSD_THRESHOLDS: tuple[float, ...] = tuple(float(x) for x in np.arange(0.05, 0.51, 0.05))
@@ -227,8 +229,6 @@ def vsd(
     ``depth_test`` (H,W float32 mm); pass ``depth_gt`` to reuse a rendering of the GT pose. Without the
     script's sphere shortcut (see :func:`sphere_projections_overlap`).
     """
-    from cvampose.render.raycast import render_depth
-
     R_e, t_e = _as_pose(R_e, t_e)
     R_g, t_g = _as_pose(R_g, t_g)
     h, w = depth_test.shape

@@ -17,8 +17,23 @@ from typing import Any
 
 import numpy as np
 
+from cvampose.bop.dataset import BopDataset
+from cvampose.bop.images import read_rgb, write_rgb
+from cvampose.bop.results import read_results_csv
+from cvampose.checks import check_output_dir
+from cvampose.data.store import CropStore
 from cvampose.errors import CvamInputError
+from cvampose.eval.analyses import (
+    centre_error_by_visibility,
+    mae_tables,
+    mspd_recall_by_visibility,
+    per_target_records,
+    records_from_eval,
+)
+from cvampose.eval.plots import plot_centre_error_boxes, plot_mspd_recall_boxes, plot_reconstruction_grid
+from cvampose.eval.vis import ObjectCache, render_image
 from cvampose.fileio import read_json, write_json, write_text
+from cvampose.render.object_view import render_target_view
 from cvampose.run import store_path
 
 __all__ = ["build_report", "render_store_targets", "METHODS"]
@@ -135,7 +150,6 @@ def build_report(
     out = Path(out_dir) if out_dir is not None else run / "report"
     if dataset is not None and not Path(dataset).is_dir():
         raise CvamInputError(dataset, "DATASET", "no such dataset folder")
-    from cvampose.checks import check_output_dir
 
     check_output_dir(out, "--out", inputs=(dataset,))
     out.mkdir(parents=True, exist_ok=True)
@@ -151,8 +165,6 @@ def build_report(
     ds_root = _dataset_root(run, cfg, dataset)
     ds = None
     if ds_root is not None:
-        from cvampose.bop.dataset import BopDataset
-
         ds = _section(page, f"dataset `{ds_root}`", BopDataset, ds_root, split, dataset_name)
     summary["dataset"] = str(ds_root) if ds_root else None
 
@@ -245,9 +257,6 @@ def _accuracy_section(page: _Page, run: Path, summary: dict) -> dict[str, dict]:
 def _read_records(page: _Page, run: Path, ds_root, ds, evals: dict, summary: dict,
                   progress: bool) -> tuple[dict[str, list[dict]], dict[str, list]]:
     """(per-target records, estimates) per method, from the results CSVs and the evaluations (or the dataset)."""
-    from cvampose.bop.results import read_results_csv
-    from cvampose.eval.analyses import per_target_records, records_from_eval
-
     records: dict[str, list[dict]] = {}
     csvs: dict[str, Path] = {}
     estimates: dict[str, list] = {}
@@ -277,7 +286,6 @@ def _mae_section(page: _Page, records: dict[str, list[dict]], evals: dict, out: 
     if not records:
         page.miss("per-target errors (need the results CSVs in `RUN/results/` and the evaluations or the dataset)")
         return
-    from cvampose.eval.analyses import mae_tables
 
     maes = {m: mae_tables(r) for m, r in records.items()}
     summary["mae"] = maes
@@ -304,9 +312,6 @@ def _mae_section(page: _Page, records: dict[str, list[dict]], evals: dict, out: 
 
 
 def _box_plots(page: _Page, records: dict[str, list[dict]], out: Path, summary: dict) -> None:
-    from cvampose.eval.analyses import centre_error_by_visibility, mspd_recall_by_visibility
-    from cvampose.eval.plots import plot_centre_error_boxes, plot_mspd_recall_boxes
-
     rec = {METHODS[m]: mspd_recall_by_visibility(r) for m, r in records.items()}
     cen = {METHODS[m]: centre_error_by_visibility(r) for m, r in records.items()}
     plot_mspd_recall_boxes(rec, out / "mspd_recall_vs_visibility.png")
@@ -347,9 +352,6 @@ def _spread(idx: np.ndarray, n: int) -> np.ndarray:
 
 def _val_grid(page: _Page, pred: Any, val_dir: Path, out: Path, n: int, summary: dict) -> bool:
     """Input | reconstruction | stored target of ``n`` validation crops; False if there is no val store."""
-    from cvampose.data.store import CropStore
-    from cvampose.eval.plots import plot_reconstruction_grid
-
     if not (val_dir / "manifest.json").is_file():
         return False
     st = CropStore(val_dir)
@@ -379,8 +381,6 @@ def render_store_targets(store: Any, idx: np.ndarray, objects: Any, view: str, s
     """Clean targets (len(idx), size, size, 3) uint8 of crops ``idx`` of a CropStore, rendered at each row's
     GT pose (meta ``R``, ``t``, ``K``, ``bbox``) as ``preprocess --target-view view`` renders them.
     ``objects``: a :class:`cvampose.eval.vis.ObjectCache` of the dataset."""
-    from cvampose.render.object_view import render_target_view
-
     m = store.meta
     return np.stack([render_target_view(objects.render_model(int(m["obj_id"][i])), view, m["R"][i], m["t"][i],
                                         m["K"][i], m["bbox"][i], size, supersample=supersample) for i in idx])
@@ -389,10 +389,6 @@ def render_store_targets(store: Any, idx: np.ndarray, objects: Any, view: str, s
 def _test_grid(page: _Page, pred: Any, store_root: Path, ds: Any, out: Path, n: int, summary: dict) -> bool:
     """Input | reconstruction | clean target rendered as the run's ``--target-view`` of ``n`` test crops with
     a GT pose; False if there is no test store or no crop with GT."""
-    from cvampose.data.store import CropStore
-    from cvampose.eval.plots import plot_reconstruction_grid
-    from cvampose.eval.vis import ObjectCache
-
     test_dir = store_root / "test"
     if not (test_dir / "manifest.json").is_file():
         return False
@@ -417,9 +413,6 @@ def _test_grid(page: _Page, pred: Any, store_root: Path, ds: Any, out: Path, n: 
 
 def _overlays(page: _Page, ds: Any, estimates: dict[str, list], out: Path, n: int, summary: dict) -> None:
     """The ``n`` images with the most estimates, drawn per method by :func:`cvampose.eval.vis.render_image`."""
-    from cvampose.bop.images import read_rgb, write_rgb
-    from cvampose.eval.vis import ObjectCache, render_image
-
     first = estimates.get("cvam") or next(iter(estimates.values()))
     counts: dict[tuple[int, int], int] = {}
     for e in first:

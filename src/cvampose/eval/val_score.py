@@ -18,6 +18,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from cvampose.bop.dataset import BopDataset
+from cvampose.bop.symmetries import symmetry_transforms
 from cvampose.eval import pose_error as pe
 
 _CHUNK = 2_000_000  # (row, symmetry) pairs x vertices per block (~24 MB of float32 xyz)
@@ -38,9 +40,6 @@ class ObjectGeometry:
 def load_geometry(dataset_root: str | Path, obj_ids: list[int]) -> tuple[dict[int, ObjectGeometry], int]:
     """Per object its :class:`ObjectGeometry` from the dataset's ``models_eval/``, and the image width the
     MSPD thresholds scale with."""
-    from cvampose.bop.dataset import BopDataset
-    from cvampose.bop.symmetries import symmetry_transforms
-
     ds = BopDataset(dataset_root, split="train_pbr")
     out = {}
     for obj in obj_ids:

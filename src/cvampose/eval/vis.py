@@ -11,13 +11,21 @@ them, the rotation error (degrees, the smallest over the symmetries) and ‖t_e 
 from __future__ import annotations
 
 import html
+import re
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
+from tqdm import tqdm
 
+from cvampose.bop.images import read_rgb, write_rgb
+from cvampose.bop.symmetries import symmetry_transforms
 from cvampose.errors import CvamInputError
+from cvampose.eval.overlay import annotate_overlay, draw_pose_overlay
+from cvampose.eval.pose_error import mspd, mssd
 from cvampose.fileio import write_text
+from cvampose.hypotheses import estimate_key
+from cvampose.render import RenderModel
 
 __all__ = ["ObjectCache", "pose_errors", "pair_estimates", "select_images", "render_image", "write_vis"]
 
@@ -29,8 +37,6 @@ def pose_errors(est: Any, gt: Any, K: np.ndarray, pts: np.ndarray, syms: tuple[n
     :func:`cvampose.bop.symmetries.symmetry_transforms`. The rotation error is the smallest angle of
     R_e^T R_g R_s over the symmetries s.
     """
-    from cvampose.eval.pose_error import mspd, mssd
-
     R_syms, t_syms = syms
     R_gs = np.einsum("ij,sjk->sik", np.asarray(gt.R_m2c, np.float64), R_syms)
     cos = (np.einsum("ji,sji->s", np.asarray(est.R_m2c, np.float64), R_gs) - 1.0) / 2.0
@@ -52,8 +58,6 @@ class ObjectCache:
         self._syms: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     def render_model(self, obj_id: int) -> Any:
-        from cvampose.render import RenderModel
-
         if obj_id not in self._render:
             self._render[obj_id] = RenderModel(self.dataset.load_model(obj_id))
         return self._render[obj_id]
@@ -64,8 +68,6 @@ class ObjectCache:
         return self._pts[obj_id]
 
     def syms(self, obj_id: int) -> tuple[np.ndarray, np.ndarray]:
-        from cvampose.bop.symmetries import symmetry_transforms
-
         if obj_id not in self._syms:
             if obj_id not in self.dataset.models_info:
                 raise CvamInputError(self.dataset.root / "models" / "models_info.json", str(obj_id),
@@ -128,9 +130,6 @@ def render_image(objects: ObjectCache, rgb: np.ndarray, ann: Any, estimates: Seq
     """The annotated overlay (uint8, image at the top left, panel below) of one image and its pairs; with
     ``hypotheses`` (:func:`cvampose.hypotheses.read_hypotheses`) each drawn estimate's other hypotheses too, and their
     probabilities on its panel line."""
-    from cvampose.eval.overlay import annotate_overlay, draw_pose_overlay
-    from cvampose.hypotheses import estimate_key
-
     K = ann.camera.K
     pairs = pair_estimates(objects, ann, estimates)
     model = objects.render_model
@@ -174,8 +173,6 @@ def _retire_previous_vis(out: Path, prefix: str) -> None:
     ``PREFIX_SCENE_IMAGE.png`` exactly, as only this function writes them), so the folder never shows an index
     or images mixing two runs, not even after a crash (no index then, rather than one that looks complete).
     Other files are left alone."""
-    import re
-
     if not out.is_dir():
         return
     (out / "index.html").unlink(missing_ok=True)
@@ -190,10 +187,6 @@ def write_vis(dataset: Any, estimates: Sequence[Any], out_dir: str | Path, n: in
               prefix: str = "vis", progress: bool = True, hypotheses: dict | None = None) -> dict:
     """Draw the selected images (:func:`select_images`) into ``OUT/PREFIX_SCENE_IMAGE.png`` and write
     ``OUT/index.html``; returns ``{"images": [...], "index": path, "pngs": [...]}``."""
-    from tqdm import tqdm
-
-    from cvampose.bop.images import read_rgb, write_rgb
-
     per = _group_by_image(estimates)
     known = set(dataset.images())
     unknown = sorted(set(per) - known)

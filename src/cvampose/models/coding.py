@@ -29,6 +29,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from cvampose.models.view_ray import to_allocentric, to_camera
+
 MODES = ("normalized", "paper")
 ROTATION_FRAMES = ("allocentric", "camera")
 
@@ -230,7 +232,6 @@ class HeadCoding:
         """GT camera-frame rotations (N,3,3) → the rotation head's targets (float64 numpy)."""
         if self.rotation == "camera":
             return np.asarray(_np(R_m2c))
-        from cvampose.models.view_ray import to_allocentric
 
         return to_allocentric(_np(R_m2c), _np(K), _np(bbox_xywh))
 
@@ -238,7 +239,6 @@ class HeadCoding:
         """The rotation head's output rotations (N,3,3) → camera-frame R_m2c (float64 numpy)."""
         if self.rotation == "camera":
             return np.asarray(_np(R_out))
-        from cvampose.models.view_ray import to_camera
 
         return to_camera(_np(R_out), _np(K), _np(bbox_xywh))
 

@@ -8,6 +8,8 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
+from cvampose.models.rotation import rotation_angle_deg
+
 
 def reconstruction_error(recon: Tensor, target: Tensor, bootstrap: float | None = 0.25) -> Tensor:
     """Per-image (B,) sum of squared errors. With ``bootstrap=f`` the squared errors are summed over
@@ -80,6 +82,4 @@ def symmetric_rotation_l1(R_pred: Tensor, R_gt: Tensor, label: Tensor, syms: Seq
 
 def symmetric_rotation_deg(R_pred: Tensor, R_gt: Tensor, label: Tensor, syms: Sequence[Tensor]) -> Tensor:
     """Per-sample (B,) geodesic angle in degrees to the closest symmetric equivalent R_gt · S."""
-    from cvampose.models.rotation import rotation_angle_deg
-
     return _closest_symmetric(rotation_angle_deg, R_pred, R_gt, label, syms)

@@ -19,7 +19,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from cvampose.data.crop import square_bounds
 from cvampose.errors import CvamInputError
+from cvampose.models.view_ray import to_allocentric
 from cvampose.render.raycast import RenderModel, Shading, render
 
 VIEW_DISTANCE_RADII = 8.0  # default camera distance, in radii of the model's bounding sphere about its origin
@@ -83,7 +85,7 @@ def render_object_view(
     ``size`` with ``interpolation`` "area" (cv2.INTER_AREA, default: least aliasing, see the module
     docstring) or "cubic" (cv2.INTER_CUBIC, the published choice).
     """
-    import cv2
+    import cv2  # local: OpenCV is slow to import; it loads when a view is resized
 
     if int(size) != size or size <= 0:
         raise CvamInputError(None, "size", f"expected a positive integer, got {size!r}")
@@ -130,9 +132,7 @@ def render_crop_view(
     a latent that reconstructs it must encode where the whole object lies in the crop, which the centre and
     distance heads need when the box is a jittered or occluded one.
     """
-    import cv2
-
-    from cvampose.data.crop import square_bounds
+    import cv2  # local: OpenCV is slow to import; it loads when a view is resized
 
     if int(size) != size or size <= 0:
         raise CvamInputError(None, "size", f"expected a positive integer, got {size!r}")
@@ -178,7 +178,5 @@ def render_target_view(
         return render_object_view(model, R, size, supersample=supersample, t_m2c=np.asarray(t_m2c, np.float64),
                                   interpolation="cubic")
     if view == "allocentric":
-        from cvampose.models.view_ray import to_allocentric
-
         R = to_allocentric(R[None], np.asarray(K, np.float64), np.asarray(bbox_xywh, np.float64)[None])[0]
     return render_object_view(model, R, size, supersample=supersample)

@@ -64,6 +64,7 @@ class RenderModel:
     """
 
     def __init__(self, model: ObjectModel, default_color: Sequence[int] = (170, 170, 170)):
+        # local: Embree loads on the first model built, not for MSSD/MSPD, which import this module too
         from embreex import rtcore_scene
         from embreex.mesh_construction import TriangleMesh
 
@@ -144,6 +145,7 @@ def _hull_points(vertices: np.ndarray) -> np.ndarray:
     if len(vertices) <= 64:
         return vertices.copy()
     try:
+        # local: SciPy is slow to import; only a model of over 64 vertices needs it
         from scipy.spatial import ConvexHull
 
         return vertices[ConvexHull(vertices).vertices]

@@ -16,7 +16,7 @@ def _color(rng: np.random.Generator) -> np.ndarray:
 
 def value_noise(rng: np.random.Generator, height: int, width: int) -> np.ndarray:
     """Multi-octave smooth colour noise: random grids summed at low resolution, then upsampled once."""
-    import cv2
+    import cv2  # local: OpenCV is slow to import; it loads in the processes that render
 
     lh, lw = max(height // 4, 2), max(width // 4, 2)
     out = np.zeros((lh, lw, 3), np.float32)
@@ -36,7 +36,7 @@ def value_noise(rng: np.random.Generator, height: int, width: int) -> np.ndarray
 
 def gradient(rng: np.random.Generator, height: int, width: int) -> np.ndarray:
     """A linear or radial gradient between two random colours (drawn at 1/8 resolution, upsampled)."""
-    import cv2
+    import cv2  # local: OpenCV is slow to import; it loads in the processes that render
 
     c0, c1 = _color(rng).astype(np.float32), _color(rng).astype(np.float32)
     lh, lw = max(height // 8, 2), max(width // 8, 2)
@@ -57,7 +57,7 @@ def stripes(rng: np.random.Generator, height: int, width: int) -> np.ndarray:
 
     One row of the profile is drawn, tiled and rotated with ``cv2.warpAffine`` (fast at full size).
     """
-    import cv2
+    import cv2  # local: OpenCV is slow to import; it loads in the processes that render
 
     c0, c1 = _color(rng).astype(np.float32), _color(rng).astype(np.float32)
     a = rng.uniform(0, 180)
@@ -76,7 +76,7 @@ def stripes(rng: np.random.Generator, height: int, width: int) -> np.ndarray:
 
 def polygons(rng: np.random.Generator, height: int, width: int, base: np.ndarray | None = None) -> np.ndarray:
     """Random filled polygons and circles in random colours, over ``base`` or a flat colour."""
-    import cv2
+    import cv2  # local: OpenCV is slow to import; it loads in the processes that render
 
     img = np.empty((height, width, 3), np.uint8)
     img[:] = _color(rng).astype(np.uint8) if base is None else base
@@ -102,7 +102,7 @@ WEIGHTS = {"noise": 0.35, "gradient": 0.2, "stripes": 0.15, "polygons": 0.3}  # 
 def random_background(rng: np.random.Generator, height: int, width: int) -> np.ndarray:
     """One random background (H, W, 3) uint8 RGB: a random kind (``WEIGHTS``), half the time blended with
     a second one (or overlaid with polygons)."""
-    import cv2
+    import cv2  # local: OpenCV is slow to import; it loads in the processes that render
 
     kinds = list(GENERATORS)
     p = np.array([WEIGHTS[k] for k in kinds])

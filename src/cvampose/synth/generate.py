@@ -17,6 +17,7 @@ last, atomically; a rerun skips complete scenes and regenerates the others.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import os
@@ -26,9 +27,33 @@ from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
+from tqdm import tqdm
 
-from cvampose.bop.records import GtPose, ObjectInfo, ObjectModel, SceneCamera
+from cvampose import fileio
+from cvampose.bop import layout
+from cvampose.bop.detections import read_detections, write_detections
+from cvampose.bop.files import (
+    read_models_info,
+    read_scene_gt,
+    read_scene_gt_info,
+    read_test_targets,
+    write_camera,
+    write_models_info,
+    write_scene_camera,
+    write_scene_gt,
+    write_scene_gt_info,
+    write_test_targets,
+)
+from cvampose.bop.models import MODEL_SUFFIXES, compute_object_info, load_model, save_model_ply
+from cvampose.bop.records import Camera, GtPose, ObjectInfo, ObjectModel, SceneCamera
 from cvampose.errors import CvamInputError
+from cvampose.render.gt_info import gt_info_from_masks
+from cvampose.render.raycast import RenderModel, render
+from cvampose.synth.backgrounds import random_background
+from cvampose.synth.detections import imitate_detections, test_targets
+from cvampose.synth.objects import distractor_models, plain_colors, procedural_objects
+from cvampose.synth.scene import LayoutParams, noise_bank, random_shading, sample_layout, sensor_effects
+from cvampose.workers import WorkerPool
 
 LM_CAMERA = (572.4114, 573.57043, 325.2611, 242.04899)  # fx, fy, cx, cy (Linemod, 640x480)
 TRAIN_SPLIT = "train_pbr"
@@ -130,9 +155,6 @@ def _float32_exact(model: ObjectModel, colors: np.ndarray | None) -> ObjectModel
 
 def procedural_object_set() -> ObjectSet:
     """The 8 procedural objects with Linemod-Occluded ids and their models_info (symmetries declared)."""
-    from cvampose.bop.models import compute_object_info
-    from cvampose.synth.objects import procedural_objects
-
     models, infos, names = [], {}, []
     for obj in procedural_objects():
         m = _float32_exact(obj.model, obj.model.vertex_colors)
@@ -148,11 +170,6 @@ def user_object_set(models_dir: str | os.PathLike) -> ObjectSet:
     Plain files get ids 1..N in name order and computed info (no symmetries). Meshes without vertex
     colours get a plain colour each. A malformed mesh raises CvamInputError naming the file.
     """
-    from cvampose.bop import layout
-    from cvampose.bop.files import read_models_info
-    from cvampose.bop.models import MODEL_SUFFIXES, compute_object_info, load_model
-    from cvampose.synth.objects import plain_colors
-
     d = Path(models_dir)
     if not d.is_dir():
         raise CvamInputError(d, None, "--models must be a folder of PLY/OBJ meshes (or a BOP models/ folder)")
@@ -193,10 +210,6 @@ def user_object_set(models_dir: str | os.PathLike) -> ObjectSet:
 
 
 def _write_models(root: Path, objects: ObjectSet) -> None:
-    from cvampose.bop import layout
-    from cvampose.bop.files import write_models_info
-    from cvampose.bop.models import save_model_ply
-
     for eval_ in (False, True):
         for m in objects.models:
             save_model_ply(layout.model_path(root, m.obj_id, eval=eval_), m)
@@ -204,8 +217,6 @@ def _write_models(root: Path, objects: ObjectSet) -> None:
 
 
 def _fingerprint(config: SynthConfig, objects: ObjectSet) -> dict:
-    import hashlib
-
     h = hashlib.sha256()
     for m in objects.models:
         h.update(np.int64(m.obj_id).tobytes())
@@ -225,11 +236,7 @@ _WORKER: dict[str, Any] = {}
 
 def _init_worker(root: str, config: SynthConfig, models: list[ObjectModel]) -> None:
     """Build the Embree scenes of the objects and distractors once per process."""
-    import cv2
-
-    from cvampose.render.raycast import RenderModel
-    from cvampose.synth.objects import distractor_models
-    from cvampose.synth.scene import noise_bank
+    import cv2  # local: OpenCV is slow to import; it loads in the processes that render
 
     cv2.setNumThreads(1)
     scale = distance_scale(models)
@@ -273,7 +280,7 @@ def effective_depth_scale(config: SynthConfig, models: list[ObjectModel]) -> flo
 
 def _hull(vertices: np.ndarray) -> np.ndarray:
     """Convex-hull vertices (their projection bounds the silhouette); all vertices if qhull refuses."""
-    from scipy.spatial import ConvexHull
+    from scipy.spatial import ConvexHull  # local: SciPy is slow to import; it loads in the processes that render
 
     try:
         return vertices[ConvexHull(vertices).vertices]
@@ -316,9 +323,7 @@ def _full_canvas(hull: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray, 
 
 def _write_png(path: Path, img: np.ndarray) -> None:
     """PNG via cv2.imencode (its fast default settings), written atomically."""
-    import cv2
-
-    from cvampose import fileio
+    import cv2  # local: OpenCV is slow to import; it loads in the processes that render
 
     ok, buf = cv2.imencode(".png", img)
     if not ok:
@@ -327,9 +332,7 @@ def _write_png(path: Path, img: np.ndarray) -> None:
 
 
 def _write_jpg(path: Path, rgb: np.ndarray, quality: int) -> None:
-    import cv2
-
-    from cvampose import fileio
+    import cv2  # local: OpenCV is slow to import; it loads in the processes that render
 
     ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[:, :, ::-1]), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
     if not ok:
@@ -342,13 +345,7 @@ def render_image(split: str, scene_id: int, im_id: int) -> dict:
 
     Returns ``{"im_id", "camera": SceneCamera, "gts": [GtPose], "infos": [GtInfo]}``.
     """
-    import cv2
-
-    from cvampose.bop import layout
-    from cvampose.render.gt_info import gt_info_from_masks
-    from cvampose.render.raycast import render
-    from cvampose.synth.backgrounds import random_background
-    from cvampose.synth.scene import LayoutParams, random_shading, sample_layout, sensor_effects
+    import cv2  # local: OpenCV is slow to import; it loads in the processes that render
 
     w = _WORKER
     cfg: SynthConfig = w["config"]
@@ -446,8 +443,6 @@ def scene_plan(config: SynthConfig) -> list[tuple[str, int, int]]:
 
 def scene_complete(root: str | os.PathLike, split: str, scene_id: int) -> bool:
     """Whether a scene's three annotation files exist (they are written last)."""
-    from cvampose.bop import layout
-
     return all(
         p.is_file()
         for p in (layout.scene_camera_path(root, split, scene_id), layout.scene_gt_path(root, split, scene_id),
@@ -456,9 +451,6 @@ def scene_complete(root: str | os.PathLike, split: str, scene_id: int) -> bool:
 
 
 def _write_scene(root: Path, split: str, scene_id: int, results: dict[int, dict]) -> None:
-    from cvampose.bop import layout
-    from cvampose.bop.files import write_scene_camera, write_scene_gt, write_scene_gt_info
-
     ids = sorted(results)
     write_scene_camera(layout.scene_camera_path(root, split, scene_id), {i: results[i]["camera"] for i in ids})
     write_scene_gt_info(layout.scene_gt_info_path(root, split, scene_id), {i: results[i]["infos"] for i in ids})
@@ -466,15 +458,13 @@ def _write_scene(root: Path, split: str, scene_id: int, results: dict[int, dict]
 
 
 def _check_existing(root: Path, fingerprint: dict) -> None:
-    from cvampose.fileio import read_json
-
     path = root / CONFIG_NAME
     if not path.is_file():
         if root.is_dir() and any(root.iterdir()):
             raise CvamInputError(root, None, f"the folder is not empty and has no {CONFIG_NAME}: not made by "
                                  "cvampose synth, so nothing is written there (choose a new or empty DATASET folder)")
         return
-    old = read_json(path, kind=None)
+    old = fileio.read_json(path, kind=None)
     if old != fingerprint:
         diff = sorted(k for k in fingerprint["config"] if old.get("config", {}).get(k) != fingerprint["config"][k])
         what = f"settings {', '.join(diff)}" if diff else "objects"
@@ -496,13 +486,6 @@ def generate_dataset(
     of the procedural objects (see :func:`user_object_set`).
     ``workers``: processes over images (default: the CPU count); the output does not depend on it.
     """
-    from tqdm import tqdm
-
-    from cvampose import fileio
-    from cvampose.bop import layout
-    from cvampose.bop.files import write_camera
-    from cvampose.bop.records import Camera
-
     t0 = time.perf_counter()
     cpu0 = _cpu_seconds()
     config = SynthConfig.preset_config(config) if isinstance(config, str) else (config or PRESETS["demo"])
@@ -556,7 +539,7 @@ def _render_tasks(tasks: list, root: Path, config: SynthConfig, objects, workers
                   collect: Callable[..., None]) -> None:
     """Render every (split, scene, image) task, in this process or a fork pool, handing each to ``collect``."""
     if workers == 1:
-        import cv2
+        import cv2  # local: OpenCV is slow to import; it loads in the processes that render
 
         threads = cv2.getNumThreads()
         try:
@@ -567,7 +550,6 @@ def _render_tasks(tasks: list, root: Path, config: SynthConfig, objects, workers
             cv2.setNumThreads(threads)
             _WORKER.clear()
         return
-    from cvampose.workers import WorkerPool
 
     chunk = max(1, min(8, len(tasks) // (workers * 4)))
     with WorkerPool(workers, _init_worker_safe, (str(root), config, objects.models)) as pool:
@@ -578,7 +560,7 @@ def _render_tasks(tasks: list, root: Path, config: SynthConfig, objects, workers
 def _cpu_seconds() -> float:
     """CPU time (user + system) of this process and its finished children (the worker pool)."""
     try:
-        import resource
+        import resource  # local: Unix only; without it the process' own CPU time is used
     except ImportError:  # pragma: no cover - not on Unix
         return time.process_time()
     total = 0.0
@@ -589,11 +571,6 @@ def _cpu_seconds() -> float:
 
 
 def _write_targets_and_detections(root: Path, config: SynthConfig, obj_ids: list[int]) -> None:
-    from cvampose.bop import layout
-    from cvampose.bop.detections import write_detections
-    from cvampose.bop.files import read_scene_gt, read_scene_gt_info, write_test_targets
-    from cvampose.synth.detections import imitate_detections, test_targets
-
     s = config.test_scene_id
     gts = read_scene_gt(layout.scene_gt_path(root, TEST_SPLIT, s))
     infos = read_scene_gt_info(layout.scene_gt_info_path(root, TEST_SPLIT, s))
@@ -609,9 +586,6 @@ def _write_targets_and_detections(root: Path, config: SynthConfig, obj_ids: list
 
 def dataset_counts(root: str | os.PathLike, config: SynthConfig) -> dict:
     """Counts of a generated folder: images, instances, instances with visib >= min per object, targets."""
-    from cvampose.bop import layout
-    from cvampose.bop.files import read_scene_gt, read_scene_gt_info, read_test_targets
-
     root = Path(root)
     out: dict[str, Any] = {}
     for split, s, _ in scene_plan(config):
@@ -639,7 +613,5 @@ def dataset_counts(root: str | os.PathLike, config: SynthConfig) -> dict:
         out["test_targets"] = len(read_test_targets(tp))
     dp = layout.detections_dir(root) / DETECTIONS_NAME
     if dp.is_file():
-        from cvampose.bop.detections import read_detections
-
         out["detections"] = len(read_detections(dp))
     return out

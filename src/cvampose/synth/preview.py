@@ -6,27 +6,27 @@ Works on any BOP folder laid out like the generated one (``train_pbr`` and/or ``
 
 from __future__ import annotations
 
+import colorsys
 import os
 from pathlib import Path
 
 import numpy as np
 
+from cvampose import fileio
+from cvampose.bop import layout
+from cvampose.bop.files import read_scene_gt, read_scene_gt_info
+from cvampose.bop.images import read_rgb
 from cvampose.errors import CvamInputError
 
 
 def _color(obj_id: int) -> tuple[int, int, int]:
     """A stable, distinct BGR colour per object id (golden-ratio hue steps)."""
-    import colorsys
-
     r, g, b = colorsys.hsv_to_rgb((obj_id * 0.618034) % 1.0, 0.85, 1.0)
     return int(b * 255), int(g * 255), int(r * 255)
 
 
 def _samples(root: Path, split: str, count: int) -> list[tuple[str, int, int]]:
     """Up to ``count`` (split, scene, image) spread evenly over the split's annotated images."""
-    from cvampose.bop import layout
-    from cvampose.bop.files import read_scene_gt
-
     ims = []
     for scene_id in layout.list_scene_ids(root, split):
         p = layout.scene_gt_path(root, split, scene_id)
@@ -39,11 +39,7 @@ def _samples(root: Path, split: str, count: int) -> list[tuple[str, int, int]]:
 
 
 def _tile(root: Path, split: str, scene_id: int, im_id: int, tile_w: int, min_visib: float) -> np.ndarray:
-    import cv2
-
-    from cvampose.bop import layout
-    from cvampose.bop.files import read_scene_gt, read_scene_gt_info
-    from cvampose.bop.images import read_rgb
+    import cv2  # local: OpenCV is slow to import; it loads when a preview is drawn
 
     path = layout.find_rgb_path(root, split, scene_id, im_id)
     if path is None:
@@ -85,9 +81,7 @@ def contact_sheet(
     Boxes are ``bbox_visib`` in a per-object colour, labelled ``obj_id:visib_fract`` (thick for
     instances at least ``min_visib_fract`` visible). Returns the PNG path.
     """
-    import cv2
-
-    from cvampose import fileio
+    import cv2  # local: OpenCV is slow to import; it loads when a preview is drawn
 
     root = Path(dataset_root)
     picks = _samples(root, "train_pbr", n_train) + _samples(root, "test", n_test)

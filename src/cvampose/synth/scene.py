@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cvampose.render.raycast import Shading
+
 
 def random_rotation(rng: np.random.Generator) -> np.ndarray:
     """A rotation matrix drawn uniformly on SO(3) (a normalised 4D Gaussian is a uniform unit quaternion)."""
@@ -95,8 +97,6 @@ def sample_layout(
 
 def random_shading(rng: np.random.Generator):
     """A random :class:`cvampose.render.raycast.Shading`: light from the camera's side, random colour."""
-    from cvampose.render.raycast import Shading
-
     d = rng.standard_normal(3)
     d /= np.linalg.norm(d)
     d[2] = -abs(d[2])  # towards the camera's half-space (the camera looks along +z)
@@ -120,7 +120,7 @@ def noise_bank(rng: np.random.Generator, height: int, width: int, margin: int = 
 def sensor_effects(rng: np.random.Generator, rgb: np.ndarray, bank: np.ndarray) -> np.ndarray:
     """Camera imperfections on an (H, W, 3) uint8 image: optional Gaussian blur, channel gains and
     brightness (a lookup table), additive Gaussian noise of std 1-7 (a random crop of ``bank``)."""
-    import cv2
+    import cv2  # local: OpenCV is slow to import; it loads in the processes that render
 
     h, w = rgb.shape[:2]
     img = rgb

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import errno
+import hashlib
 import math
 import os
 import re
@@ -16,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors import safe_open
+from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 from torch import nn
 
@@ -24,6 +25,10 @@ from cvampose.checks import check_finite_tensors
 from cvampose.devices import resolve_device
 from cvampose.errors import CvamInputError
 from cvampose.fileio import atomic_path, read_json
+from cvampose.models.coding import HeadCoding
+from cvampose.models.cvae import Cvae
+from cvampose.models.heads import HeadsConfig, PoseHeads
+from cvampose.models.presets import CvaeConfig
 
 
 def _cpu_tensors(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -33,8 +38,6 @@ def _cpu_tensors(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
 def save_tensors(path: str | os.PathLike, tensors: dict[str, torch.Tensor], metadata: dict[str, str] | None = None) -> None:
     """Write a dict of tensors as safetensors, atomically (tmp file + rename); a failed write (a full disk)
     is one CvamInputError naming ``path`` and leaves no file (:func:`cvampose.fileio.atomic_path`)."""
-    from safetensors import SafetensorError
-
     with atomic_path(path) as tmp:
         try:
             save_file(_cpu_tensors(tensors), str(tmp), metadata=metadata)
@@ -132,8 +135,6 @@ def _dataclass_from_dict(cls: type, d: Any, path: Path, field: str):
 
 def file_sha1(path: str | os.PathLike) -> str | None:
     """SHA-1 of a file's bytes (None if it does not exist): what a later artifact records it was made from."""
-    import hashlib
-
     path = Path(path)
     if not path.is_file():
         return None
@@ -156,8 +157,6 @@ def check_made_from(recorded: Any, source: str | os.PathLike, path: Path, field:
 
 def load_cvae(run_dir: str | os.PathLike, device: str | torch.device | None = None):
     """The best CVAE of a run (``RUN/cvae/model.safetensors``), rebuilt from ``RUN/config.json``; eval mode."""
-    from cvampose.models import Cvae, CvaeConfig
-
     run_dir = Path(run_dir)
     cfg_path = run_dir / "config.json"
     cfg = read_json(cfg_path)
@@ -183,15 +182,11 @@ def coding_to_dict(coding: Any) -> dict[str, Any]:
 
 def coding_from_dict(d: dict[str, Any]):
     """Rebuild a HeadCoding saved by :func:`coding_to_dict`."""
-    from cvampose.models import HeadCoding
-
     return HeadCoding.from_dict(d)
 
 
 def load_heads(run_dir: str | os.PathLike, device: str | torch.device | None = None, name: str = "heads"):
     """``(PoseHeads, HeadCoding)`` of ``RUN/<name>/``, eval mode, rebuilt from JSON + safetensors."""
-    from cvampose.models import HeadsConfig, PoseHeads
-
     run_dir = Path(run_dir)
     cfg_path = run_dir / name / "config.json"
     cfg = read_json(cfg_path)

@@ -16,13 +16,26 @@ from typing import Any
 
 import torch
 
+from cvampose.checks import integer
+from cvampose.data.augment import Augment
+from cvampose.data.jitter import BoxJitter
+from cvampose.data.loader import CropDataset, collate_batch
+from cvampose.data.store import CropStore, manifest_fingerprints
+from cvampose.devices import resolve_device
 from cvampose.errors import CvamInputError
-from cvampose.fileio import holds_run_lock, write_json
+from cvampose.fileio import holds_run_lock, read_json, write_json
+from cvampose.models import elbo_loss
+from cvampose.models.cvae import Cvae
+from cvampose.models.presets import CvaeConfig, preset_config
 from cvampose.settings import settings_dict
+from cvampose.threads import configure_threads
 from cvampose.train.common import rotation_symmetries
 from cvampose.train.config import CvaeTrainSettings
 from cvampose.train.distributed import DistContext, barrier, init_distributed, shutdown, wrap_ddp
 from cvampose.train.fit import FitConfig, epoch_generator, fit, seed_everything
+from cvampose.train.latents import extract_latents
+from cvampose.train.pose_aware import PoseAwareCvae, PoseTargets, pose_heads_record, pose_terms
+from cvampose.workers import leave_interrupts_to_parent, start_method
 
 log = logging.getLogger(__name__)
 
@@ -37,8 +50,6 @@ def _training_device(device: str | torch.device | None, ctx: DistContext) -> tor
 
 def open_store(store_root: str | Path):
     """(train CropStore, val CropStore, manifest path) of a store root, with clear errors."""
-    from cvampose.data.store import CropStore
-
     root = Path(store_root)
     if not root.is_dir():
         raise CvamInputError(root, None, "no such crop store folder (run `cvampose preprocess` first)")
@@ -65,8 +76,6 @@ def open_store(store_root: str | Path):
 
 def cvae_config_for(settings: CvaeTrainSettings, num_labels: int):
     """The CvaeConfig of the settings' preset with the latent size / label embedding overrides."""
-    from cvampose.models.presets import preset_config
-
     overrides = {k: v for k, v in (("latent_dim", settings.latent_dim), ("label_embedding", settings.label_embedding))
                  if v is not None}
     try:
@@ -82,24 +91,21 @@ def make_augment(enabled: bool, target_view: str | None = None):
     With pixel-aligned (``crop``) targets the box shift is off: it moves the input but not the target."""
     if not enabled:
         return None
-    from cvampose.data.augment import Augment
 
     return Augment(p_shift=0.0) if target_view == "crop" else Augment()
 
 
 def _crop_loader(dataset, indices_sampler, batch_size: int, workers: int, pin: bool):
-    from cvampose.data.loader import collate_batch
-
     batches = torch.utils.data.BatchSampler(indices_sampler, batch_size=batch_size, drop_last=False)
     return torch.utils.data.DataLoader(dataset, sampler=batches, batch_size=None, collate_fn=collate_batch,
-                                       num_workers=workers, pin_memory=pin)
+                                       num_workers=workers, pin_memory=pin,
+                                       worker_init_fn=leave_interrupts_to_parent if workers else None,
+                                       multiprocessing_context=start_method() if workers else None)
 
 
 def _pose_setup(settings: CvaeTrainSettings, store: Path, train_store, cvae, num_labels: int) -> dict[str, Any]:
     """The pose-aware training's parts (:mod:`cvampose.train.pose_aware`): the wrapped model, the batch
     target coder, the symmetries and the record for ``RUN/config.json``."""
-    from cvampose.train.pose_aware import PoseAwareCvae, PoseTargets, pose_heads_record
-
     targets = PoseTargets.fitted_on(train_store.meta)
     syms, _ = rotation_symmetries(store, list(train_store.objects))
     model = PoseAwareCvae(cvae, num_labels)
@@ -109,8 +115,6 @@ def _pose_setup(settings: CvaeTrainSettings, store: Path, train_store, cvae, num
 
 def _box_jitter(settings: CvaeTrainSettings):
     """The training box jitter of the settings (:class:`cvampose.data.jitter.BoxJitter`), or None when off."""
-    from cvampose.data.jitter import BoxJitter
-
     for name in ("jitter_shift", "jitter_scale"):
         v = getattr(settings, name)
         if not (isinstance(v, (int, float)) and 0 <= v <= 1):
@@ -129,15 +133,11 @@ def _with_pose_targets(batches, pose: dict[str, Any] | None):
 def _cvae_loss(alpha: float, bootstrap: float | None, pose: dict[str, Any] | None, weight: float):
     """The loss ``fn(net, batch)``: the ELBO (``bootstrap`` None = the plain sum), plus ``weight`` × the
     pose heads' L1 terms when pose-aware (then also reporting deg, px and mm)."""
-    from cvampose.models import elbo_loss
-
     if pose is None:
         def loss(m, batch):
             recon, mu, logvar = m(batch["image"], batch["label"])
             return elbo_loss(recon, batch["target"], mu, logvar, alpha=alpha, bootstrap=bootstrap)
         return loss
-
-    from cvampose.train.pose_aware import pose_terms
 
     coding, syms = pose["targets"].coding, pose["syms"]
 
@@ -159,11 +159,7 @@ def _check_crop_size(settings: CvaeTrainSettings, store: Path, train_store, cfg)
 
 def _prepare_run_folder(resume: bool, run: Path, cfg, is_main: bool) -> None:
     """On --resume, check the saved network is the requested one; else clear an earlier training."""
-    from cvampose.models.presets import CvaeConfig
-
     if resume and (run / "config.json").is_file():
-        from cvampose.fileio import read_json
-
         saved = read_json(run / "config.json")
         try:
             saved_cfg = CvaeConfig.from_dict(saved["cvae"])
@@ -183,8 +179,6 @@ def _run_config(settings: CvaeTrainSettings, store: Path, train_store, cfg, reci
                 run_time: dict[str, Any]) -> dict:
     """What ``RUN/config.json`` records: the store, the network, every training setting and, beside them
     under ``train``, what the run ran with (``run_time``: world size, threads, device, loader workers)."""
-    from cvampose.data.store import manifest_fingerprints
-
     return {
         "store": str(store.resolve()),
         "objects": list(train_store.objects),
@@ -201,8 +195,6 @@ def _run_config(settings: CvaeTrainSettings, store: Path, train_store, cfg, reci
 def _batch_fns(settings: CvaeTrainSettings, train_store, val_store, augment, pose, ctx: DistContext, pin: bool,
                loader_workers: int):
     """(train_batches(epoch), val_batches(epoch)) for :func:`cvampose.train.fit.fit`."""
-    from cvampose.data.loader import CropDataset
-
     per_rank_batch = max(1, settings.batch_size // ctx.world_size)
     val_ds = CropDataset(val_store, augment=None)
     val_idx = list(range(ctx.rank, len(val_ds), ctx.world_size))
@@ -245,11 +237,6 @@ def train_cvae(settings: CvaeTrainSettings, store: str | Path, out: str | Path, 
     resolved under; None for a library call that built them itself) is recorded in ``RUN/config.json``.
     The validation loss is the reconstruction sum (``val_criterion="recon"``, published) or the ELBO.
     """
-    from cvampose.checks import integer
-    from cvampose.devices import resolve_device
-    from cvampose.models.cvae import Cvae
-    from cvampose.threads import configure_threads
-
     settings.validate()
     integer(loader_workers, "--loader-workers", low=0)
     requested = resolve_device(device)
@@ -293,8 +280,6 @@ def train_cvae(settings: CvaeTrainSettings, store: str | Path, out: str | Path, 
                      train_size=len(train_store) // ctx.world_size)
         counts: dict[str, int] = {}
         if ctx.is_main:
-            from cvampose.train.latents import extract_latents
-
             counts = extract_latents(model, store, run, device=device, progress=show)
         barrier(ctx)
         summary = {

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import torch
 import torch.distributed as dist
 from torch import nn
+from torch.nn.parallel import DistributedDataParallel as DDP
 
 
 @dataclass(frozen=True)
@@ -106,7 +107,6 @@ def wrap_ddp(model: nn.Module, ctx: DistContext) -> nn.Module:
     """
     if not ctx.enabled:
         return model
-    from torch.nn.parallel import DistributedDataParallel as DDP
 
     if ctx.backend == "nccl":
         return DDP(model, device_ids=[ctx.local_rank], output_device=ctx.local_rank)

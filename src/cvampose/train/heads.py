@@ -33,8 +33,18 @@ from typing import Any
 import numpy as np
 import torch
 
+from cvampose.baselines.lut import LutBaseline
+from cvampose.checks import heads_name
+from cvampose.data.store import CropStore
+from cvampose.devices import resolve_device
 from cvampose.errors import CvamInputError
+from cvampose.eval.val_score import load_geometry, pose_ar
 from cvampose.fileio import holds_run_lock, read_json, write_json
+from cvampose.models.coding import HeadCoding
+from cvampose.models.heads import HeadsConfig, PoseHeads, heads_poses
+from cvampose.models.losses import symmetric_rotation_deg, symmetric_rotation_l1
+from cvampose.models.rotation import rot6d_to_rotmat
+from cvampose.models.rotation_grid import soft_label_cross_entropy, sparse_soft_labels
 from cvampose.run import RunConfig, read_run
 from cvampose.settings import settings_dict
 from cvampose.train.checkpoint import file_sha1, save_module
@@ -49,8 +59,6 @@ log = logging.getLogger(__name__)
 
 def _split_tensors(run: Path, store_root: Path, split: str, coding, num_labels: int, device) -> dict[str, torch.Tensor]:
     """Everything the heads need for one split, as device tensors (rows with a full GT only)."""
-    from cvampose.data.store import CropStore
-
     lat = load_latents(run, split)
     meta = CropStore(store_root / split).meta
     idx = lat["index"].long().numpy()
@@ -113,8 +121,6 @@ def grid_targets(head, R: torch.Tensor, label: torch.Tensor, syms: list[torch.Te
                  chunk: int = 1024) -> tuple[torch.Tensor, torch.Tensor]:
     """The grid head's sparse soft labels (cells (N, k), p (N, k)) of N rows, in chunks (the (chunk, cells)
     angle blocks are the costly part; computed once per row instead of once per step)."""
-    from cvampose.models.rotation_grid import sparse_soft_labels
-
     cells, probs = [], []
     with torch.no_grad():
         for s in range(0, len(R), chunk):
@@ -145,9 +151,6 @@ def rotation_loss_fn(head, syms: list[torch.Tensor], symmetric_loss: bool, grid_
     ``deg`` is the angle of the one rotation the head chooses (``head.r6``) to the closest equivalent.
     """
 
-    from cvampose.models.losses import symmetric_rotation_deg, symmetric_rotation_l1
-    from cvampose.models.rotation import rot6d_to_rotmat
-
     kind = getattr(head, "kind", "regress")
 
     def angle(raw, b, label):
@@ -163,8 +166,6 @@ def rotation_loss_fn(head, syms: list[torch.Tensor], symmetric_loss: bool, grid_
         return {"loss": loss, "deg": deg.mean()}
 
     def grid(m, b):
-        from cvampose.models.rotation_grid import soft_label_cross_entropy
-
         raw = m(b["mu"], b["y"]).float()
         label = b["y"].argmax(dim=1)
         if "grid_cells" in b:  # precomputed once per row (grid_targets): the targets do not change
@@ -252,8 +253,6 @@ def _coded_splits(run: Path, store_root: Path, settings: HeadsTrainSettings, num
                   device) -> tuple[Any, dict[str, torch.Tensor], dict[str, torch.Tensor], tuple]:
     """(coding fitted on the training rows, train batch, val batch, both coded with it, and the val rows' raw
     (bbox, K, centre, t, R_m2c, label) arrays for the val score)."""
-    from cvampose.models.coding import HeadCoding
-
     coding = HeadCoding(mode=settings.coding, rotation=settings.rotation_frame)
     _, (bb, KK, cc, tt, _, _) = _split_tensors(run, store_root, "train", HeadCoding(mode=settings.coding), num_labels,
                                                "cpu")
@@ -270,7 +269,8 @@ def _fit_heads(heads, settings: HeadsTrainSettings, train_b, val_b, losses, out:
                show: bool, threads: int | None = None) -> tuple[dict[str, dict[str, Any]], list[dict[str, Any]]]:
     """Fit each head in turn; (per-head results, metrics rows)."""
     fit_cfg = FitConfig(lr=settings.lr, max_epochs=settings.epochs, patience=settings.resolved_patience(),
-                        early_stop=settings.resolved_early_stop(), min_lr=settings.min_lr, seed=settings.seed)
+                        early_stop=settings.resolved_early_stop(), min_lr=settings.min_lr, seed=settings.seed,
+                        schedule=settings.lr_schedule)
     results: dict[str, dict[str, Any]] = {}
     rows: list[dict[str, Any]] = []
     # Flushing denormals keeps Adam's sqrt of near-zero second moments from crawling. On an idle 2-core CPU
@@ -312,10 +312,6 @@ def train_heads(settings: HeadsTrainSettings, run: str | Path, name: str = "head
     """Train the three heads of the run folder ``run`` as ``settings`` say into ``RUN/<name>/`` (``--heads``);
     ``device``: cpu, cuda, cuda:N or None (:func:`cvampose.devices.resolve_device`); ``threads``: torch CPU
     threads while training (None: as they are). Returns a summary (also in ``config.json``)."""
-    from cvampose.checks import heads_name
-    from cvampose.devices import resolve_device
-    from cvampose.models.heads import HeadsConfig, PoseHeads
-
     t_start = time.perf_counter()
     settings.validate()
     heads_name(name)
@@ -370,10 +366,6 @@ def score_on_val(run: Path, store_root: Path, objects: list[int], heads, coding,
     """AR_MSSD and AR_MSPD (BOP thresholds, :mod:`cvampose.eval.val_score`) on the val crops of CVAM-Pose's
     heads and of the LUT baseline over the same run's training codes, each crop with its own box and K.
     Empty (with a note) where the store's source dataset or its ``models_eval/`` cannot be read."""
-    from cvampose.baselines.lut import LutBaseline
-    from cvampose.eval.val_score import load_geometry, pose_ar
-    from cvampose.models.heads import heads_poses
-
     bbox, K, _, t_gt, R_gt, label = val_raw
     obj_ids = np.asarray(objects, np.int64)[label]
     try:

@@ -11,9 +11,11 @@ import os
 from pathlib import Path
 
 import torch
+from tqdm.auto import tqdm
 
 from cvampose.checks import check_finite_tensors
-from cvampose.data.store import manifest_fingerprints
+from cvampose.data.loader import CropDataset
+from cvampose.data.store import CropStore, is_complete, manifest_fingerprints
 from cvampose.errors import CvamInputError
 from cvampose.fileio import read_json
 from cvampose.run import store_path
@@ -26,8 +28,6 @@ SPLITS = ("train", "val", "test")
 def encode_split(model, dataset, device: torch.device | str, batch_size: int = 256, progress: bool = True,
                  desc: str = "latents") -> dict[str, torch.Tensor]:
     """``{"mu", "logvar", "index"}`` for every crop of a CropDataset, in store order (eval mode)."""
-    from tqdm.auto import tqdm
-
     device = torch.device(device)
     was_training = model.training
     model.eval()
@@ -54,9 +54,6 @@ def extract_latents(model, store_root: str | os.PathLike, run_dir: str | os.Path
                     device: torch.device | str = "cpu", splits: tuple[str, ...] = SPLITS,
                     batch_size: int = 256, progress: bool = True) -> dict[str, int]:
     """Encode every finished split of ``store_root`` present among ``splits``; returns {split: count}."""
-    from cvampose.data.loader import CropDataset
-    from cvampose.data.store import CropStore, is_complete
-
     store_root, run_dir = Path(store_root), Path(run_dir)
     counts: dict[str, int] = {}
     for split in splits:

@@ -22,6 +22,10 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from cvampose.models.coding import HeadCoding
+from cvampose.models.heads import HeadsConfig, PoseHeads
+from cvampose.models.losses import symmetric_rotation_deg, symmetric_rotation_l1
+from cvampose.models.rotation import rot6d_to_rotmat
 from cvampose.train.common import gt_pose_rows
 
 POSE_HIDDEN = (256, 128)
@@ -33,8 +37,6 @@ class PoseAwareCvae(nn.Module):
 
     def __init__(self, cvae: nn.Module, num_labels: int, hidden: tuple[int, ...] = POSE_HIDDEN):
         super().__init__()
-        from cvampose.models.heads import HeadsConfig, PoseHeads
-
         self.cvae = cvae
         self.pose_config = HeadsConfig(latent_dim=cvae.config.latent_dim, num_labels=num_labels,
                                        rotation_hidden=hidden, translation_hidden=hidden)
@@ -66,8 +68,6 @@ class PoseTargets:
     @classmethod
     def fitted_on(cls, meta: dict[str, np.ndarray]) -> "PoseTargets":
         """Targets with the normalised coding fitted on a store's rows (its ``meta``) that have a GT pose."""
-        from cvampose.models.coding import HeadCoding
-
         ok = gt_pose_rows(meta["R"], meta["t"], meta["centre"], meta["bbox"], meta["label"])
         coding = HeadCoding(mode="normalized", rotation="allocentric")
         coding.fit(meta["bbox"][ok], meta["K"][ok], meta["centre"][ok], meta["t"][ok])
@@ -86,9 +86,6 @@ class PoseTargets:
 def pose_terms(out: dict[str, Tensor], batch: dict[str, Tensor], coding, syms: list[Tensor]) -> dict[str, Tensor]:
     """dict(pose, deg, px, mm): the summed L1 pose loss (as ``train heads`` defines each head's loss) and,
     without gradient, the rotation error (deg, up to symmetry), centre error (px) and distance error (mm)."""
-    from cvampose.models.losses import symmetric_rotation_deg, symmetric_rotation_l1
-    from cvampose.models.rotation import rot6d_to_rotmat
-
     R = rot6d_to_rotmat(out["r6"].float())
     label = batch["label"].argmax(dim=1)
     centre, dist = out["centre"].float(), out["dist"].float()
