@@ -117,7 +117,7 @@ def max_pairwise_distance(points: np.ndarray, progress: bool | None = None) -> f
     nearly all). The rest are compared all against all as |a|² + |b|² − 2a·b in blocks of bounded memory
     (a matrix product per block), the best pair of each block recomputed as |a − b|². A round object keeps
     every hull vertex: 160k of them take about a minute, shown by a progress bar (``progress``: None, on a
-    terminal with more than 20,000 of them)."""
+    terminal with more than 20,000 of them; False: never)."""
     p = np.asarray(points, dtype=np.float64)
     if len(p) < 2:
         return 0.0
@@ -144,7 +144,7 @@ def max_pairwise_distance(points: np.ndarray, progress: bool | None = None) -> f
     return float(np.sqrt(best))
 
 
-def model_diameter(vertices: np.ndarray) -> float:
+def model_diameter(vertices: np.ndarray, progress: bool | None = None) -> float:
     """Max distance between two vertices (mm), exact: the farthest pair lies on the convex hull."""
     # local: SciPy is slow to import; only a new model's diameter needs it
     from scipy.spatial import ConvexHull, QhullError
@@ -156,22 +156,24 @@ def model_diameter(vertices: np.ndarray) -> float:
         candidates = v[ConvexHull(v).vertices]
     except (QhullError, ValueError):  # flat or degenerate point sets: compare all pairs
         candidates = v
-    return max_pairwise_distance(candidates)
+    return max_pairwise_distance(candidates, progress)
 
 
 def compute_object_info(
     model: ObjectModel,
     symmetries_discrete: Sequence[np.ndarray] = (),
     symmetries_continuous: Sequence[tuple[np.ndarray, np.ndarray]] = (),
+    progress: bool | None = None,
 ) -> ObjectInfo:
-    """The ``models_info.json`` entry of a model: exact diameter, bounding box min/size (mm), symmetries given."""
+    """The ``models_info.json`` entry of a model: exact diameter, bounding box min/size (mm), symmetries given
+    (``progress``: the diameter's progress bar, see :func:`max_pairwise_distance`)."""
     v = np.asarray(model.vertices, dtype=np.float64)
     if len(v) == 0:
         raise CvamInputError(model.path, "vertices", "the model has no vertices")
     mn, mx = v.min(axis=0), v.max(axis=0)
     return ObjectInfo(
         obj_id=int(model.obj_id),
-        diameter=model_diameter(v),
+        diameter=model_diameter(v, progress),
         min_xyz=mn,
         size_xyz=mx - mn,
         symmetries_discrete=tuple(np.asarray(s, dtype=np.float64).reshape(4, 4) for s in symmetries_discrete),

@@ -164,11 +164,12 @@ def procedural_object_set() -> ObjectSet:
     return ObjectSet(models, infos, names)
 
 
-def user_object_set(models_dir: str | os.PathLike) -> ObjectSet:
+def user_object_set(models_dir: str | os.PathLike, progress: bool | None = None) -> ObjectSet:
     """The user's meshes: a BOP ``models/`` folder (with models_info.json) or plain PLY/OBJ files in mm.
 
     Plain files get ids 1..N in name order and computed info (no symmetries). Meshes without vertex
-    colours get a plain colour each. A malformed mesh raises CvamInputError naming the file.
+    colours get a plain colour each. A malformed mesh raises CvamInputError naming the file. ``progress``
+    shows the diameter's progress where it is long (None: on a terminal; False: never).
     """
     d = Path(models_dir)
     if not d.is_dir():
@@ -196,7 +197,7 @@ def user_object_set(models_dir: str | os.PathLike) -> ObjectSet:
             raise CvamInputError(p, "face", "the mesh has no triangles (a point cloud cannot be rendered)")
         colors = m.vertex_colors if m.vertex_colors is not None else np.tile(palette[k], (len(m.vertices), 1))
         m = _float32_exact(m, colors)
-        info = compute_object_info(m)
+        info = compute_object_info(m, progress=progress)  # a round mesh of 100k+ hull vertices takes minutes
         if info.diameter <= 0:
             raise CvamInputError(p, "vertex", "the mesh is degenerate (all vertices coincide)")
         if given is not None:  # keep the user's symmetries, recompute the geometry from the mesh
@@ -493,7 +494,10 @@ def generate_dataset(
     root = Path(out_dir)
     if root.exists() and not root.is_dir():
         raise CvamInputError(root, None, "DATASET exists and is not a folder")
-    objects = user_object_set(models_dir) if models_dir is not None else procedural_object_set()
+    if models_dir is not None:
+        objects = user_object_set(models_dir, None if progress else False)  # --quiet: no bar at all
+    else:
+        objects = procedural_object_set()
     fingerprint = _fingerprint(config, objects)
     _check_existing(root, fingerprint)
     root.mkdir(parents=True, exist_ok=True)
