@@ -26,7 +26,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                "         cvampose export RUN --out RUN_nolabels.onnx --heads heads-nolabels",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("run", help="run folder (config.json, cvae/, heads/)")
+    p.add_argument("run", metavar="RUN", help="run folder (config.json, cvae/, heads/)")
     p.add_argument("--out", required=True, help="the .onnx file to write (the .json goes next to it)")
     p.add_argument("--heads", default="heads", metavar="NAME",
                    help="the heads folder inside RUN, as `train heads --heads` wrote it (default: heads)")
