@@ -57,8 +57,9 @@ HEAD_NAMES = ("rotation", "centre", "distance")
 log = logging.getLogger(__name__)
 
 
-def _split_tensors(run: Path, store_root: Path, split: str, coding, num_labels: int, device) -> dict[str, torch.Tensor]:
-    """Everything the heads need for one split, as device tensors (rows with a full GT only)."""
+def _split_rows(run: Path, store_root: Path, split: str) -> tuple[dict[str, torch.Tensor], tuple]:
+    """One split's codes (``mu``, ``logvar``) of the rows with a full GT, and those rows' raw
+    (bbox, K, centre, t, R_m2c, label) arrays from the store, each read once."""
     lat = load_latents(run, split)
     meta = CropStore(store_root / split).meta
     idx = lat["index"].long().numpy()
@@ -73,16 +74,23 @@ def _split_tensors(run: Path, store_root: Path, split: str, coding, num_labels: 
         raise CvamInputError(store_root / split, "meta.npz", "no crop with a ground-truth pose")
     mu = lat["mu"].float()[torch.from_numpy(ok)]
     logvar = lat["logvar"].float()[torch.from_numpy(ok)] if "logvar" in lat else torch.full_like(mu, -30.0)
-    feat, dfeat = coding.encode_inputs(bbox[ok], K[ok])
-    ct, dt = coding.encode_targets(bbox[ok], K[ok], centre[ok], t[ok])
+    return {"mu": mu, "logvar": logvar}, (bbox[ok], K[ok], centre[ok], t[ok], R[ok], label[ok])
+
+
+def _coded_batch(codes: dict[str, torch.Tensor], raw: tuple, coding, num_labels: int, device) -> dict[str, torch.Tensor]:
+    """Everything the heads need for one split's rows (:func:`_split_rows`), coded by ``coding``, as device
+    tensors."""
+    bbox, K, centre, t, R, label = raw
+    feat, dfeat = coding.encode_inputs(bbox, K)
+    ct, dt = coding.encode_targets(bbox, K, centre, t)
     f32 = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32, device=device)  # noqa: E731
     return {
-        "mu": mu.to(device),
-        "sigma": torch.exp(0.5 * logvar).to(device),
-        "y": torch.nn.functional.one_hot(torch.from_numpy(label[ok]), num_labels).float().to(device),
+        "mu": codes["mu"].to(device),
+        "sigma": torch.exp(0.5 * codes["logvar"]).to(device),
+        "y": torch.nn.functional.one_hot(torch.from_numpy(label), num_labels).float().to(device),
         "feat": f32(feat), "dfeat": f32(dfeat), "centre_t": f32(ct), "dist_t": f32(dt),
-        "R": f32(coding.encode_rotation(R[ok], bbox[ok], K[ok])), "bbox": f32(bbox[ok]), "K": f32(K[ok]), "centre_px": f32(centre[ok]), "t": f32(t[ok]),
-    }, (bbox[ok], K[ok], centre[ok], t[ok], R[ok], label[ok])
+        "R": f32(coding.encode_rotation(R, bbox, K)), "bbox": f32(bbox), "K": f32(K), "centre_px": f32(centre), "t": f32(t),
+    }
 
 
 def posterior_sample(batch: dict[str, torch.Tensor], epoch: int, seed: int) -> dict[str, torch.Tensor]:
@@ -253,12 +261,12 @@ def _coded_splits(run: Path, store_root: Path, settings: HeadsTrainSettings, num
                   device) -> tuple[Any, dict[str, torch.Tensor], dict[str, torch.Tensor], tuple]:
     """(coding fitted on the training rows, train batch, val batch, both coded with it, and the val rows' raw
     (bbox, K, centre, t, R_m2c, label) arrays for the val score)."""
+    train_codes, train_raw = _split_rows(run, store_root, "train")
+    val_codes, val_raw = _split_rows(run, store_root, "val")
     coding = HeadCoding(mode=settings.coding, rotation=settings.rotation_frame)
-    _, (bb, KK, cc, tt, _, _) = _split_tensors(run, store_root, "train", HeadCoding(mode=settings.coding), num_labels,
-                                               "cpu")
-    coding.fit(bb, KK, cc, tt)
-    train_b, _ = _split_tensors(run, store_root, "train", coding, num_labels, device)
-    val_b, val_raw = _split_tensors(run, store_root, "val", coding, num_labels, device)
+    coding.fit(*train_raw[:4])  # bbox, K, centre, t
+    train_b = _coded_batch(train_codes, train_raw, coding, num_labels, device)
+    val_b = _coded_batch(val_codes, val_raw, coding, num_labels, device)
     if train_b["mu"].shape[1] != latent_dim:
         raise CvamInputError(run / "latents" / "train.safetensors", "mu",
                              f"latent size {train_b['mu'].shape[1]} differs from the CVAE's {latent_dim}")
