@@ -125,10 +125,12 @@ def _pair_errors(R_e: torch.Tensor, t_e: torch.Tensor, K: torch.Tensor, R_gs: to
     d3, d2 = [], []
     for p0 in range(0, len(rows), step):
         r, s = rows[p0:p0 + step], syms[p0:p0 + step]
-        est = pts[None] @ R_e[r].transpose(1, 2) + t_e[r, None]  # (p, N, 3)
-        gt = pts[None] @ R_gs[r, s].transpose(1, 2) + t_gs[r, s, None]
-        d3.append((gt - est).square().sum(dim=-1).amax(dim=-1).sqrt())
-        d2.append((_project(gt, K[r]) - _project(est, K[r])).square().sum(dim=-1).amax(dim=-1).sqrt())
+        once, back = torch.unique(r, return_inverse=True)  # a row's estimate serves all of its symmetries
+        est = pts[None] @ R_e[once].transpose(1, 2) + t_e[once, None]  # (rows, N, 3)
+        est_uv = _project(est, K[once])
+        gt = pts[None] @ R_gs[r, s].transpose(1, 2) + t_gs[r, s, None]  # (p, N, 3)
+        d3.append((gt - est[back]).square().sum(dim=-1).amax(dim=-1).sqrt())
+        d2.append((_project(gt, K[r]) - est_uv[back]).square().sum(dim=-1).amax(dim=-1).sqrt())
     empty = torch.zeros(0)
     return (torch.cat(d3) if d3 else empty), (torch.cat(d2) if d2 else empty)
 
