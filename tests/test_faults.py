@@ -567,6 +567,29 @@ def test_sweep_of_worker_and_onnx_mutations(tiny, exported, tmp_path, capsys):
     assert len(cases) >= 30
 
 
+def test_an_interrupt_inside_a_constructor_still_prints_one_line(tmp_path):
+    """Class 5: Ctrl-C that lands while an object is half built (a DataLoader iterator starting its workers)
+    leaves an object whose ``__del__`` fails when freed; the command still prints its one line, exit 130."""
+    script = tmp_path / "interrupted.py"
+    script.write_text(
+        "import argparse, sys\n"
+        "import cvampose.cli as cli\n"
+        "class HalfBuilt:\n"
+        "    def __init__(self):\n"
+        "        raise KeyboardInterrupt\n"
+        "    def __del__(self):\n"
+        "        self.never_set\n"
+        "def run(args):\n"
+        "    HalfBuilt()\n"
+        "parser = argparse.ArgumentParser()\n"
+        "parser.set_defaults(func=run, command='train')\n"
+        "cli._shared_parser = lambda: parser\n"
+        "sys.exit(cli.main([]))\n")
+    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 130, proc.stderr
+    assert proc.stderr.splitlines() == ["cvampose train: interrupted"], proc.stderr
+
+
 def test_an_interrupt_stops_training_with_loader_workers_even_when_started_ignoring_it(tiny, tmp_path):
     """Classes 5 and 10: Ctrl-C (SIGINT to the process group) during `train cvae --loader-workers 2`, the
     command started as a shell without job control starts `cmd &` (SIGINT ignored): exit 130, one line, no

@@ -13,9 +13,11 @@ from __future__ import annotations
 
 import argparse
 import functools
+import gc
 import importlib
 import logging
 import sys
+import traceback
 
 from cvampose.errors import CvamInputError, TrainingDiverged
 from cvampose.threads import prefer_passive_wait
@@ -120,11 +122,25 @@ def main(argv: list[str] | None = None) -> int:
         where = f"{exc.filename}: " if exc.filename else ""
         print(f"cvampose {args.command}: error: {where}{exc.strerror or exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         print(f"cvampose {args.command}: interrupted", file=sys.stderr)
+        _free_interrupted_frames(exc)
         return 130
     finally:
         logger.removeHandler(notes)
+
+
+def _free_interrupted_frames(exc: KeyboardInterrupt) -> None:
+    """Free what the interrupted frames held, with the reports of failing finalizers silenced: an interrupt
+    can land inside a constructor (a DataLoader iterator starting its workers), and the half-built object's
+    ``__del__`` would print a traceback of its own after the command's one line."""
+    hook = sys.unraisablehook
+    sys.unraisablehook = lambda _report: None
+    try:
+        traceback.clear_frames(exc.__traceback__)
+        gc.collect()
+    finally:
+        sys.unraisablehook = hook
 
 
 class _NoteCollector(logging.Handler):

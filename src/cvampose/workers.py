@@ -87,6 +87,15 @@ def start_method() -> str:
     return "forkserver" if "forkserver" in methods else "spawn"
 
 
+def loader_worker_options(workers: int) -> dict:
+    """The DataLoader keywords for ``workers`` loader processes: none for 0; else interrupts left to the parent
+    and a start method that never forks a process running torch."""
+    if workers <= 0:
+        return {}
+    return {"num_workers": int(workers), "worker_init_fn": leave_interrupts_to_parent,
+            "multiprocessing_context": start_method()}
+
+
 class WorkerPool:
     """A process pool used as a context manager; :meth:`imap` yields ``fn(task)`` per task and raises the
     first worker error (after terminating the pool). Leaving the ``with`` block, normally or not, terminates

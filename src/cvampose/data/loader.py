@@ -25,7 +25,7 @@ import torch
 from cvampose.data.jitter import clamp_to_context, cut_windows
 from cvampose.data.store import CropStore
 from cvampose.errors import CvamInputError
-from cvampose.workers import leave_interrupts_to_parent, start_method
+from cvampose.workers import loader_worker_options
 
 Augment = Callable[[torch.Tensor, torch.Generator], torch.Tensor]
 
@@ -173,9 +173,7 @@ def make_loader(
         sampler=batches,
         batch_size=None,
         collate_fn=collate_batch,
-        num_workers=num_workers,
         pin_memory=pin_memory,
         persistent_workers=num_workers > 0,
-        worker_init_fn=leave_interrupts_to_parent if num_workers > 0 else None,
-        multiprocessing_context=start_method() if num_workers > 0 else None,  # no fork of a process running torch
+        **loader_worker_options(num_workers),
     )

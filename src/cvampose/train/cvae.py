@@ -35,7 +35,7 @@ from cvampose.train.distributed import DistContext, barrier, init_distributed, s
 from cvampose.train.fit import FitConfig, epoch_generator, fit, seed_everything
 from cvampose.train.latents import extract_latents
 from cvampose.train.pose_aware import PoseAwareCvae, PoseTargets, pose_heads_record, pose_terms
-from cvampose.workers import leave_interrupts_to_parent, start_method
+from cvampose.workers import loader_worker_options
 
 log = logging.getLogger(__name__)
 
@@ -98,9 +98,7 @@ def make_augment(enabled: bool, target_view: str | None = None):
 def _crop_loader(dataset, indices_sampler, batch_size: int, workers: int, pin: bool):
     batches = torch.utils.data.BatchSampler(indices_sampler, batch_size=batch_size, drop_last=False)
     return torch.utils.data.DataLoader(dataset, sampler=batches, batch_size=None, collate_fn=collate_batch,
-                                       num_workers=workers, pin_memory=pin,
-                                       worker_init_fn=leave_interrupts_to_parent if workers else None,
-                                       multiprocessing_context=start_method() if workers else None)
+                                       pin_memory=pin, **loader_worker_options(workers))
 
 
 def _pose_setup(settings: CvaeTrainSettings, store: Path, train_store, cvae, num_labels: int) -> dict[str, Any]:
