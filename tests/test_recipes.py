@@ -91,9 +91,10 @@ def test_paper_recipe_prints_the_published_settings(capsys, command, published):
 # stands for what the demo decided per machine (cvampose.hardware.native_bf16 on the training device).
 # The run-time options the old code also resolved as settings (store, out, resume, workers, threads, device,
 # quiet; run, out_name) are plain arguments now, not settings: they are not compared here; targets is now
-# clean_targets. The heads are the cpu recipe's version 3: the grid rotation head for 30 epochs (chosen on
+# clean_targets. The heads are the cpu recipe's version 4: the grid rotation head for 30 epochs (chosen on
 # val, docs/experiments/2026-12-17-rotation-heads.md), where version 1 regressed 6D for 80 epochs, and
-# translation heads 2x (not 4x) the published widths (version 2 had 4x).
+# translation heads 2x (not 4x) the published widths (version 2 had 4x); version 4 adds min_steps 450,
+# which leaves the demo's caps as they were (16 steps an epoch at 1x, 30 epochs: 480 steps).
 DEMO_BEFORE = {
     "preprocess-train": {"size": 64, "border": "pad", "interpolation": "auto", "visib_min": 0.1, "val_fraction": 0.1,
                          "seed": 0, "limit_per_object": None, "score_min": 0.0, "clean_targets": True,
@@ -105,7 +106,7 @@ DEMO_BEFORE = {
                    "patience": 50, "early_stop": 50, "min_lr": 1e-06, "bootstrap": 1.0, "grad_clip": 1000.0,
                    "pose_weight": 0.0, "jitter_shift": 0.0, "jitter_scale": 0.0, "seed": 0,
                    "val_criterion": "elbo"},
-    "train-heads": {"labels": True, "epochs": 30, "translation_epochs": None, "batch_size": 1024,
+    "train-heads": {"labels": True, "epochs": 30, "translation_epochs": None, "min_steps": 450, "batch_size": 1024,
                     "rotation_hidden": "512,256,128,64", "translation_hidden": "256,128,64,32,16,8",
                     "coding": "normalized", "rotation_loss": "symmetric", "rotation_frame": "allocentric",
                     "latent_sampling": "posterior", "rotation_head": "grid", "rotation_cells": 4096,
@@ -113,7 +114,7 @@ DEMO_BEFORE = {
                     "patience": None, "early_stop": None, "min_lr": 1e-06, "seed": 0},
 }
 QUICK_BEFORE = {"preprocess-train": {"size": 16}, "train-cvae": {"preset": "smoke", "epochs": 2},
-                "train-heads": {"epochs": 50, "rotation_hidden": "128,64,32,16",
+                "train-heads": {"epochs": 50, "min_steps": 0, "rotation_hidden": "128,64,32,16",
                                 "translation_hidden": "128,64,32,16,8,4"}}
 
 

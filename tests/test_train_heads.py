@@ -226,3 +226,26 @@ def test_translation_epochs_cap_the_centre_and_distance_heads_only(tmp_path):
     for r in _rows(run / "heads" / "metrics.csv"):
         epochs[r["head"]] = max(epochs.get(r["head"], 0), int(r["epoch"]))
     assert epochs == {"rotation": 4, "centre": 2, "distance": 2}
+
+
+def test_epochs_for_steps_counts_the_minibatches_of_an_epoch():
+    from cvampose.train.heads import epochs_for_steps
+
+    assert epochs_for_steps(450, 4968, 1024) == 90  # 5 steps an epoch (the last one short)
+    assert epochs_for_steps(450, 16001, 1024) == 29  # 16 steps an epoch: the demo's 30 epochs are more
+    assert epochs_for_steps(10, 100, 0) == 10 and epochs_for_steps(10, 100, 500) == 10  # one step an epoch
+    assert epochs_for_steps(0, 100, 10) == 0
+
+
+def test_min_steps_raises_the_caps_where_the_rows_are_few(tmp_path):
+    """32 rows in minibatches of 8 are 4 steps an epoch: --min-steps 10 makes every cap 3 epochs (12 steps),
+    above --epochs 2 and --translation-epochs 1; each head runs to its cap (no early stop that soon)."""
+    run = _toy_run(tmp_path, n_train=32, n_val=16)
+    assert cli.main(["train", "heads", str(run), "--recipe", "quick", "--epochs", "2", "--translation-epochs", "1",
+                     "--batch-size", "8", "--min-steps", "10", "--quiet"]) == 0
+    epochs = {}
+    for r in _rows(run / "heads" / "metrics.csv"):
+        epochs[r["head"]] = max(epochs.get(r["head"], 0), int(r["epoch"]))
+    assert epochs == {"rotation": 3, "centre": 3, "distance": 3}
+    results = json.loads((run / "heads" / "config.json").read_text())["results"]
+    assert {h: r["epoch_cap"] for h, r in results.items()} == {"rotation": 3, "centre": 3, "distance": 3}

@@ -3,14 +3,14 @@
 # (docs/design.md, docs/experiments/), never on test targets.
 # Bump `version` when a value changes: run folders record the recipe's name and version.
 name: cpu
-version: 3
+version: 4
 description: >
   The demo's settings for a CPU budget: 64 px padded crops with pixel-aligned (crop) targets, the compact
   preset for 3 epochs (bf16 where native), lr 1e-3, the plain reconstruction sum, gradient clipping at
   1000 and the ELBO as validation loss; 4x (rotation) and 2x (translation) wider heads on shuffled
-  minibatches of 1024 for 30 epochs, the rotation as a classification over a 4,096-cell grid about the
-  viewing ray (soft labels up to symmetry, validated on the rotation recall), trained on posterior draws,
-  normalized coding.
+  minibatches of 1024 for 30 epochs (more where that is under 450 steps), the rotation as a
+  classification over a 4,096-cell grid about the viewing ray (soft labels up to symmetry, validated on
+  the rotation recall), trained on posterior draws, normalized coding.
 preprocess:
   size: 64                 # the compact preset's input
   border: pad              # keeps the aspect of truncated objects (and is what crop targets align with)
@@ -28,6 +28,7 @@ train_cvae:
   pose_weight: 0.0         # on val, W=100 did not beat the two-stage code (rotation 66.0 vs 65.0 deg)
 train_heads:
   epochs: 30               # with the grid head: val AR_MSSD/MSPD 0.196 vs 0.199 at 80 epochs, 2.7x cheaper
+  min_steps: 450           # unseen-mesh set (5 steps an epoch): val 0.070/0.269 vs 0.052/0.250 at 30 epochs; the demo takes 480
   batch_size: 1024
   rotation_hidden: 512,256,128,64
   translation_hidden: 256,128,64,32,16,8   # val AR_MSSD/MSPD 0.120/0.316 vs 0.119/0.315 at 4x the published widths, 1.5x cheaper

@@ -12,5 +12,6 @@ train_cvae:
   epochs: 2
 train_heads:
   epochs: 50
+  min_steps: 0                         # a tiny set makes a step per epoch: 50 epochs, not 450
   rotation_hidden: 128,64,32,16        # the published widths: a tenth of the cpu recipe's work per step
   translation_hidden: 128,64,32,16,8,4

@@ -116,6 +116,8 @@ class HeadsTrainSettings:
     labels: bool = setting(True, "the one-hot label at the input of every head layer (--no-labels: the ablation)")
     epochs: int = setting(100000, "epoch cap per head (published: 100000, the stop rule ends training)")
     translation_epochs: int | None = setting(None, "epoch cap of the centre and distance heads (none: --epochs)")
+    min_steps: int = setting(0, "optimizer steps each head takes at least: where the training rows are few, "
+                             "the epoch caps rise to reach them (0: the caps as they are, published)")
     batch_size: int = setting(0, "rows per step; 0 = the whole training set in one step (published)")
     rotation_hidden: str = setting("128,64,32,16", "hidden widths of the rotation head (published 128,64,32,16)",
                                    metavar="W,W,...")
@@ -165,6 +167,7 @@ class HeadsTrainSettings:
         checks.integer(self.epochs, "--epochs", low=1)
         checks.integer(self.translation_epochs, "--translation-epochs", low=1, allow_none=True)
         checks.integer(self.batch_size, "--batch-size", low=0)
+        checks.integer(self.min_steps, "--min-steps", low=0)
         checks.integer(self.seed, "--seed", low=0)
         for name, low in (("patience", 0), ("early_stop", 1)):
             checks.integer(getattr(self, name), _flag(name), low=low, allow_none=True)

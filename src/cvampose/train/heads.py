@@ -114,6 +114,15 @@ def minibatches(batch: dict[str, torch.Tensor], batch_size: int, epoch: int, see
     return [{k: v[order[i:i + batch_size]] for k, v in batch.items()} for i in range(0, n, batch_size)]
 
 
+def epochs_for_steps(steps: int, rows: int, batch_size: int) -> int:
+    """The epochs that take at least ``steps`` optimizer steps over ``rows`` training rows in minibatches of
+    ``batch_size`` (0: the whole set per step, as :func:`minibatches` cuts them); 0 for no steps."""
+    if steps <= 0:
+        return 0
+    per_epoch = 1 if batch_size <= 0 or batch_size >= rows else math.ceil(rows / batch_size)
+    return math.ceil(steps / per_epoch)
+
+
 def parse_widths(text: str, flag: str) -> tuple[int, ...]:
     """'512,256,128' → (512, 256, 128); anything else is a CvamInputError naming the flag."""
     try:
@@ -296,13 +305,14 @@ def _fit_heads(heads, settings: HeadsTrainSettings, train_b, val_b, losses, out:
         for name in HEAD_NAMES:
             t0 = time.perf_counter()
             cap = settings.epochs if name == "rotation" or settings.translation_epochs is None else settings.translation_epochs
+            cap = max(cap, epochs_for_steps(settings.min_steps, int(train_b["mu"].shape[0]), settings.batch_size))
             val_loss = losses.get(f"{name}_val", losses[name])
             res = fit(getattr(heads, name), train_batches, lambda e: [val_b], losses[name], val_loss,
                       dataclasses.replace(fit_cfg, max_epochs=cap),
                       out / name, device=device, progress=show, desc=f"heads {name}",
                       save_every=250 if settings.batch_size == 0 else 10, epoch_bar=True, tensorboard=False)
             best_row = next(r for r in res.history if r["epoch"] == res.best_epoch)
-            results[name] = {"epochs": res.epochs, "best_epoch": res.best_epoch, "best_val": res.best_val,
+            results[name] = {"epoch_cap": cap, "epochs": res.epochs, "best_epoch": res.best_epoch, "best_val": res.best_val,
                              "stop_reason": res.stop_reason, "seconds": time.perf_counter() - t0,
                              **{k: v for k, v in best_row.items() if k.startswith("val_") and k != "val_loss"}}
             rows.extend({"head": name, **r} for r in res.history)
