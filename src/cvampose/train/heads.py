@@ -301,19 +301,20 @@ def _fit_heads(heads, settings: HeadsTrainSettings, train_b, val_b, losses, out:
         drawn = posterior_sample(train_b, epoch, settings.seed) if settings.latent_sampling == "posterior" else train_b
         return minibatches(drawn, settings.batch_size, epoch, settings.seed)
 
+    floor = epochs_for_steps(settings.min_steps, int(train_b["mu"].shape[0]), settings.batch_size)  # --min-steps
     try:
         for name in HEAD_NAMES:
             t0 = time.perf_counter()
             cap = settings.epochs if name == "rotation" or settings.translation_epochs is None else settings.translation_epochs
-            cap = max(cap, epochs_for_steps(settings.min_steps, int(train_b["mu"].shape[0]), settings.batch_size))
+            cap = max(cap, floor)
             val_loss = losses.get(f"{name}_val", losses[name])
             res = fit(getattr(heads, name), train_batches, lambda e: [val_b], losses[name], val_loss,
                       dataclasses.replace(fit_cfg, max_epochs=cap),
                       out / name, device=device, progress=show, desc=f"heads {name}",
                       save_every=250 if settings.batch_size == 0 else 10, epoch_bar=True, tensorboard=False)
             best_row = next(r for r in res.history if r["epoch"] == res.best_epoch)
-            results[name] = {"epoch_cap": cap, "epochs": res.epochs, "best_epoch": res.best_epoch, "best_val": res.best_val,
-                             "stop_reason": res.stop_reason, "seconds": time.perf_counter() - t0,
+            results[name] = {"epoch_cap": cap, "epochs": res.epochs, "best_epoch": res.best_epoch,
+                             "best_val": res.best_val, "stop_reason": res.stop_reason, "seconds": time.perf_counter() - t0,
                              **{k: v for k, v in best_row.items() if k.startswith("val_") and k != "val_loss"}}
             rows.extend({"head": name, **r} for r in res.history)
     finally:
