@@ -590,6 +590,34 @@ def test_an_interrupt_inside_a_constructor_still_prints_one_line(tmp_path):
     assert proc.stderr.splitlines() == ["cvampose train: interrupted"], proc.stderr
 
 
+def test_a_client_vanishing_mid_request_leaves_the_forkserver_quiet(tmp_path):
+    """Class 5: Ctrl-C that lands while a DataLoader asks the forkserver for a worker closes the connection
+    before its file descriptors are sent; Python's forkserver then dies with an EOFError traceback on the
+    command's stderr, unless it was started by :func:`cvampose.workers.worker_context`. The request is made by
+    hand here (the address is the stdlib's private attribute) so the case is deterministic."""
+    script = tmp_path / "vanish.py"
+    script.write_text(
+        "import os, socket, sys, time\n"
+        "import torch  # noqa: F401 - a process with torch loaded is the one that uses the forkserver\n"
+        "from multiprocessing import forkserver\n"
+        "from cvampose.workers import start_method, worker_context\n"
+        "def main():\n"
+        "    assert start_method() == 'forkserver'\n"
+        "    worker = worker_context().Process(target=time.sleep, args=(0,))\n"
+        "    worker.start(); worker.join()\n"
+        "    server = forkserver._forkserver\n"
+        "    with socket.socket(socket.AF_UNIX) as client:\n"
+        "        client.connect(server._forkserver_address)\n"
+        "    _, status = os.waitpid(server._forkserver_pid, 0)\n"
+        "    print(os.waitstatus_to_exitcode(status))\n"
+        "if __name__ == '__main__':  # the worker imports this script as its main module\n"
+        "    main()\n")
+    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split() == ["1"], proc.stdout  # the server did die of the vanished client ...
+    assert proc.stderr == "", proc.stderr  # ... and said nothing
+
+
 def test_an_interrupt_stops_training_with_loader_workers_even_when_started_ignoring_it(tiny, tmp_path):
     """Classes 5 and 10: Ctrl-C (SIGINT to the process group) during `train cvae --loader-workers 2`, the
     command started as a shell without job control starts `cmd &` (SIGINT ignored): exit 130, one line, no

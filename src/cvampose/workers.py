@@ -87,13 +87,28 @@ def start_method() -> str:
     return "forkserver" if "forkserver" in methods else "spawn"
 
 
+#: What the forkserver imports at its start: the main module (Python's default) and the module that keeps the
+#: server quiet when an interrupted client vanishes mid-request.
+FORKSERVER_PRELOAD = ["__main__", "cvampose.forkserver_preload"]
+
+
+def worker_context() -> multiprocessing.context.BaseContext:
+    """The multiprocessing context of :func:`start_method`; a forkserver one preloads
+    :data:`FORKSERVER_PRELOAD` (taken when this process starts its forkserver, i.e. before its first worker)."""
+    method = start_method()
+    context = multiprocessing.get_context(method)
+    if method == "forkserver":
+        context.set_forkserver_preload(list(FORKSERVER_PRELOAD))
+    return context
+
+
 def loader_worker_options(workers: int) -> dict:
     """The DataLoader keywords for ``workers`` loader processes: none for 0; else interrupts left to the parent
     and a start method that never forks a process running torch."""
     if workers <= 0:
         return {}
     return {"num_workers": int(workers), "worker_init_fn": leave_interrupts_to_parent,
-            "multiprocessing_context": start_method()}
+            "multiprocessing_context": worker_context()}
 
 
 class WorkerPool:
@@ -105,7 +120,7 @@ class WorkerPool:
     """
 
     def __init__(self, workers: int, initializer: Callable | None = None, initargs: tuple = ()):
-        self._pool = multiprocessing.get_context(start_method()).Pool(
+        self._pool = worker_context().Pool(
             int(workers), initializer=_safe_init, initargs=(initializer, tuple(initargs)))
 
     def __enter__(self) -> "WorkerPool":
