@@ -618,6 +618,30 @@ def test_a_client_vanishing_mid_request_leaves_the_forkserver_quiet(tmp_path):
     assert proc.stderr == "", proc.stderr  # ... and said nothing
 
 
+def test_a_forkserver_worker_ignores_interrupts_from_its_first_instruction(tmp_path):
+    """Class 5: a worker started by :func:`cvampose.workers.worker_context` ignores SIGINT before any code of
+    ours runs in it (a parent that answers Ctrl-C, as from a terminal, would otherwise hand it on to the worker
+    until its ``worker_init_fn``), and the parent still answers it."""
+    script = tmp_path / "first.py"
+    script.write_text(
+        "import signal, time\n"
+        "import torch  # noqa: F401\n"
+        "from cvampose.workers import worker_context\n"
+        "def report(queue):\n"
+        "    queue.put(signal.getsignal(signal.SIGINT) is signal.SIG_IGN)\n"
+        "def main():\n"
+        "    context = worker_context()\n"
+        "    queue = context.SimpleQueue()\n"
+        "    worker = context.Process(target=report, args=(queue,))\n"
+        "    worker.start(); worker.join()\n"
+        "    print(queue.get(), signal.getsignal(signal.SIGINT) is signal.default_int_handler)\n"
+        "if __name__ == '__main__':\n"
+        "    main()\n")
+    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split() == ["True", "True"], proc.stdout
+
+
 def test_an_interrupt_stops_training_with_loader_workers_even_when_started_ignoring_it(tiny, tmp_path):
     """Classes 5 and 10: Ctrl-C (SIGINT to the process group) during `train cvae --loader-workers 2`, the
     command started as a shell without job control starts `cmd &` (SIGINT ignored): exit 130, one line, no
