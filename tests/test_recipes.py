@@ -94,7 +94,8 @@ def test_paper_recipe_prints_the_published_settings(capsys, command, published):
 # clean_targets. The heads are the cpu recipe's version 4: the grid rotation head for 30 epochs (chosen on
 # val, docs/experiments/2026-12-17-rotation-heads.md), where version 1 regressed 6D for 80 epochs, and
 # translation heads 2x (not 4x) the published widths (version 2 had 4x); version 4 adds min_steps 450,
-# which leaves the demo's caps as they were (16 steps an epoch at 1x, 30 epochs: 480 steps).
+# which leaves the demo's caps as they were (16 steps an epoch at 1x, 30 epochs: 480 steps); version 5 adds
+# rotation_decoder auto (the grid head's own rotation or the LUT's re-ranked, whichever wins on val).
 DEMO_BEFORE = {
     "preprocess-train": {"size": 64, "border": "pad", "interpolation": "auto", "visib_min": 0.1, "val_fraction": 0.1,
                          "seed": 0, "limit_per_object": None, "score_min": 0.0, "clean_targets": True,
@@ -110,7 +111,7 @@ DEMO_BEFORE = {
                     "rotation_hidden": "512,256,128,64", "translation_hidden": "256,128,64,32,16,8",
                     "coding": "normalized", "rotation_loss": "symmetric", "rotation_frame": "allocentric",
                     "latent_sampling": "posterior", "rotation_head": "grid", "rotation_cells": 4096,
-                    "grid_sigma": 20.0, "rotation_hypotheses": 6, "lr": 0.003, "lr_schedule": "plateau",
+                    "grid_sigma": 20.0, "rotation_hypotheses": 6, "rotation_decoder": "auto", "lr": 0.003, "lr_schedule": "plateau",
                     "patience": None, "early_stop": None, "min_lr": 1e-06, "seed": 0},
 }
 QUICK_BEFORE = {"preprocess-train": {"size": 16}, "train-cvae": {"preset": "smoke", "epochs": 2},

@@ -281,3 +281,51 @@ def test_predict_writes_hypotheses_beside_the_csv_and_vis_draws_them(quick_demo,
                      "--method", "lut", "--hypotheses", "2", "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "hypotheses" in err[0]
+
+
+def test_train_heads_scores_both_rotation_decoders_on_val_and_predict_uses_the_chosen_one(quick_demo, tmp_path, capsys):
+    """The quick demo's grid heads (recipe decoder auto) record the val score of the head's own rotation and of
+    the re-ranked LUT candidates and keep the higher; heads trained with --rotation-decoder rerank predict the
+    re-ranked rotations (the same as cvampose.rerank on the same codes), which the ONNX backend refuses."""
+    from cvampose import cli
+    from cvampose.bop.results import read_results_csv
+    from cvampose.fileio import read_json
+    from cvampose.predict import Predictor
+    from cvampose.rerank import rerank_rotations
+
+    demo, _ = quick_demo
+    data, run = demo / "synlmo", demo / "run"
+    score = read_json(run / "heads" / "config.json")["val_score"]
+    decoders = score["decoders"]
+    best = max(("head", "rerank"), key=lambda d: (decoders[d]["AR_MSSD_MSPD"], d == "head"))
+    assert score["rotation_decoder"] == read_json(run / "heads" / "config.json")["rotation_decoder"] == best
+    assert score["cvam"] == decoders[best]
+
+    name = f"h_rerank_{tmp_path.name}"[:40]  # the shared run gains a heads folder of this test's own
+    assert cli.main(["train", "heads", str(run), "--recipe", "quick", "--heads", name, "--epochs", "5",
+                     "--rotation-decoder", "rerank", "--quiet"]) == 0
+    assert read_json(run / name / "config.json")["rotation_decoder"] == "rerank"
+    pred = Predictor.from_run(run, device="cpu", heads=name)
+    assert pred.rerank_lut is not None
+    rng = np.random.default_rng(0)
+    mu = torch.as_tensor(rng.normal(size=(6, pred.heads.config.latent_dim)), dtype=torch.float32)
+    labels = np.arange(6) % len(pred.objects)
+    obj = np.asarray(pred.objects)[labels]
+    boxes = np.concatenate([rng.uniform(100, 400, (6, 2)), np.full((6, 2), 80.0)], 1)
+    K = np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1.0]])
+    with torch.inference_mode():  # as predict() runs it
+        R, _ = pred._poses_from_codes(mu, labels, obj, boxes, K, (640, 480))
+        logits = pred.heads.rotation(mu, pred._labels_onehot(labels))
+    assert np.allclose(R, rerank_rotations(logits, pred.heads.rotation.grid_quats, pred.rerank_lut, pred.coding, mu,
+                                           obj, boxes, K))
+    dets = data / "detections" / "synth-detector_test.json"
+    csv = tmp_path / "r.csv"
+    assert cli.main(["predict", str(run), str(data), "--detections", str(dets), "--out", str(csv), "--heads", name,
+                     "--quiet"]) == 0
+    assert len(read_results_csv(csv)) > 0
+    capsys.readouterr()
+    assert cli.main(["predict", str(run), str(data), "--detections", str(dets), "--out", str(tmp_path / "o.csv"),
+                     "--heads", name, "--backend", "onnx", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "rotation_decoder" in err[0] and "torch backend" in err[0], err
+    assert not (tmp_path / "o.csv").exists()

@@ -216,6 +216,11 @@ def test_published_heads_full_batch_and_bad_widths(tmp_path, capsys):
     capsys.readouterr()
     assert cli.main(["train", "heads", str(run), "--recipe", "cpu", "--rotation-hidden", "512,x", "--quiet"]) == 2
     assert "rotation-hidden" in capsys.readouterr().err
+    assert cfg["rotation_decoder"] == "head"  # no val score on the toy (no models): the head's own rotation
+    assert cli.main(["train", "heads", str(run), "--recipe", "cpu", "--rotation-head", "regress",
+                     "--rotation-decoder", "rerank", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--rotation-decoder" in err[0] and "grid" in err[0], err
 
 
 def test_translation_epochs_cap_the_centre_and_distance_heads_only(tmp_path):

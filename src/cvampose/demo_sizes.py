@@ -547,6 +547,13 @@ def workload(train_images: int, recipe: str = "cpu", cvae_epochs: int | None = N
                     head_epochs=int(head_epochs or r.resolved("train_heads").epochs))
 
 
+def _reranked(recipe: str) -> bool:
+    """Whether the recipe's ``train heads`` also scores the re-ranked rotations on val (a grid head that may
+    take them)."""
+    h = load_recipe(recipe).resolved("train_heads")
+    return h.rotation_head == "grid" and h.rotation_decoder != "head"
+
+
 def _modelled(w: Workload, cal: Mapping[str, Any]) -> dict[str, float]:
     """Each scaling stage's seconds before its factor and the size drift: the calibration's unit costs
     times the workload (the processes of the synthesis and cropping stages share the images evenly)."""
@@ -582,8 +589,9 @@ def predict_seconds(train_images: int, cal: Mapping[str, Any], recipe: str = "cp
     w = workload(train_images, recipe, cvae_epochs, head_epochs)
     drift = 1.0 + DRIFT_PER_SIZE * (train_images / BASE_TRAIN_IMAGES - 1.0)
     stages = {name: STAGE_FACTORS[name] * s * drift for name, s in _modelled(w, cal).items()}
-    if cal.get("heads_val_score_s_per_crop") is not None:  # train heads scores the heads' and the LUT's val poses
-        stages["train-heads"] += 2 * w.val_crops * cal["heads_val_score_s_per_crop"] + (cal.get("heads_geometry_s") or 0.0)
+    if cal.get("heads_val_score_s_per_crop") is not None:  # train heads scores the val poses of the heads, the
+        scored = 3 if _reranked(recipe) else 2  # LUT and (--rotation-decoder auto) the re-ranked rotations
+        stages["train-heads"] += scored * w.val_crops * cal["heads_val_score_s_per_crop"] + (cal.get("heads_geometry_s") or 0.0)
     speed = machine_speed(cal)
     stages.update({name: REFERENCE["stage_seconds"][name] * speed for name in TAIL})
     stages = {name: round(stages[name], 1) for name in STAGES}

@@ -30,7 +30,9 @@ from cvampose.data.crop import CropError, crop_and_resize
 from cvampose.devices import resolve_device
 from cvampose.errors import CvamInputError
 from cvampose.export import OnnxPoseSession, ensure_export
+from cvampose.fileio import read_json
 from cvampose.models.heads import heads_poses
+from cvampose.rerank import rerank_rotations
 from cvampose.run import read_run, run_config_value
 from cvampose.train.checkpoint import load_cvae, load_trained_heads
 
@@ -71,6 +73,7 @@ class Predictor:
         lut: Any = None,
         method: str = "cvam",
         onnx_session: Any = None,
+        rerank_lut: Any = None,
     ) -> None:
         if method not in ("cvam", "lut"):
             raise ValueError(f"method must be 'cvam' or 'lut', not {method!r}")
@@ -93,6 +96,11 @@ class Predictor:
         self.onnx = onnx_session
         """An :class:`cvampose.export.OnnxPoseSession` that ``predict`` uses instead of torch, or None."""
         self.backend = "torch" if onnx_session is None else "onnx"
+        if rerank_lut is not None and (onnx_session is not None or method != "cvam"):
+            raise ValueError("rerank_lut re-ranks the torch heads' grid rotations: method 'cvam', torch backend")
+        self.rerank_lut = rerank_lut
+        """A :class:`cvampose.baselines.lut.LutBaseline` whose candidates the grid head re-ranks
+        (:mod:`cvampose.rerank`, the heads' ``rotation_decoder: rerank``), or None: the head's own rotation."""
         # heads / lut may be None for an encoder-only Predictor (encode_crops, reconstruct); predict() checks.
 
     # ------------------------------------------------------------------ construction
@@ -120,19 +128,30 @@ class Predictor:
         run = read_run(run_dir)
         run_dir = run.folder
         objects, crop_size, border = run.crop_values()
+        decoder = "head"
         if method == "cvam":
             heads_name(heads)
+            decoder = rotation_decoder(run_dir, heads)
+            if decoder == "rerank" and backend == "onnx":
+                raise CvamInputError(run_dir / heads / "config.json", "rotation_decoder",
+                                     "'rerank' (the LUT's training poses re-ranked by the grid head) needs the "
+                                     "torch backend: the ONNX graph ends at the head's own rotation")
         session = _onnx_session(run_dir, heads, method, dev, backend, onnx_path)
         cvae = load_cvae(run_dir, device=dev)
-        head_module, coding, lut = None, None, None
+        head_module, coding, lut, rerank_lut = None, None, None, None
         if method == "cvam":
             head_module, coding = load_trained_heads(run_dir, heads, dev)
+            if decoder == "rerank":
+                if head_module.rotation.kind != "grid":
+                    raise CvamInputError(run_dir / heads / "config.json", "rotation_decoder", "'rerank' needs a grid "
+                                         f"rotation head, this one is {head_module.rotation.kind!r}")
+                rerank_lut = LutBaseline.from_run(run_dir, device=dev)
         elif method == "lut":
             lut = LutBaseline.from_run(run_dir, device=dev)
         else:
             raise CvamInputError(None, "method", f"must be 'cvam' or 'lut', not {method!r}")
         return cls(cvae, head_module, coding, objects, crop_size, border, dev, lut=lut, method=method,
-                   onnx_session=session)
+                   onnx_session=session, rerank_lut=rerank_lut)
 
     # ------------------------------------------------------------------ networks
     def _labels_onehot(self, labels: np.ndarray) -> torch.Tensor:
@@ -186,6 +205,11 @@ class Predictor:
             raise ValueError("this Predictor has no heads (an encoder-only Predictor cannot predict poses)")
         y = self._labels_onehot(labels)
         R, _, t = heads_poses(self.heads, self.coding, mu, y, bbox, K)
+        if self.rerank_lut is not None:
+            dtype = next(self.heads.parameters()).dtype
+            logits = self.heads.rotation(mu.to(dtype), y.to(dtype))
+            R = rerank_rotations(logits, self.heads.rotation.grid_quats, self.rerank_lut, self.coding, mu, obj_ids,
+                                 bbox, K)
         return R, t
 
     # ------------------------------------------------------------------ prediction
@@ -333,6 +357,18 @@ class Predictor:
                 if hypotheses:
                     hypotheses_out.append(p["hypotheses"])
         return estimates
+
+
+def rotation_decoder(run_dir: Path, heads: str) -> str:
+    """The rotation decoder ``train heads`` chose for ``RUN/<heads>/`` (:mod:`cvampose.rerank`): ``head`` or
+    ``rerank`` (``head`` where the config predates the choice or is missing: loading the heads says so)."""
+    cfg_path = Path(run_dir) / heads / "config.json"
+    if not cfg_path.is_file():
+        return "head"
+    decoder = read_json(cfg_path).get("rotation_decoder", "head")
+    if decoder not in ("head", "rerank"):
+        raise CvamInputError(cfg_path, "rotation_decoder", f"must be 'head' or 'rerank', got {decoder!r}")
+    return decoder
 
 
 def _parse_detection(i: int, det: Any) -> tuple[int, np.ndarray, float]:

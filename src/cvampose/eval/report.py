@@ -210,8 +210,14 @@ def _val_section(page: _Page, run: Path, summary: dict, heads: str = "heads") ->
         for m in ("cvam", "lut"):
             r = score[m]
             page.add(f"| {METHODS[m]} | {_fmt(r['AR_MSSD'])} | {_fmt(r['AR_MSPD'])} | {_fmt(r['AR_MSSD_MSPD'])} |")
+        decoders = score.get("decoders", {})
+        for d in ("head", "rerank"):
+            if d in decoders:
+                r = decoders[d]
+                page.add(f"| CVAM-Pose, rotation decoder `{d}` | {_fmt(r['AR_MSSD'])} | {_fmt(r['AR_MSPD'])} | "
+                         f"{_fmt(r['AR_MSSD_MSPD'])} |")
         page.add("", f"{score['cvam'].get('crops', '?')} val crops, one estimate each, BOP19 thresholds; "
-                 f"rotation head: `{kind}`.", "")
+                 f"rotation head: `{kind}`, rotation decoder: `{score.get('rotation_decoder', 'head')}`.", "")
     else:
         page.add(score.get("note", "no val score in the heads config (trained before it existed)"), "")
     errs = {k: v for name in ("rotation", "centre", "distance") for k, v in results.get(name, {}).items()

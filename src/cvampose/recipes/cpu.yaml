@@ -3,7 +3,7 @@
 # (docs/design.md, docs/experiments/), never on test targets.
 # Bump `version` when a value changes: run folders record the recipe's name and version.
 name: cpu
-version: 4
+version: 5
 description: >
   The demo's settings for a CPU budget: 64 px padded crops with pixel-aligned (crop) targets, the compact
   preset for 3 epochs (bf16 where native), lr 1e-3, the plain reconstruction sum, gradient clipping at
@@ -37,3 +37,4 @@ train_heads:
   rotation_frame: allocentric
   latent_sampling: posterior
   rotation_head: grid      # val AR_MSSD 0.114 / AR_MSPD 0.301 (sigma 20) vs L1 regression 0.088 / 0.234, LUT 0.085 / 0.254
+  rotation_decoder: auto   # unseen-mesh set: rerank val 0.078/0.293 vs head 0.070/0.269; the demo's 1x: head 0.119/0.315 vs 0.114/0.308

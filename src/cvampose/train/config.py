@@ -23,6 +23,7 @@ CVAE_PRESETS = ("paper", "compact", "smoke")
 LR_SCHEDULES = ("plateau", "cosine")
 VAL_CRITERIA = ("recon", "elbo")
 ROTATION_HEADS = ("regress", "grid", "hypotheses")  # as cvampose.models.heads.ROTATION_HEADS (no torch here)
+ROTATION_DECODERS = ("head", "rerank", "auto")  # cvampose.rerank
 
 
 def _cuda_available() -> bool:
@@ -138,6 +139,9 @@ class HeadsTrainSettings:
     grid_sigma: float = setting(20.0, "width in degrees of the grid head's soft labels (--rotation-head grid; "
                                 "on val: 6 and 10 worse, 15 to 25 best)", metavar="DEG")
     rotation_hypotheses: int = setting(6, "K of --rotation-head hypotheses", metavar="K")
+    rotation_decoder: str = setting("head", "head: the rotation head's own pose (published); rerank: the LUT's "
+                                    "3 nearest training poses re-ranked by the grid head; auto: whichever of the "
+                                    "two scores higher on val (--rotation-head grid)", choices=ROTATION_DECODERS)
     lr: float = setting(3e-3, "learning rate (AdamW)")
     lr_schedule: str = setting("plateau", "plateau: ReduceLROnPlateau on the val loss (published); cosine: "
                                "half-cosine decay to --min-lr at each head's epoch cap", choices=LR_SCHEDULES)
@@ -181,6 +185,10 @@ class HeadsTrainSettings:
         checks.integer(self.rotation_cells, "--rotation-cells", low=2)
         checks.integer(self.rotation_hypotheses, "--rotation-hypotheses", low=1)
         checks.finite_number(self.grid_sigma, "--grid-sigma", low=0, low_open=True)
+        _choice(self.rotation_decoder, "--rotation-decoder", ROTATION_DECODERS)
+        if self.rotation_decoder == "rerank" and self.rotation_head != "grid":
+            raise CvamInputError(None, "--rotation-decoder", "rerank re-ranks by the grid head's probabilities: it "
+                                 f"needs --rotation-head grid, not {self.rotation_head}")
         _choice(self.lr_schedule, "--lr-schedule", LR_SCHEDULES)
 
 

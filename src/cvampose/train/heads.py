@@ -45,6 +45,7 @@ from cvampose.models.heads import HeadsConfig, PoseHeads, heads_poses
 from cvampose.models.losses import symmetric_rotation_deg, symmetric_rotation_l1
 from cvampose.models.rotation import rot6d_to_rotmat
 from cvampose.models.rotation_grid import soft_label_cross_entropy, sparse_soft_labels
+from cvampose.rerank import RERANK_CANDIDATES, RERANK_SIMILARITY_WEIGHT, rerank_rotations
 from cvampose.run import RunConfig, read_run
 from cvampose.settings import settings_dict
 from cvampose.train.checkpoint import file_sha1, save_module
@@ -362,7 +363,8 @@ def train_heads(settings: HeadsTrainSettings, run: str | Path, name: str = "head
     losses = _losses(coding, syms, symmetric, heads.rotation, settings.grid_sigma)
     results, rows = _fit_heads(heads, settings, train_b, val_b, losses, out, device, show, threads)
     save_module(out / "model.safetensors", heads)
-    val_score = score_on_val(run, store_root, objects, heads, coding, val_b, val_raw)
+    val_score = score_on_val(run, store_root, objects, heads, coding, val_b, val_raw, settings.rotation_decoder)
+    decoder = val_score.get("rotation_decoder", "rerank" if settings.rotation_decoder == "rerank" else "head")
     if show:
         log.info("heads: %s", format_val_score(val_score))
     write_metrics_csv(out / "metrics.csv", rows)
@@ -374,17 +376,21 @@ def train_heads(settings: HeadsTrainSettings, run: str | Path, name: str = "head
                                             torch.get_num_threads(), "device": device.type},
         "results": results, "seconds": seconds,
         "rotation_loss": sym_note, "train_crops": int(train_b["mu"].shape[0]), "val_crops": int(val_b["mu"].shape[0]),
-        "val_score": val_score,
+        "val_score": val_score, "rotation_decoder": decoder,
     })
     return {"heads": results, "seconds": seconds, "out": str(out), "model": heads, "coding": coding,
-            "val_score": val_score}
+            "val_score": val_score, "rotation_decoder": decoder}
 
 
 def score_on_val(run: Path, store_root: Path, objects: list[int], heads, coding, val_b: dict[str, torch.Tensor],
-                 val_raw: tuple) -> dict[str, Any]:
+                 val_raw: tuple, rotation_decoder: str = "head") -> dict[str, Any]:
     """AR_MSSD and AR_MSPD (BOP thresholds, :mod:`cvampose.eval.val_score`) on the val crops of CVAM-Pose's
     heads and of the LUT baseline over the same run's training codes, each crop with its own box and K.
-    Empty (with a note) where the store's source dataset or its ``models_eval/`` cannot be read."""
+
+    A grid head with ``rotation_decoder`` rerank or auto is also scored with the :mod:`cvampose.rerank`
+    rotations (``decoders``: both scores); ``rotation_decoder`` in the result is the one CVAM-Pose uses (auto:
+    the higher AR_MSSD_MSPD, the head's own pose on a tie) and ``cvam`` is its score. Empty (with a note) where
+    the store's source dataset or its ``models_eval/`` cannot be read."""
     bbox, K, _, t_gt, R_gt, label = val_raw
     obj_ids = np.asarray(objects, np.int64)[label]
     try:
@@ -392,14 +398,26 @@ def score_on_val(run: Path, store_root: Path, objects: list[int], heads, coding,
         geometry, width = load_geometry(Path(source["dataset"]), sorted(set(obj_ids.tolist())))
     except (CvamInputError, KeyError, TypeError, OSError) as exc:
         return {"note": f"no val score: the store's source dataset cannot be read ({exc})"}
+    rerank = rotation_decoder != "head" and heads.rotation.kind == "grid"
     with torch.inference_mode():
         R_c, _, t_c = heads_poses(heads.eval(), coding, val_b["mu"], val_b["y"], bbox, K)
         lut = LutBaseline.from_run(run, device=val_b["mu"].device)
         R_l, t_l, _ = lut.estimate(val_b["mu"], obj_ids, bbox, K)
+        if rerank:
+            R_r = rerank_rotations(heads.rotation(val_b["mu"], val_b["y"]), heads.rotation.grid_quats, lut, coding,
+                                   val_b["mu"], obj_ids, bbox, K)
     heads.train()
-    return {"cvam": pose_ar(R_c, t_c, R_gt, t_gt, K, obj_ids, geometry, width),
-            "lut": pose_ar(R_l, t_l, R_gt, t_gt, K, obj_ids, geometry, width),
-            "thresholds": "BOP19: MSSD 0.05..0.5 x diameter, MSPD 5..50 px x width/640; one estimate per val crop"}
+    score = {"cvam": pose_ar(R_c, t_c, R_gt, t_gt, K, obj_ids, geometry, width),
+             "lut": pose_ar(R_l, t_l, R_gt, t_gt, K, obj_ids, geometry, width),
+             "thresholds": "BOP19: MSSD 0.05..0.5 x diameter, MSPD 5..50 px x width/640; one estimate per val crop",
+             "rotation_decoder": "head"}
+    if rerank:
+        decoders = {"head": score["cvam"], "rerank": pose_ar(R_r, t_c, R_gt, t_gt, K, obj_ids, geometry, width),
+                    "rerank_candidates": RERANK_CANDIDATES, "rerank_similarity_weight": RERANK_SIMILARITY_WEIGHT}
+        better = decoders["rerank"]["AR_MSSD_MSPD"] > decoders["head"]["AR_MSSD_MSPD"]
+        chosen = "rerank" if rotation_decoder == "rerank" or better else "head"
+        score |= {"decoders": decoders, "rotation_decoder": chosen, "cvam": decoders[chosen]}
+    return score
 
 
 def format_val_score(score: dict[str, Any]) -> str:
@@ -407,4 +425,6 @@ def format_val_score(score: dict[str, Any]) -> str:
     if "cvam" not in score:
         return score.get("note", "no val score")
     part = lambda k: f"AR_MSSD {score[k]['AR_MSSD']:.3f}, AR_MSPD {score[k]['AR_MSPD']:.3f}"  # noqa: E731
-    return f"val ({score['cvam']['crops']} crops): heads {part('cvam')}; LUT {part('lut')}"
+    decoder = score.get("rotation_decoder", "head")
+    which = "heads" if decoder == "head" else f"heads ({decoder} rotation)"
+    return f"val ({score['cvam']['crops']} crops): {which} {part('cvam')}; LUT {part('lut')}"
