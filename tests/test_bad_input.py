@@ -31,7 +31,8 @@ def _build(root: Path) -> dict[str, Path]:
          "--workers", "1", "--quiet"],
         ["train", "cvae", str(store), "--out", str(run), "--preset", "smoke", "--epochs", "1",
          "--threads", "1", "--quiet"],
-        ["train", "heads", str(run), "--epochs", "1", "--threads", "1", "--quiet"],
+        ["train", "heads", str(run), "--epochs", "1", "--threads", "1", "--quiet",
+         "--rotation-decoder", "head"],  # the ONNX backend's tests need heads the graph decodes as torch does
         ["predict", str(run), str(ds), "--detections", str(det), "--out", str(run) + "/results/",
          "--quiet"],
     ]

@@ -329,3 +329,7 @@ def test_train_heads_scores_both_rotation_decoders_on_val_and_predict_uses_the_c
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "rotation_decoder" in err[0] and "torch backend" in err[0], err
     assert not (tmp_path / "o.csv").exists()
+    pytest.importorskip("onnx")
+    assert cli.main(["export", str(run), "--out", str(tmp_path / "r.onnx"), "--heads", name]) == 0
+    notes = capsys.readouterr().err.strip().splitlines()
+    assert len(notes) == 1 and "note:" in notes[0] and "rotation_decoder: rerank" in notes[0], notes

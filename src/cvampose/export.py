@@ -22,6 +22,7 @@ concatenations) does not need.
 from __future__ import annotations
 
 import hashlib
+import logging
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +37,7 @@ from cvampose.errors import CvamInputError
 from cvampose.fileio import atomic_path, read_json, write_json
 from cvampose.models.coding import HeadCoding
 from cvampose.models.rotation import rot6d_to_rotmat
+from cvampose.rerank import recorded_rotation_decoder
 from cvampose.run import read_run
 from cvampose.train.checkpoint import coding_to_dict, load_cvae, load_trained_heads
 from cvampose.version import __version__
@@ -47,6 +49,7 @@ OPSET = 17
 INPUTS = ("crops", "labels", "box_features")
 OUTPUTS = ("rot6d", "centre", "distance")
 FORMAT = "cvampose-onnx-1"
+log = logging.getLogger(__name__)
 
 
 class PoseGraph(torch.nn.Module):
@@ -224,6 +227,9 @@ def export_onnx(run_dir: str | Path, out_path: str | Path, heads: str = "heads",
     desc.update(sources=sources, run=str(Path(run_dir).resolve()), heads=heads, onnx=out.name,
                 onnx_sha256=_sha256(out), tool_version=f"cvampose {__version__}", torch_version=torch.__version__)
     write_json(out.with_suffix(".json"), desc)
+    if recorded_rotation_decoder(run_dir, heads) == "rerank":
+        log.warning("%s chose the re-ranked LUT poses on val (rotation_decoder: rerank), which need the run's "
+                    "training codes: the graph gives the rotation head's own pose", Path(run_dir) / heads)
     return desc
 
 

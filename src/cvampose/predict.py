@@ -30,9 +30,8 @@ from cvampose.data.crop import CropError, crop_and_resize
 from cvampose.devices import resolve_device
 from cvampose.errors import CvamInputError
 from cvampose.export import OnnxPoseSession, ensure_export
-from cvampose.fileio import read_json
 from cvampose.models.heads import heads_poses
-from cvampose.rerank import rerank_rotations
+from cvampose.rerank import recorded_rotation_decoder, rerank_rotations
 from cvampose.run import read_run, run_config_value
 from cvampose.train.checkpoint import load_cvae, load_trained_heads
 
@@ -131,11 +130,12 @@ class Predictor:
         decoder = "head"
         if method == "cvam":
             heads_name(heads)
-            decoder = rotation_decoder(run_dir, heads)
+            decoder = recorded_rotation_decoder(run_dir, heads)
             if decoder == "rerank" and backend == "onnx":
                 raise CvamInputError(run_dir / heads / "config.json", "rotation_decoder",
                                      "'rerank' (the LUT's training poses re-ranked by the grid head) needs the "
-                                     "torch backend: the ONNX graph ends at the head's own rotation")
+                                     "torch backend, the ONNX graph ends at the head's own rotation: use "
+                                     "--backend torch, or train heads with --rotation-decoder head (--heads NAME)")
         session = _onnx_session(run_dir, heads, method, dev, backend, onnx_path)
         cvae = load_cvae(run_dir, device=dev)
         head_module, coding, lut, rerank_lut = None, None, None, None
@@ -357,18 +357,6 @@ class Predictor:
                 if hypotheses:
                     hypotheses_out.append(p["hypotheses"])
         return estimates
-
-
-def rotation_decoder(run_dir: Path, heads: str) -> str:
-    """The rotation decoder ``train heads`` chose for ``RUN/<heads>/`` (:mod:`cvampose.rerank`): ``head`` or
-    ``rerank`` (``head`` where the config predates the choice or is missing: loading the heads says so)."""
-    cfg_path = Path(run_dir) / heads / "config.json"
-    if not cfg_path.is_file():
-        return "head"
-    decoder = read_json(cfg_path).get("rotation_decoder", "head")
-    if decoder not in ("head", "rerank"):
-        raise CvamInputError(cfg_path, "rotation_decoder", f"must be 'head' or 'rerank', got {decoder!r}")
-    return decoder
 
 
 def _parse_detection(i: int, det: Any) -> tuple[int, np.ndarray, float]:
