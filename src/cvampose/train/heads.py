@@ -17,7 +17,7 @@ The rotation target is R_m2c as published (``camera``) or allocentric (relative 
 the crop's box centre), which is what the crop's pixels determine (:mod:`cvampose.models.view_ray`).
 
 Writes ``RUN/<heads>/model.safetensors`` (``--heads NAME``, default ``heads``) (the three best heads), ``config.json`` (HeadsConfig +
-HeadCoding + settings + per-head results), ``metrics.csv`` (one row per head and epoch, column ``head``)
+HeadCoding + settings + per-head results + the val score + the rotation decoder chosen on it, :mod:`cvampose.rerank`), ``metrics.csv`` (one row per head and epoch, column ``head``)
 and per-head folders ``rotation/``, ``centre/``, ``distance/`` with their own checkpoints.
 """
 
