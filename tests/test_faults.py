@@ -567,11 +567,17 @@ def test_sweep_of_worker_and_onnx_mutations(tiny, exported, tmp_path, capsys):
     assert len(cases) >= 30
 
 
+def _run_script(tmp_path, name: str, text: str, timeout: int = 120) -> subprocess.CompletedProcess:
+    """Run ``text`` as the script ``tmp_path/name`` in a fresh interpreter; its exit code, stdout and stderr."""
+    script = tmp_path / name
+    script.write_text(text)
+    return subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=timeout)
+
+
 def test_an_interrupt_inside_a_constructor_still_prints_one_line(tmp_path):
     """Class 5: Ctrl-C that lands while an object is half built (a DataLoader iterator starting its workers)
     leaves an object whose ``__del__`` fails when freed; the command still prints its one line, exit 130."""
-    script = tmp_path / "interrupted.py"
-    script.write_text(
+    proc = _run_script(tmp_path, "interrupted.py", (
         "import argparse, sys\n"
         "import cvampose.cli as cli\n"
         "class HalfBuilt:\n"
@@ -584,8 +590,7 @@ def test_an_interrupt_inside_a_constructor_still_prints_one_line(tmp_path):
         "parser = argparse.ArgumentParser()\n"
         "parser.set_defaults(func=run, command='train')\n"
         "cli._shared_parser = lambda: parser\n"
-        "sys.exit(cli.main([]))\n")
-    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=60)
+        "sys.exit(cli.main([]))\n"), timeout=60)
     assert proc.returncode == 130, proc.stderr
     assert proc.stderr.splitlines() == ["cvampose train: interrupted"], proc.stderr
 
@@ -595,8 +600,7 @@ def test_a_client_vanishing_mid_request_leaves_the_forkserver_quiet(tmp_path):
     before its file descriptors are sent; Python's forkserver then dies with an EOFError traceback on the
     command's stderr, unless it was started by :func:`cvampose.workers.worker_context`. The request is made by
     hand here (the address is the stdlib's private attribute) so the case is deterministic."""
-    script = tmp_path / "vanish.py"
-    script.write_text(
+    proc = _run_script(tmp_path, "vanish.py", (
         "import os, socket, sys, time\n"
         "import torch  # noqa: F401 - a process with torch loaded is the one that uses the forkserver\n"
         "from multiprocessing import forkserver\n"
@@ -611,8 +615,7 @@ def test_a_client_vanishing_mid_request_leaves_the_forkserver_quiet(tmp_path):
         "    _, status = os.waitpid(server._forkserver_pid, 0)\n"
         "    print(os.waitstatus_to_exitcode(status))\n"
         "if __name__ == '__main__':  # the worker imports this script as its main module\n"
-        "    main()\n")
-    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+        "    main()\n"))
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.split() == ["1"], proc.stdout  # the server did die of the vanished client ...
     assert proc.stderr == "", proc.stderr  # ... and said nothing
@@ -622,8 +625,7 @@ def test_a_forkserver_worker_ignores_interrupts_from_its_first_instruction(tmp_p
     """Class 5: a worker started by :func:`cvampose.workers.worker_context` ignores SIGINT before any code of
     ours runs in it (a parent that answers Ctrl-C, as from a terminal, would otherwise hand it on to the worker
     until its ``worker_init_fn``), and the parent still answers it."""
-    script = tmp_path / "first.py"
-    script.write_text(
+    proc = _run_script(tmp_path, "first.py", (
         "import signal, time\n"
         "import torch  # noqa: F401\n"
         "from cvampose.workers import worker_context\n"
@@ -636,8 +638,7 @@ def test_a_forkserver_worker_ignores_interrupts_from_its_first_instruction(tmp_p
         "    worker.start(); worker.join()\n"
         "    print(queue.get(), signal.getsignal(signal.SIGINT) is signal.default_int_handler)\n"
         "if __name__ == '__main__':\n"
-        "    main()\n")
-    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+        "    main()\n"))
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.split() == ["True", "True"], proc.stdout
 
