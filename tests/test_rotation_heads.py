@@ -300,6 +300,8 @@ def test_train_heads_scores_both_rotation_decoders_on_val_and_predict_uses_the_c
     best = max(("head", "rerank"), key=lambda d: (decoders[d]["AR_MSSD_MSPD"], d == "head"))
     assert score["rotation_decoder"] == read_json(run / "heads" / "config.json")["rotation_decoder"] == best
     assert score["cvam"] == decoders[best]
+    report = (run / "report" / "report.md").read_text()
+    assert f"rotation decoder: `{best}`" in report and "| CVAM-Pose, rotation decoder `rerank` |" in report
 
     name = f"h_rerank_{tmp_path.name}"[:40]  # the shared run gains a heads folder of this test's own
     assert cli.main(["train", "heads", str(run), "--recipe", "quick", "--heads", name, "--epochs", "5",
