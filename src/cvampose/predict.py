@@ -226,7 +226,8 @@ class Predictor:
         ``"hypotheses"``: the K most likely rotations of the rotation head, most likely first, as
         ``[{R, t, probability}]`` (t is the one translation of the centre and distance heads); a grid head
         gives its K most massive modes, a hypotheses head its K hypotheses by confidence, a plain regression
-        head its one rotation at probability 1.
+        head its one rotation at probability 1. Heads whose rotation decoder is ``rerank`` still give the grid
+        head's modes here, so the first hypothesis may differ from the re-ranked pose.
         """
         self._check_hypotheses(hypotheses)
         rgb = np.asarray(rgb)

@@ -48,7 +48,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--score-min", type=float, default=None, help="drop detections scoring below this")
     p.add_argument("--hypotheses", type=int, default=0, metavar="K",
                    help="also write the K most likely poses of every estimate, with probabilities, to "
-                        "NAME_hypotheses.json beside the CSV (the rotation head's modes; --method cvam)")
+                        "NAME_hypotheses.json beside the CSV (the rotation head's modes, also for heads that "
+                        "re-rank the LUT's poses; --method cvam)")
     p.add_argument("--protocol", choices=("bop", "paper"), default="bop",
                    help="bop: every detection (default); paper: per target of test_targets_bop19.json only the "
                         "first detection in file order with score > 0.9, as the authors' detection_bop.py")
