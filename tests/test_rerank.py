@@ -7,11 +7,11 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from cvampose.baselines.lut import LutBaseline
+from cvampose.baselines.lut import LutBaseline, top_same_object
 from cvampose.models.coding import HeadCoding
 from cvampose.models.rotation_grid import rotmat_to_quaternion, super_fibonacci_quaternions
 from cvampose.models.view_ray import to_allocentric, to_camera
-from cvampose.rerank import rerank_rotations, top_same_object
+from cvampose.rerank import rerank_rotations
 
 K = np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1.0]])
 QUATS = super_fibonacci_quaternions(512)

@@ -17,40 +17,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from cvampose.baselines.lut import LutBaseline
+from cvampose.baselines.lut import LutBaseline, top_same_object
 from cvampose.errors import CvamInputError
 from cvampose.fileio import read_json
 from cvampose.models.rotation_grid import rotmat_to_quaternion
 
-__all__ = ["recorded_rotation_decoder", "RERANK_CANDIDATES", "RERANK_SIMILARITY_WEIGHT", "top_same_object", "rerank_rotations"]
+__all__ = ["recorded_rotation_decoder", "RERANK_CANDIDATES", "RERANK_SIMILARITY_WEIGHT", "rerank_rotations"]
 
 RERANK_CANDIDATES = 3  # unseen-mesh val AR_MSSD/MSPD 0.185 (k 3) vs 0.181 (k 10), head 0.170, LUT rotation 0.178
 RERANK_SIMILARITY_WEIGHT = 10.0  # per unit of cosine similarity, against the grid's log-probability
-
-
-def top_same_object(codebook: torch.Tensor, codebook_obj: torch.Tensor, queries: torch.Tensor,
-                    query_obj: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """The ``k`` most cosine-similar codes of the same object per query, most similar first → (index (N, k)
-    int64 into ``codebook``, similarity (N, k) float32); −1 / −inf where the object has fewer than k codes."""
-    device = codebook.device
-    cb = torch.nn.functional.normalize(codebook.float(), dim=1)
-    q = torch.nn.functional.normalize(queries.to(device).float(), dim=1)
-    codebook_obj, query_obj = codebook_obj.to(device), query_obj.to(device)
-    k = max(1, int(k))
-    idx = torch.full((len(q), k), -1, dtype=torch.int64, device=device)
-    sim = torch.full((len(q), k), float("-inf"), dtype=torch.float32, device=device)
-    for obj in torch.unique(query_obj).tolist():
-        qi = torch.nonzero(query_obj == obj, as_tuple=True)[0]
-        ci = torch.nonzero(codebook_obj == obj, as_tuple=True)[0]
-        if len(ci) == 0:
-            continue
-        kk = min(k, len(ci))
-        chunk = max(1, (1 << 24) // len(ci))  # similarity blocks of at most 16M entries
-        for s in range(0, len(qi), chunk):
-            rows = qi[s:s + chunk]
-            val, arg = (q[rows] @ cb[ci].T).topk(kk, dim=1)
-            idx[rows, :kk], sim[rows, :kk] = ci[arg], val
-    return idx, sim
 
 
 def rerank_rotations(grid_logits: torch.Tensor, grid_quats: torch.Tensor, lut: LutBaseline, coding,

@@ -32,7 +32,50 @@ from cvampose.models.view_ray import to_allocentric, to_camera
 from cvampose.run import read_run
 from cvampose.train.latents import load_latents
 
-__all__ = ["LutBaseline", "nearest_same_object", "lut_translation"]
+__all__ = ["LutBaseline", "nearest_same_object", "top_same_object", "lut_translation"]
+
+
+def top_same_object(
+    codebook: torch.Tensor,
+    codebook_obj: torch.Tensor,
+    queries: torch.Tensor,
+    query_obj: torch.Tensor,
+    k: int,
+    max_entries: int = 1 << 24,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ``k`` most cosine-similar codes with the same object id per query, most similar first.
+
+    codebook (M, n), codebook_obj (M,) int, queries (N, n), query_obj (N,) int → (index (N, k) int64 into
+    ``codebook``, cosine similarity (N, k) float32); −1 / −inf where the codebook has fewer than k codes of
+    that object. Batched matrix products per object, chunked so that no similarity block exceeds
+    ``max_entries``.
+    """
+    device = codebook.device
+    cb = torch.nn.functional.normalize(codebook.float(), dim=1)
+    q = torch.nn.functional.normalize(queries.to(device).float(), dim=1)
+    codebook_obj = codebook_obj.to(device)
+    query_obj = query_obj.to(device)
+    k = max(1, int(k))
+    best_idx = torch.full((q.shape[0], k), -1, dtype=torch.int64, device=device)
+    best_sim = torch.full((q.shape[0], k), float("-inf"), dtype=torch.float32, device=device)
+    for obj in torch.unique(query_obj).tolist():
+        qi = torch.nonzero(query_obj == obj, as_tuple=True)[0]
+        ci = torch.nonzero(codebook_obj == obj, as_tuple=True)[0]
+        if len(ci) == 0:
+            continue
+        cb_o = cb[ci]
+        kk = min(k, len(ci))
+        chunk = max(1, max_entries // len(ci))
+        for s in range(0, len(qi), chunk):
+            rows = qi[s : s + chunk]
+            sims = q[rows] @ cb_o.T  # (chunk, M_obj)
+            if kk == 1:  # the nearest code (max, as the LUT has always taken it)
+                val, arg = sims.max(dim=1, keepdim=True)
+            else:
+                val, arg = sims.topk(kk, dim=1)
+            best_idx[rows, :kk] = ci[arg]
+            best_sim[rows, :kk] = val
+    return best_idx, best_sim
 
 
 def nearest_same_object(
@@ -42,34 +85,11 @@ def nearest_same_object(
     query_obj: torch.Tensor,
     max_entries: int = 1 << 24,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Index (into ``codebook``) of the most cosine-similar code with the same object id, per query.
-
-    codebook (M, n), codebook_obj (M,) int, queries (N, n), query_obj (N,) int → (index (N,) int64, cosine
-    similarity (N,) float32). Index −1 / similarity −inf where the codebook has no code of that object.
-    Batched matrix products per object, chunked so that no similarity block exceeds ``max_entries``.
-    """
-    device = codebook.device
-    cb = torch.nn.functional.normalize(codebook.float(), dim=1)
-    q = torch.nn.functional.normalize(queries.to(device).float(), dim=1)
-    codebook_obj = codebook_obj.to(device)
-    query_obj = query_obj.to(device)
-    n = q.shape[0]
-    best_idx = torch.full((n,), -1, dtype=torch.int64, device=device)
-    best_sim = torch.full((n,), float("-inf"), dtype=torch.float32, device=device)
-    for obj in torch.unique(query_obj).tolist():
-        qi = torch.nonzero(query_obj == obj, as_tuple=True)[0]
-        ci = torch.nonzero(codebook_obj == obj, as_tuple=True)[0]
-        if len(ci) == 0:
-            continue
-        cb_o = cb[ci]
-        chunk = max(1, max_entries // len(ci))
-        for s in range(0, len(qi), chunk):
-            rows = qi[s : s + chunk]
-            sims = q[rows] @ cb_o.T  # (chunk, M_obj)
-            val, arg = sims.max(dim=1)
-            best_idx[rows] = ci[arg]
-            best_sim[rows] = val
-    return best_idx, best_sim
+    """Index (into ``codebook``) of the most cosine-similar code with the same object id, per query:
+    :func:`top_same_object` with k = 1 → (index (N,) int64, cosine similarity (N,) float32), −1 / −inf where
+    the codebook has no code of that object."""
+    idx, sim = top_same_object(codebook, codebook_obj, queries, query_obj, 1, max_entries)
+    return idx[:, 0], sim[:, 0]
 
 
 def lut_translation(
