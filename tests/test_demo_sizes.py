@@ -88,12 +88,15 @@ def test_the_time_model_grows_with_the_size():
     ladder = predict_ladder(cal)
     totals = [ladder[s.name]["total"] for s in SIZES]
     assert all(b > a for a, b in zip(totals, totals[1:]))
+    fixed = demo_sizes.fixed_seconds(cal)
+    assert all(0 < f < 60 for f in fixed.values())
     for a, b in zip(SIZES, SIZES[1:]):
         for stage in demo_sizes.STAGES:
             if stage in demo_sizes.TAIL:  # the fixed tail: the same test split at every size
                 assert ladder[b.name]["stages"][stage] == ladder[a.name]["stages"][stage]
-            else:
-                assert ladder[b.name]["stages"][stage] > 1.9 * ladder[a.name]["stages"][stage]
+            else:  # twice the images: the part beyond the stage's fixed seconds about doubles
+                grown = (ladder[b.name]["stages"][stage] - fixed[stage]) / (ladder[a.name]["stages"][stage] - fixed[stage])
+                assert 1.9 < grown < 2.1, (stage, grown)
     # a machine twice as fast everywhere is predicted about twice as fast
     fast = {k: (v if v is None else v / 2 if k.endswith(("_s_per_image", "_s_per_crop", "_s_per_row", "_fixed_s",
                                                           "_overhead_s", "_geometry_s"))

@@ -16,13 +16,13 @@ CVAE training steps, validation batches and encoder batches at the recipe's pres
 keeps the global random state (torch, numpy, random) and the thread settings as it found them.
 
 The time model multiplies each figure by the work a size asks for (images, crops, crop-steps, head rows
-per epoch, val crops scored; :func:`workload`) and by one constant per stage (:data:`STAGE_FACTORS`),
-fitted on real runs with their calibrations (:data:`REFERENCE_RUNS`); the fixed tail (test crops, predict,
-evaluate, report) is the 1x reference's seconds scaled by how fast this machine runs the generator and the
-cropping against the reference. Per-unit costs grow a little with the size (:data:`DRIFT_PER_SIZE`, fitted
-on the 4x and 8x runs of ``accuracy_budget.py``). The prediction is as good as the calibration's moment is
-typical of the run: another process busy meanwhile (``others_busy_cores``) or a virtual machine whose speed
-drifts makes it off by as much.
+per epoch, val crops scored; :func:`workload`) and by one constant per stage (:data:`STAGE_FACTORS`), and
+adds each stage's fixed seconds (:data:`STAGE_FIXED_S`: starting the process pool, loading and writing
+models and latents), both fitted on a 1x and an 8x run with their own calibrations
+(:data:`REFERENCE_RUNS`); the fixed tail (test crops, predict, evaluate, report) is the 1x reference's
+seconds scaled by how fast this machine runs the generator and the cropping against the reference. The
+prediction is as good as the calibration's moment is typical of the run: another process busy meanwhile
+(``others_busy_cores``) or a virtual machine whose speed drifts makes it off by as much.
 """
 
 from __future__ import annotations
@@ -484,8 +484,8 @@ STAGES = ("synth", "preprocess-train", "preprocess-test", "train-cvae", "train-h
 TAIL = ("preprocess-test", "predict-cvam", "predict-lut", "evaluate-cvam", "evaluate-lut", "report")
 HEADS = ("rotation", "centre", "distance")
 
-# The reference: the run and calibration the constants below were fitted on (the cpu recipe v2: 3 CVAE
-# epochs, the grid rotation head and the 512,...,16 translation heads for 30 epochs of minibatches of 1,024).
+# The references: the runs and calibrations the constants below were fitted on (3 CVAE epochs, the grid
+# rotation head and the 256,...,8 translation heads for 30 epochs of minibatches of 1,024).
 REFERENCE_RUNS: dict[str, dict[str, Any]] = {
     # `cvampose demo --out demo_out` (recipe cpu v3, size 1x) on a 2-core AMD EPYC (Zen 3, family 25 model 1,
     # AVX2, no AVX-512, no bf16), KVM, 2 threads, nothing else running; the calibration is the run's own
@@ -503,23 +503,39 @@ REFERENCE_RUNS: dict[str, dict[str, Any]] = {
                         "heads_val_score_s_per_crop": 0.002037, "heads_geometry_s": 0.04734, "seconds": 16.27,
                         "others_busy_cores": 0.02},
     },
+    # `cvampose demo --out demo_8x --size 8x --calibrate` (recipe cpu v5) on the same kind of machine, nothing
+    # else running; the calibration was taken right before the run
+    "8x": {
+        "train_images": 20000, "cvae_epochs": 3, "head_epochs": 30,
+        "stage_seconds": {"synth": 730.47, "preprocess-train": 466.87, "preprocess-test": 1.5, "train-cvae": 1992.37,
+                          "train-heads": 337.01, "predict-cvam": 9.93, "predict-lut": 8.67, "evaluate-cvam": 9.12,
+                          "evaluate-lut": 9.03, "report": 2.77},
+        "calibration": {"device": "cpu", "synth_workers": 2, "crop_workers": 2, "threads": 2, "synth_s_per_image": 0.08708,
+                        "synth_fixed_s": 0.1906, "crop_s_per_crop": 0.006267, "crop_fixed_s": 0.09548, "bf16": False,
+                        "cvae_train_crops_per_s": 210.7, "cvae_val_crops_per_s": 684.4, "cvae_encode_crops_per_s": 1192.0,
+                        "cvae_epoch_overhead_s": 0.129, "heads_rotation_s_per_row": 6.12e-05,
+                        "heads_rotation_val_s_per_row": 3.839e-05, "heads_centre_s_per_row": 1.063e-05,
+                        "heads_centre_val_s_per_row": 3.083e-06, "heads_draw_s_per_row": 2.386e-06,
+                        "heads_val_score_s_per_crop": 0.001332, "heads_geometry_s": 0.02904, "seconds": 14.88,
+                        "others_busy_cores": 0.0},
+    },
 }
-# The machine the fixed tail's seconds are scaled from: the 1x reference.
+# The machine the fixed tail's seconds and the stages' fixed seconds are scaled from: the 1x reference.
 REFERENCE: dict[str, Any] = {"machine": "2-core AMD EPYC (Zen 3), KVM, AVX2, no bf16, 2 threads",
                              **REFERENCE_RUNS["1x"]}
-# Per stage: measured / modelled seconds of the reference, what the calibration's few steps of one process
-# miss in a whole stage (the pool's processes starting and sharing memory bandwidth and the disk, the data
-# loader, page cache, the checkpoints and logs). An earlier fit on a 2-core Ice Lake Xeon (recipe v2) gave
-# 0.93, 0.81, 1.59 and 1.15, from a calibration taken apart from its run on a virtual machine whose speed
-# drifted up to 2x within the hour: a prediction is as good as its calibration's moment is typical.
-STAGE_FACTORS: dict[str, float] = {"synth": 0.96, "preprocess-train": 1.27, "train-cvae": 1.05, "train-heads": 0.98}
+# Per stage: seconds = factor x modelled seconds + fixed seconds x the stage's speed against the reference
+# (:func:`stage_speeds`), solved exactly on the two references. The factor is what the calibration's few
+# steps of one process miss in a whole stage (processes sharing memory bandwidth and the disk, the data
+# loader, page cache, checkpoints and logs); the fixed seconds do not grow with the size. Per-unit costs
+# constant from 1x (factors 0.96, 1.27, 1.05, 0.98 and no fixed seconds) predicted the 8x reference at 1.21x
+# its time; an earlier fit on a 2-core Ice Lake Xeon (recipe v2) gave factors 0.93, 0.81, 1.59 and 1.15, from a
+# calibration taken apart from its run on a virtual machine whose speed drifted up to 2x within the hour: a
+# prediction is as good as its calibration's moment is typical.
+STAGE_FACTORS: dict[str, float] = {"synth": 0.816, "preprocess-train": 1.016, "train-cvae": 0.985, "train-heads": 0.742}
+STAGE_FIXED_S: dict[str, float] = {"synth": 15.3, "preprocess-train": 11.7, "train-cvae": 18.5, "train-heads": 10.5}
 # Seconds per head and epoch that do not scale with the rows (the fit loop, checkpoints, the metrics file),
 # at the reference's speed (scaled by :func:`machine_speed`).
 HEAD_EPOCH_OVERHEAD_S = 0.02
-# Per-unit costs grow with the size: 1 + DRIFT_PER_SIZE x (multiple - 1). On a 2-core AMD EPYC with bf16 the
-# 1x demo took 213 s, 4x 864 s and 8x 1,950 s where per-unit costs constant from 1x predict 804 and 1,592 s;
-# 0.03 predicts 875 and 1,923 s (+1 %, -1 %).
-DRIFT_PER_SIZE = 0.03
 
 
 @dataclass(frozen=True)
@@ -555,7 +571,7 @@ def _reranked(recipe: str) -> bool:
 
 
 def _modelled(w: Workload, cal: Mapping[str, Any]) -> dict[str, float]:
-    """Each scaling stage's seconds before its factor and the size drift: the calibration's unit costs
+    """Each scaling stage's seconds before its factor and fixed seconds: the calibration's unit costs
     times the workload (the processes of the synthesis and cropping stages share the images evenly)."""
     cvae = (w.cvae_epochs * (w.train_crops / cal["cvae_train_crops_per_s"] + w.val_crops / cal["cvae_val_crops_per_s"])
             + (w.train_crops + w.val_crops + w.test_crops) / cal["cvae_encode_crops_per_s"]
@@ -582,13 +598,30 @@ def machine_speed(cal: Mapping[str, Any]) -> float:
     return 0.5 * (cal["synth_s_per_image"] / ref["synth_s_per_image"] + cal["crop_s_per_crop"] / ref["crop_s_per_crop"])
 
 
+def stage_speeds(cal: Mapping[str, Any]) -> dict[str, float]:
+    """Per scaling stage, how much longer this machine takes for it than the 1x reference (1: as fast), from the
+    calibration's figure of that stage: seconds per image, per crop, CVAE crops per second, rotation-head
+    seconds per row."""
+    ref = REFERENCE["calibration"]
+    return {"synth": cal["synth_s_per_image"] / ref["synth_s_per_image"],
+            "preprocess-train": cal["crop_s_per_crop"] / ref["crop_s_per_crop"],
+            "train-cvae": ref["cvae_train_crops_per_s"] / cal["cvae_train_crops_per_s"],
+            "train-heads": cal["heads_rotation_s_per_row"] / ref["heads_rotation_s_per_row"]}
+
+
+def fixed_seconds(cal: Mapping[str, Any]) -> dict[str, float]:
+    """Each scaling stage's seconds that do not grow with the size, on the calibrated machine."""
+    speeds = stage_speeds(cal)
+    return {name: STAGE_FIXED_S[name] * speeds[name] for name in STAGE_FIXED_S}
+
+
 def predict_seconds(train_images: int, cal: Mapping[str, Any], recipe: str = "cpu", *,
                     cvae_epochs: int | None = None, head_epochs: int | None = None) -> dict[str, Any]:
     """Predicted seconds of every stage of a demo with ``train_images`` training images on the calibrated
     machine (epochs: the recipe's, or as given): ``{"stages": {stage: s}, "total": s}``."""
     w = workload(train_images, recipe, cvae_epochs, head_epochs)
-    drift = 1.0 + DRIFT_PER_SIZE * (train_images / BASE_TRAIN_IMAGES - 1.0)
-    stages = {name: STAGE_FACTORS[name] * s * drift for name, s in _modelled(w, cal).items()}
+    fixed = fixed_seconds(cal)
+    stages = {name: STAGE_FACTORS[name] * s + fixed[name] for name, s in _modelled(w, cal).items()}
     if cal.get("heads_val_score_s_per_crop") is not None:  # train heads scores the val poses of the heads, the
         scored = 3 if _reranked(recipe) else 2  # LUT and (--rotation-decoder auto) the re-ranked rotations
         stages["train-heads"] += scored * w.val_crops * cal["heads_val_score_s_per_crop"] + (cal.get("heads_geometry_s") or 0.0)
