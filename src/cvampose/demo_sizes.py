@@ -5,7 +5,8 @@ The ladder (:data:`SIZES`): ``1x`` is the demo as it always was (2,500 synthetic
 recipe's 3 CVAE epochs); each next size doubles the training images at the same epochs, so the CVAE's
 crop-steps (training crops x epochs) double too. That split, images rather than epochs, is the one measured
 to pay off (``benchmarks/accuracy_budget.py``: 4x the images gave AR 0.249 against the LUT's 0.209, 8x gave
-0.333 against 0.265). The test split (100 images) is the same at every size. A size is deterministic: the
+0.333 against 0.265; at 8x's crop-steps, 8x the images beat 4x the images for 6 epochs on val, AR_MSSD /
+AR_MSPD 0.319 / 0.597 against 0.282 / 0.559). The test split (100 images) is the same at every size. A size is deterministic: the
 same size gives the same numbers at the same thread count.
 
 Calibration runs the real code on a handful of images in a temporary folder (removed after): the
