@@ -6,8 +6,8 @@ recipe's 3 CVAE epochs); each next size doubles the training images at the same 
 crop-steps (training crops x epochs) double too. That split, images rather than epochs, is the one measured
 to pay off (``benchmarks/accuracy_budget.py``: 4x the images gave AR 0.249 against the LUT's 0.209, 8x gave
 0.333 against 0.265; at 8x's crop-steps, 8x the images beat 4x the images for 6 epochs on val, AR_MSSD /
-AR_MSPD 0.319 / 0.597 against 0.282 / 0.559). The test split (100 images) is the same at every size. A size is deterministic: the
-same size gives the same numbers at the same thread count.
+AR_MSPD 0.319 / 0.597 against 0.282 / 0.559). The test split (100 images) is the same at every size. A size
+is deterministic: the same size gives the same numbers at the same thread count.
 
 Calibration runs the real code on a handful of images in a temporary folder (removed after): the
 generator at the demo's preset, the crop store at the recipe's preprocess settings (clean targets), a few
@@ -592,13 +592,6 @@ def _modelled(w: Workload, cal: Mapping[str, Any]) -> dict[str, float]:
     }
 
 
-def machine_speed(cal: Mapping[str, Any]) -> float:
-    """How much longer this machine takes for the numpy/Embree work than the reference: the mean of the
-    ratios of its seconds per synthesised image and per crop (1: as fast as the reference)."""
-    ref = REFERENCE["calibration"]
-    return 0.5 * (cal["synth_s_per_image"] / ref["synth_s_per_image"] + cal["crop_s_per_crop"] / ref["crop_s_per_crop"])
-
-
 def stage_speeds(cal: Mapping[str, Any]) -> dict[str, float]:
     """Per scaling stage, how much longer this machine takes for it than the 1x reference (1: as fast), from the
     calibration's figure of that stage: seconds per image, per crop, CVAE crops per second, rotation-head
@@ -608,6 +601,13 @@ def stage_speeds(cal: Mapping[str, Any]) -> dict[str, float]:
             "preprocess-train": cal["crop_s_per_crop"] / ref["crop_s_per_crop"],
             "train-cvae": ref["cvae_train_crops_per_s"] / cal["cvae_train_crops_per_s"],
             "train-heads": cal["heads_rotation_s_per_row"] / ref["heads_rotation_s_per_row"]}
+
+
+def machine_speed(cal: Mapping[str, Any]) -> float:
+    """How much longer this machine takes for the numpy/Embree work than the reference: the mean of the
+    ratios of its seconds per synthesised image and per crop (1: as fast as the reference)."""
+    speeds = stage_speeds(cal)
+    return 0.5 * (speeds["synth"] + speeds["preprocess-train"])
 
 
 def fixed_seconds(cal: Mapping[str, Any]) -> dict[str, float]:
