@@ -141,8 +141,7 @@ def test_experimental_options_that_lost_are_grouped_with_their_figure():
     text = PARSERS["train cvae"].format_help()
     assert EXPERIMENTAL_HEADING + ":" in text
     group = " ".join(text.split(EXPERIMENTAL_HEADING + ":")[1].split("\n\n")[0].split())
-    for flag, figure in (("--augment", "56.5° vs 56.8°"), ("--lr-schedule", "495 vs 486"),
-                         ("--pose-weight", "66.0° vs 65.0°")):
+    for flag, figure in (("--augment", "56.5° vs 56.8°"), ("--lr-schedule", "495 vs 486")):
         assert flag in group and figure in group, flag
 
 

@@ -32,6 +32,7 @@ PUBLISHED_CVAE = {
     "grad_clip": (None, "scripts_method/cvae.py: no gradient clipping"),
     "bf16": (False, "scripts_method/cvae.py: fp32 training"),
     "pose_weight": (0.0, "paper: the CVAE and the MLPs are trained in two separate stages"),
+    "pose_rotation": ("regress", "no pose loss at W = 0; the published rotation head regresses 6D (DESIGN.md 5)"),
     "jitter_shift": (0.0, "scripts_method/engine.py DenseDataset: the crops as stored, no box jitter"),
     "jitter_scale": (0.0, "scripts_method/engine.py DenseDataset: the crops as stored, no box jitter"),
     "seed": (0, "scripts_method/cvae.py: torch.manual_seed(0)"),
@@ -95,7 +96,9 @@ def test_paper_recipe_prints_the_published_settings(capsys, command, published):
 # val, docs/experiments/2026-12-17-rotation-heads.md), where version 1 regressed 6D for 80 epochs, and
 # translation heads 2x (not 4x) the published widths (version 2 had 4x); version 4 adds min_steps 450,
 # which leaves the demo's caps as they were (16 steps an epoch at 1x, 30 epochs: 480 steps); version 5 adds
-# rotation_decoder auto (the grid head's own rotation or the LUT's re-ranked, whichever wins on val).
+# rotation_decoder auto (the grid head's own rotation or the LUT's re-ranked, whichever wins on val); version
+# 6 a pose-aware code (pose_weight 300 with the grid cross-entropy as its rotation loss,
+# docs/experiments/2026-12-17-pose-aware-grid.md).
 DEMO_BEFORE = {
     "preprocess-train": {"size": 64, "border": "pad", "interpolation": "auto", "visib_min": 0.1, "val_fraction": 0.1,
                          "seed": 0, "limit_per_object": None, "score_min": 0.0, "clean_targets": True,
@@ -105,8 +108,8 @@ DEMO_BEFORE = {
                    "latent_dim": None, "label_embedding": None, "batch_size": 128, "lr": 0.001,
                    "bf16": "native", "augment": False, "lr_schedule": "plateau",
                    "patience": 50, "early_stop": 50, "min_lr": 1e-06, "bootstrap": 1.0, "grad_clip": 1000.0,
-                   "pose_weight": 0.0, "jitter_shift": 0.0, "jitter_scale": 0.0, "seed": 0,
-                   "val_criterion": "elbo"},
+                   "pose_weight": 300.0, "pose_rotation": "grid", "jitter_shift": 0.0, "jitter_scale": 0.0,
+                   "seed": 0, "val_criterion": "elbo"},
     "train-heads": {"labels": True, "epochs": 30, "translation_epochs": None, "min_steps": 450, "batch_size": 1024,
                     "rotation_hidden": "512,256,128,64", "translation_hidden": "256,128,64,32,16,8",
                     "coding": "normalized", "rotation_loss": "symmetric", "rotation_frame": "allocentric",

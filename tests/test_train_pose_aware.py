@@ -108,3 +108,68 @@ def test_pose_weight_trains_the_heads_moves_the_encoder_and_loads(tmp_path):
 
     out = train_heads(HeadsTrainSettings(epochs=2), tmp_path / "posed", progress=False)
     assert set(out["heads"]) == {"rotation", "centre", "distance"}
+
+
+def test_grid_rotation_loss_is_lowest_at_the_ground_truth_cell():
+    """The grid pose term: logits peaked at the GT's cell give a smaller cross-entropy and a rotation error
+    under the grid's spacing; peaked at a cell far from the GT, a larger one and a large error."""
+    from cvampose.models.coding import HeadCoding
+    from cvampose.models.heads import HeadsConfig, PoseHeads
+    from cvampose.train.pose_aware import pose_terms
+
+    head = PoseHeads(HeadsConfig(latent_dim=4, num_labels=1, rotation_head="grid", rotation_cells=512)).rotation
+    q = head.grid_quats.double()
+    g = torch.Generator().manual_seed(0)
+    axis = torch.nn.functional.normalize(torch.randn(6, 3, generator=g, dtype=torch.float64), dim=1)
+    angle = torch.rand(6, 1, generator=g, dtype=torch.float64) * 3.0
+    from cvampose.models.rotation_grid import quaternion_to_rotmat
+
+    R_gt = quaternion_to_rotmat(torch.cat((torch.cos(angle / 2), axis * torch.sin(angle / 2)), dim=1)).float()
+    nearest = (torch.cat((torch.cos(angle / 2), axis * torch.sin(angle / 2)), dim=1) @ q.T).abs().argmax(dim=1)
+    farthest = (torch.cat((torch.cos(angle / 2), axis * torch.sin(angle / 2)), dim=1) @ q.T).abs().argmin(dim=1)
+    batch = {"label": torch.ones(6, 1), "rot_t": R_gt, "centre_t": torch.zeros(6, 2), "dist_t": torch.zeros(6, 1),
+             "bbox": torch.tensor([[10.0, 10.0, 20.0, 20.0]] * 6), "K": torch.eye(3).expand(6, 3, 3),
+             "centre": torch.full((6, 2), 20.0), "t": torch.tensor([[0.0, 0.0, 500.0]] * 6)}
+    coding = HeadCoding(mode="paper", rotation="allocentric")
+    zeros = {"centre": torch.zeros(6, 2), "dist": torch.zeros(6, 1)}
+
+    def peaked(cells):
+        logits = torch.zeros(6, len(q))
+        logits[torch.arange(6), cells] = 30.0
+        return pose_terms({"logits": logits, **zeros}, batch, coding, [torch.eye(3)[None]], head)
+
+    good, bad = peaked(nearest), peaked(farthest)
+    assert float(good["pose"]) < float(bad["pose"]) - 1.0
+    assert float(good["deg"]) < 15.0 and float(bad["deg"]) > 90.0
+
+
+def test_grid_pose_rotation_trains_records_and_loads(tmp_path):
+    """--pose-rotation grid: the auxiliary grid head learns, the run records its kind, and the CVAE loader,
+    the latents and the heads read the run as before; its encoder differs from the regression's."""
+    import json
+
+    from cvampose.train.checkpoint import load_cvae
+    from cvampose.train.config import HeadsTrainSettings
+    from cvampose.train.heads import train_heads
+
+    store = _posed_store(tmp_path / "store")
+    train_cvae(_settings(epochs=4, pose_weight=100.0), store, tmp_path / "l1", progress=False)
+    train_cvae(_settings(epochs=4, pose_weight=100.0, pose_rotation="grid"), store, tmp_path / "grid", progress=False)
+    with open(tmp_path / "grid" / "cvae" / "metrics.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert float(rows[-1]["train_pose"]) < float(rows[0]["train_pose"])
+    assert "val_deg" in rows[0]
+    record = json.loads((tmp_path / "grid" / "config.json").read_text())["pose_heads"]
+    assert record["heads"]["rotation_head"] == "grid" and record["weight"] == 100.0
+    a = dict(load_cvae(tmp_path / "l1").named_parameters())
+    b = dict(load_cvae(tmp_path / "grid").named_parameters())
+    assert any(not torch.equal(a[k], b[k]) for k in a if "encoder" in k)
+    out = train_heads(HeadsTrainSettings(epochs=2), tmp_path / "grid", progress=False)
+    assert set(out["heads"]) == {"rotation", "centre", "distance"}
+
+
+def test_an_unknown_pose_rotation_is_one_line():
+    from cvampose.errors import CvamInputError
+
+    with pytest.raises(CvamInputError, match="--pose-rotation"):
+        _settings(pose_rotation="hypotheses").validate()

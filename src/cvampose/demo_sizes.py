@@ -269,9 +269,8 @@ def _cvae_figures(store: Path, cvae_settings, device, steps: int, warmup: int, t
 
     from cvampose.data.loader import CropDataset
     from cvampose.data.store import CropStore
-    from cvampose.models import elbo_loss
     from cvampose.models.cvae import Cvae
-    from cvampose.train.cvae import cvae_config_for
+    from cvampose.train.cvae import cvae_config_for, cvae_loss, pose_setup
     from cvampose.train.fit import FitConfig, fit, seed_everything
     from cvampose.train.latents import encode_split
 
@@ -283,18 +282,20 @@ def _cvae_figures(store: Path, cvae_settings, device, steps: int, warmup: int, t
     val_batch = max(batch, 64)  # as train cvae's validation loader
     seed_everything(cvae_settings.seed)
     model = Cvae(cfg).to(device)
+    weight = float(cvae_settings.pose_weight)
+    pose = pose_setup(cvae_settings, store, train.store, model, len(train.store.objects)) if weight > 0 else None
+    if pose is not None:  # the pose-aware code: its heads and targets cost what they cost in train cvae
+        model = pose["model"].to(device)
     alpha, bootstrap = float(cvae_settings.alpha), float(cvae_settings.bootstrap)
     val_alpha = alpha if cvae_settings.val_criterion == "elbo" else 0.0
 
     def loss(a, b):
-        def fn(m, batch_):
-            recon, mu, logvar = m(batch_["image"], batch_["label"])
-            return elbo_loss(recon, batch_["target"], mu, logvar, alpha=a, bootstrap=b)
-        return fn
+        return cvae_loss(a, b, pose, weight)
 
     def batches(dataset, size: int, count: int):
         cycled = _Cycled(dataset, size * count)
-        return (cycled.__getitems__(list(range(i, i + size))) for i in range(0, len(cycled), size))
+        made = (cycled.__getitems__(list(range(i, i + size))) for i in range(0, len(cycled), size))
+        return made if pose is None else (pose["targets"](b) for b in made)
 
     timed_train = _Timed(batches(train, batch, warmup + steps), deadline, at_least=warmup + 1)
     timed_val = _Timed(batches(val, val_batch, 3))

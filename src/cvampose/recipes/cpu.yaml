@@ -3,11 +3,12 @@
 # (docs/design.md, docs/experiments/), never on test targets.
 # Bump `version` when a value changes: run folders record the recipe's name and version.
 name: cpu
-version: 5
+version: 6
 description: >
   The demo's settings for a CPU budget: 64 px padded crops with pixel-aligned (crop) targets, the compact
   preset for 3 epochs (bf16 where native), lr 1e-3, the plain reconstruction sum, gradient clipping at
-  1000 and the ELBO as validation loss; 4x (rotation) and 2x (translation) wider heads on shuffled
+  1000 and the ELBO as validation loss, and a pose-aware code (small heads on mu trained with the CVAE,
+  weight 300, the rotation as a grid classification); 4x (rotation) and 2x (translation) wider heads on shuffled
   minibatches of 1024 for 30 epochs (more where that is under 450 steps), the rotation as a
   classification over a 4,096-cell grid about the viewing ray (soft labels up to symmetry, validated on
   the rotation recall), trained on posterior draws, normalized coding.
@@ -25,7 +26,8 @@ train_cvae:
   bf16: null               # where native (AMX/AVX512_BF16, bf16 GPUs): several times faster; emulated: slower
   augment: false           # slowed learning within the budget (val loss 567 vs ~690 after 1,750 steps)
   grad_clip: 1000.0        # ~3x the typical late norm; one run without it blew up at epoch 19
-  pose_weight: 0.0         # on val, W=100 did not beat the two-stage code (rotation 66.0 vs 65.0 deg)
+  pose_weight: 300.0       # 1x val AR_MSSD/MSPD 0.150/0.365 vs 0.120/0.316 at W=0 (W=100: 0.143/0.355, W=1000: 0.110/0.289)
+  pose_rotation: grid      # with the L1 6D regression as the pose loss, W=100 did not beat W=0 (rotation 66.0 vs 65.0 deg)
 train_heads:
   epochs: 30               # with the grid head: val AR_MSSD/MSPD 0.196 vs 0.199 at 80 epochs, 2.7x cheaper
   min_steps: 450           # unseen-mesh set (5 steps an epoch): val 0.070/0.269 vs 0.052/0.250 at 30 epochs; the demo takes 480

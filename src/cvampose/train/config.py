@@ -24,6 +24,7 @@ LR_SCHEDULES = ("plateau", "cosine")
 VAL_CRITERIA = ("recon", "elbo")
 ROTATION_HEADS = ("regress", "grid", "hypotheses")  # as cvampose.models.heads.ROTATION_HEADS (no torch here)
 ROTATION_DECODERS = ("head", "rerank", "auto")  # cvampose.rerank
+POSE_ROTATIONS = ("regress", "grid")  # cvampose.train.pose_aware.POSE_ROTATIONS
 
 
 def _cuda_available() -> bool:
@@ -60,9 +61,11 @@ class CvaeTrainSettings:
                                  "(recon + alpha * KL)", choices=VAL_CRITERIA)
     grad_clip: float | None = setting(None, "clip the global gradient norm to NORM (none: off, as published)",
                                       metavar="NORM")
-    pose_weight: float = setting(0.0, "train small pose heads on mu with the CVAE and add W x their L1 loss "
-                                 "(0: the published two-stage method)", metavar="W",
-                                 lost="W=100: val rotation 66.0° vs 65.0° with W=0")
+    pose_weight: float = setting(0.0, "train small pose heads on mu with the CVAE and add W x their loss "
+                                 "(0: the published two-stage method)", metavar="W")
+    pose_rotation: str = setting("regress", "the rotation loss of --pose-weight's heads: regress (L1 of a 6D "
+                                 "regression) or grid (cross-entropy over the 4,096-cell rotation grid, soft "
+                                 "labels up to symmetry)", choices=POSE_ROTATIONS)
     jitter_shift: float = setting(0.0, "move each training box's centre by N(0, S x its side) (needs a store made "
                                   "with preprocess --context); match S to the detector's box error", metavar="S")
     jitter_scale: float = setting(0.0, "scale each training box's sides by exp(N(0, S)) (needs --context crops)",
@@ -106,6 +109,7 @@ class CvaeTrainSettings:
         _choice(self.preset, "--preset", CVAE_PRESETS)
         _choice(self.lr_schedule, "--lr-schedule", LR_SCHEDULES)
         _choice(self.val_criterion, "--val-criterion", VAL_CRITERIA)
+        _choice(self.pose_rotation, "--pose-rotation", POSE_ROTATIONS)
         if self.label_embedding is not None:
             _choice(self.label_embedding, "--label-embedding", ("layerwise", "input"))
 

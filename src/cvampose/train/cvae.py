@@ -101,12 +101,12 @@ def _crop_loader(dataset, indices_sampler, batch_size: int, workers: int, pin: b
                                        pin_memory=pin, **loader_worker_options(workers))
 
 
-def _pose_setup(settings: CvaeTrainSettings, store: Path, train_store, cvae, num_labels: int) -> dict[str, Any]:
+def pose_setup(settings: CvaeTrainSettings, store: Path, train_store, cvae, num_labels: int) -> dict[str, Any]:
     """The pose-aware training's parts (:mod:`cvampose.train.pose_aware`): the wrapped model, the batch
     target coder, the symmetries and the record for ``RUN/config.json``."""
     targets = PoseTargets.fitted_on(train_store.meta)
     syms, _ = rotation_symmetries(store, list(train_store.objects))
-    model = PoseAwareCvae(cvae, num_labels)
+    model = PoseAwareCvae(cvae, num_labels, rotation=settings.pose_rotation)
     return {"model": model, "targets": targets, "syms": syms,
             "record": pose_heads_record(model, settings.pose_weight, targets.coding)}
 
@@ -128,7 +128,7 @@ def _with_pose_targets(batches, pose: dict[str, Any] | None):
     return (pose["targets"](b) for b in batches)
 
 
-def _cvae_loss(alpha: float, bootstrap: float | None, pose: dict[str, Any] | None, weight: float):
+def cvae_loss(alpha: float, bootstrap: float | None, pose: dict[str, Any] | None, weight: float):
     """The loss ``fn(net, batch)``: the ELBO (``bootstrap`` None = the plain sum), plus ``weight`` × the
     pose heads' L1 terms when pose-aware (then also reporting deg, px and mm)."""
     if pose is None:
@@ -137,12 +137,12 @@ def _cvae_loss(alpha: float, bootstrap: float | None, pose: dict[str, Any] | Non
             return elbo_loss(recon, batch["target"], mu, logvar, alpha=alpha, bootstrap=bootstrap)
         return loss
 
-    coding, syms = pose["targets"].coding, pose["syms"]
+    coding, syms, rotation_head = pose["targets"].coding, pose["syms"], pose["model"].pose.rotation
 
     def pose_loss(m, batch):
         recon, mu, logvar, out = m(batch["image"], batch["label"], batch["feat"])
         terms = elbo_loss(recon, batch["target"], mu, logvar, alpha=alpha, bootstrap=bootstrap)
-        extra = pose_terms(out, batch, coding, syms)
+        extra = pose_terms(out, batch, coding, syms, rotation_head)
         return {**terms, **extra, "loss": terms["loss"] + weight * extra["pose"]}
     return pose_loss
 
@@ -258,7 +258,7 @@ def train_cvae(settings: CvaeTrainSettings, store: str | Path, out: str | Path, 
 
         seed_everything(settings.seed)
         model = Cvae(cfg).to(device)
-        pose = _pose_setup(settings, store, train_store, model, len(train_store.objects)) if settings.pose_weight > 0 else None
+        pose = pose_setup(settings, store, train_store, model, len(train_store.objects)) if settings.pose_weight > 0 else None
         if pose is not None:
             model = pose["model"].to(device)
             run_config["pose_heads"] = pose["record"]
@@ -268,9 +268,9 @@ def train_cvae(settings: CvaeTrainSettings, store: str | Path, out: str | Path, 
         train_batches, val_batches = _batch_fns(settings, train_store, val_store, augment, pose, ctx,
                                                 pin=device.type == "cuda", loader_workers=int(loader_workers))
         alpha = float(settings.alpha)
-        train_loss = _cvae_loss(alpha, float(settings.bootstrap), pose, settings.pose_weight)
+        train_loss = cvae_loss(alpha, float(settings.bootstrap), pose, settings.pose_weight)
         val_alpha = alpha if settings.val_criterion == "elbo" else 0.0
-        val_loss = _cvae_loss(val_alpha, None, pose, settings.pose_weight)
+        val_loss = cvae_loss(val_alpha, None, pose, settings.pose_weight)
         fit_cfg = _fit_config(settings, device_type)
         show = progress
         result = fit(model, train_batches, val_batches, train_loss, val_loss, fit_cfg, run / "cvae",

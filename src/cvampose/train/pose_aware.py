@@ -1,9 +1,13 @@
 """A pose-aware code (beyond the paper): small pose heads on mu trained together with the CVAE.
 
-``cvampose train cvae --pose-weight W`` adds W × (symmetric L1 of the allocentric rotation + L1 of the coded
-centre + L1 of the coded distance) of three small label-embedded MLPs on mu to the ELBO, so that the
-gradient of the pose flows into the encoder and the code keeps what the pose needs, not only what the
-reconstruction needs. The targets are those of ``cvampose train heads`` (:class:`HeadCoding`, normalised
+``cvampose train cvae --pose-weight W`` adds W × (rotation loss + L1 of the coded centre + L1 of the coded
+distance) of three small label-embedded MLPs on mu to the ELBO, so that the gradient of the pose flows into
+the encoder and the code keeps what the pose needs, not only what the reconstruction needs. The rotation
+loss is that of ``--pose-rotation``: ``regress``, the symmetric L1 of a 6D regression of the allocentric
+rotation, or ``grid``, the cross-entropy of a classification over the rotation grid against soft labels up
+to symmetry (:mod:`cvampose.models.rotation_grid`). An L1 regression is content with a code that mixes
+look-alike views (their mean rotation is its optimum); the cross-entropy asks the code to tell them apart
+(val: docs/experiments/2026-12-17-pose-aware-grid.md). The targets are those of ``cvampose train heads`` (:class:`HeadCoding`, normalised
 coding fitted on the training crops, allocentric rotation about the crop box's viewing ray), computed per
 batch from the batch's own box, so a jittered box (:mod:`cvampose.data.jitter`) gets consistent targets.
 After training, ``train heads`` runs as before on the (now pose-aware) code. W = 0 is the published
@@ -16,6 +20,7 @@ takes the ``cvae.*`` part.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -26,20 +31,28 @@ from cvampose.models.coding import HeadCoding
 from cvampose.models.heads import HeadsConfig, PoseHeads
 from cvampose.models.losses import symmetric_rotation_deg, symmetric_rotation_l1
 from cvampose.models.rotation import rot6d_to_rotmat
+from cvampose.models.rotation_grid import soft_label_cross_entropy, sparse_soft_labels
 from cvampose.train.common import gt_pose_rows
 
 POSE_HIDDEN = (256, 128)
 """Hidden widths of the three auxiliary heads: small next to the encoder (their job is the gradient)."""
+POSE_ROTATIONS = ("regress", "grid")
+"""The auxiliary rotation head's kinds (``--pose-rotation``)."""
+POSE_GRID_SIGMA_DEG = 20.0
+"""Width of the grid head's soft labels, as ``train heads --grid-sigma``'s default."""
 
 
 class PoseAwareCvae(nn.Module):
     """A :class:`~cvampose.models.cvae.Cvae` (``.cvae``) plus auxiliary :class:`PoseHeads` on mu (``.pose``)."""
 
-    def __init__(self, cvae: nn.Module, num_labels: int, hidden: tuple[int, ...] = POSE_HIDDEN):
+    def __init__(self, cvae: nn.Module, num_labels: int, hidden: tuple[int, ...] = POSE_HIDDEN,
+                 rotation: str = "regress"):
         super().__init__()
+        if rotation not in POSE_ROTATIONS:
+            raise ValueError(f"rotation: expected one of {', '.join(POSE_ROTATIONS)}, got {rotation!r}")
         self.cvae = cvae
         self.pose_config = HeadsConfig(latent_dim=cvae.config.latent_dim, num_labels=num_labels,
-                                       rotation_hidden=hidden, translation_hidden=hidden)
+                                       rotation_hidden=hidden, translation_hidden=hidden, rotation_head=rotation)
         self.pose = PoseHeads(self.pose_config)
 
     @property
@@ -51,9 +64,15 @@ class PoseAwareCvae(nn.Module):
         return self.cvae.encode(x, y)
 
     def forward(self, x: Tensor, y: Tensor, feat: Tensor) -> tuple[Tensor, Tensor, Tensor, dict[str, Tensor]]:
-        """(recon, mu, logvar, pose outputs dict(r6, centre, dist)) for crops x, labels y, box features."""
+        """(recon, mu, logvar, pose outputs) for crops x, labels y, box features: dict(r6, centre, dist) of a
+        regression head, dict(logits, centre, dist) of a grid head (its arg-max has no gradient)."""
         recon, mu, logvar = self.cvae(x, y)
-        return recon, mu, logvar, self.pose(mu, feat, y)
+        if self.pose_config.rotation_head == "regress":
+            return recon, mu, logvar, self.pose(mu, feat, y)
+        heads = self.pose
+        dist_feat = feat[..., feat.shape[-1] - heads.config.distance_in:]
+        return recon, mu, logvar, {"logits": heads.rotation(mu, y), "centre": heads.centre(mu, feat, y),
+                                   "dist": heads.distance(mu, dist_feat, y)}
 
 
 class PoseTargets:
@@ -83,14 +102,25 @@ class PoseTargets:
         return {**batch, "feat": f32(feat), "rot_t": f32(rot), "centre_t": f32(ct), "dist_t": f32(dt)}
 
 
-def pose_terms(out: dict[str, Tensor], batch: dict[str, Tensor], coding, syms: list[Tensor]) -> dict[str, Tensor]:
-    """dict(pose, deg, px, mm): the summed L1 pose loss (as ``train heads`` defines each head's loss) and,
-    without gradient, the rotation error (deg, up to symmetry), centre error (px) and distance error (mm)."""
-    R = rot6d_to_rotmat(out["r6"].float())
+def pose_terms(out: dict[str, Tensor], batch: dict[str, Tensor], coding, syms: list[Tensor],
+               rotation_head: nn.Module | None = None) -> dict[str, Tensor]:
+    """dict(pose, deg, px, mm): the summed pose loss (as ``train heads`` defines each head's loss: L1 of the
+    6D regression, or with ``out["logits"]`` the grid cross-entropy over ``rotation_head``'s cells, plus L1 of
+    centre and distance) and, without gradient, the rotation error (deg, up to symmetry, of the regressed
+    or refined arg-max rotation), centre error (px) and distance error (mm)."""
     label = batch["label"].argmax(dim=1)
     centre, dist = out["centre"].float(), out["dist"].float()
-    loss = (symmetric_rotation_l1(R, batch["rot_t"], label, syms).mean()
-            + (centre - batch["centre_t"]).abs().mean() + (dist - batch["dist_t"]).abs().mean())
+    if "logits" in out:
+        logits = out["logits"].float()
+        with torch.no_grad():
+            cells, p = sparse_soft_labels(rotation_head.grid_quats, batch["rot_t"], label, syms,
+                                          math.radians(POSE_GRID_SIGMA_DEG))
+            R = rot6d_to_rotmat(rotation_head.r6(logits.detach()).float())
+        rotation_loss = soft_label_cross_entropy(logits, cells, p.float()).mean()
+    else:
+        R = rot6d_to_rotmat(out["r6"].float())
+        rotation_loss = symmetric_rotation_l1(R, batch["rot_t"], label, syms).mean()
+    loss = rotation_loss + (centre - batch["centre_t"]).abs().mean() + (dist - batch["dist_t"]).abs().mean()
     with torch.no_grad():
         deg = symmetric_rotation_deg(R, batch["rot_t"], label, syms).mean()
         c_px, t = coding.decode_outputs(batch["bbox"], batch["K"], centre, dist)
