@@ -7,11 +7,12 @@ loss is that of ``--pose-rotation``: ``regress``, the symmetric L1 of a 6D regre
 rotation, or ``grid``, the cross-entropy of a classification over the rotation grid against soft labels up
 to symmetry (:mod:`cvampose.models.rotation_grid`). An L1 regression is content with a code that mixes
 look-alike views (their mean rotation is its optimum); the cross-entropy asks the code to tell them apart
-(val: docs/experiments/2026-12-17-pose-aware-grid.md). The targets are those of ``cvampose train heads`` (:class:`HeadCoding`, normalised
-coding fitted on the training crops, allocentric rotation about the crop box's viewing ray), computed per
-batch from the batch's own box, so a jittered box (:mod:`cvampose.data.jitter`) gets consistent targets.
-After training, ``train heads`` runs as before on the (now pose-aware) code. W = 0 is the published
-two-stage method: the CVAE is then trained exactly as without this module.
+(val: docs/experiments/2026-12-17-pose-aware-grid.md). The targets are those of ``cvampose train heads``
+(:class:`HeadCoding`, normalised coding fitted on the training crops, allocentric rotation about the crop
+box's viewing ray), computed per batch from the batch's own box, so a jittered box
+(:mod:`cvampose.data.jitter`) gets consistent targets. After training, ``train heads`` runs as before on
+the (now pose-aware) code. W = 0 is the published two-stage method: the CVAE is then trained exactly as
+without this module.
 
 The run folder keeps one weights file: ``RUN/cvae/model.safetensors`` holds ``cvae.*`` and ``pose.*``
 tensors when ``RUN/config.json`` has a ``pose_heads`` entry; :func:`cvampose.train.checkpoint.load_cvae`
