@@ -75,9 +75,9 @@ def load_module_weights(path: str | os.PathLike, module: nn.Module, prefix: str 
     param = next(iter(module.state_dict().values()), None)
     device = param.device if param is not None else "cpu"
     tensors, metadata = load_tensors(path, device)
+    check_finite_tensors(tensors, path)  # before the prefix goes: the error names the tensor as the file does
     if prefix:
         tensors = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
-    check_finite_tensors(tensors, path)
     try:
         module.load_state_dict(tensors, strict=True)
     except RuntimeError as exc:
