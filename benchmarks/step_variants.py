@@ -1,7 +1,7 @@
 """The compact training step in four forms on this machine: eager NCHW, channels_last, torch.compile and the
 pose-aware step of the ``cpu`` recipe (``pose_grid``: eager, plus the auxiliary pose heads and their grid
-cross-entropy at the recipe's weight). Prints JSON: crops/s (median of the timed steps), spread (max − min) / median and the first step's seconds
-(for torch.compile: the compilation, which a short training must win back).
+cross-entropy at the recipe's weight). Prints JSON: crops/s (median of the timed steps), spread (max − min) /
+median and the first step's seconds (for torch.compile: the compilation, which a short training must win back).
 
     python benchmarks/step_variants.py [--batch 128] [--steps 12] [--threads 2] [--variants eager,channels_last,compile,pose_grid]
 
@@ -37,14 +37,19 @@ def time_variant(variant: str, batch: int, steps: int, bf16: bool) -> dict:
     x = torch.rand(batch, 3, 64, 64, generator=g)
     target = x.flip(-1)
     y = torch.nn.functional.one_hot(torch.randint(0, 8, (batch,), generator=g), 8).float()
-    q = torch.nn.functional.normalize(torch.randn(batch, 4, generator=g), dim=1)
-    pose_batch = {"label": y, "feat": torch.randn(batch, 4, generator=g), "rot_t": quaternion_to_rotmat(q),
-                  "centre_t": torch.randn(batch, 2, generator=g), "dist_t": torch.randn(batch, 1, generator=g),
-                  "bbox": torch.tensor([[100.0, 100.0, 80.0, 80.0]]).expand(batch, 4), "K": torch.eye(3).expand(batch, 3, 3),
-                  "centre": torch.full((batch, 2), 140.0), "t": torch.tensor([[0.0, 0.0, 800.0]]).expand(batch, 3)}
-    coding = HeadCoding(mode="paper", rotation="allocentric")
-    syms = [torch.eye(3)[None]] * 8
-    weight = load_recipe("cpu").resolved("train_cvae").pose_weight
+    pose_loss = None
+    if variant == "pose_grid":  # the pose heads' inputs and targets, random but well-formed
+        q = torch.nn.functional.normalize(torch.randn(batch, 4, generator=g), dim=1)
+        pose_batch = {"label": y, "feat": torch.randn(batch, 4, generator=g), "rot_t": quaternion_to_rotmat(q),
+                      "centre_t": torch.randn(batch, 2, generator=g), "dist_t": torch.randn(batch, 1, generator=g),
+                      "bbox": torch.tensor([[100.0, 100.0, 80.0, 80.0]]).expand(batch, 4),
+                      "K": torch.eye(3).expand(batch, 3, 3), "centre": torch.full((batch, 2), 140.0),
+                      "t": torch.tensor([[0.0, 0.0, 800.0]]).expand(batch, 3)}
+        coding = HeadCoding(mode="paper", rotation="allocentric")
+        weight = load_recipe("cpu").resolved("train_cvae").pose_weight
+
+        def pose_loss(out):
+            return weight * pose_terms(out, pose_batch, coding, [torch.eye(3)[None]] * 8, model.pose.rotation)["pose"]
     if variant == "channels_last":
         model = model.to(memory_format=torch.channels_last)
         x, target = (a.contiguous(memory_format=torch.channels_last) for a in (x, target))
@@ -54,13 +59,13 @@ def time_variant(variant: str, batch: int, steps: int, bf16: bool) -> dict:
         t0 = time.perf_counter()
         opt.zero_grad(set_to_none=True)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            if variant == "pose_grid":
-                recon, mu, logvar, out = net(x, y, pose_batch["feat"])
-            else:
+            if pose_loss is None:
                 recon, mu, logvar = net(x, y)
+            else:
+                recon, mu, logvar, out = net(x, y, pose_batch["feat"])
         loss = elbo_loss(recon, target, mu, logvar, alpha=0.1, bootstrap=1.0)["loss"]
-        if variant == "pose_grid":
-            loss = loss + weight * pose_terms(out, pose_batch, coding, syms, model.pose.rotation)["pose"]
+        if pose_loss is not None:
+            loss = loss + pose_loss(out)
         loss.backward()
         opt.step()
         times.append(time.perf_counter() - t0)

@@ -270,7 +270,7 @@ def _cvae_figures(store: Path, cvae_settings, device, steps: int, warmup: int, t
     from cvampose.data.loader import CropDataset
     from cvampose.data.store import CropStore
     from cvampose.models.cvae import Cvae
-    from cvampose.train.cvae import cvae_config_for, cvae_loss, pose_setup
+    from cvampose.train.cvae import cvae_config_for, cvae_loss, pose_setup, with_pose_targets
     from cvampose.train.fit import FitConfig, fit, seed_everything
     from cvampose.train.latents import encode_split
 
@@ -294,8 +294,8 @@ def _cvae_figures(store: Path, cvae_settings, device, steps: int, warmup: int, t
 
     def batches(dataset, size: int, count: int):
         cycled = _Cycled(dataset, size * count)
-        made = (cycled.__getitems__(list(range(i, i + size))) for i in range(0, len(cycled), size))
-        return made if pose is None else (pose["targets"](b) for b in made)
+        return with_pose_targets((cycled.__getitems__(list(range(i, i + size)))
+                                  for i in range(0, len(cycled), size)), pose)
 
     timed_train = _Timed(batches(train, batch, warmup + steps), deadline, at_least=warmup + 1)
     timed_val = _Timed(batches(val, val_batch, 3))

@@ -24,7 +24,7 @@ LR_SCHEDULES = ("plateau", "cosine")
 VAL_CRITERIA = ("recon", "elbo")
 ROTATION_HEADS = ("regress", "grid", "hypotheses")  # as cvampose.models.heads.ROTATION_HEADS (no torch here)
 ROTATION_DECODERS = ("head", "rerank", "auto")  # cvampose.rerank
-POSE_ROTATIONS = ("regress", "grid")  # cvampose.train.pose_aware.POSE_ROTATIONS
+POSE_ROTATIONS = ("regress", "grid")  # the auxiliary rotation losses of cvampose.train.pose_aware
 
 
 def _cuda_available() -> bool:

@@ -121,7 +121,7 @@ def _box_jitter(settings: CvaeTrainSettings):
     return jitter if jitter.enabled else None
 
 
-def _with_pose_targets(batches, pose: dict[str, Any] | None):
+def with_pose_targets(batches, pose: dict[str, Any] | None):
     """The loader's batches, with the pose heads' inputs and targets added when pose-aware."""
     if pose is None:
         return batches
@@ -130,7 +130,8 @@ def _with_pose_targets(batches, pose: dict[str, Any] | None):
 
 def cvae_loss(alpha: float, bootstrap: float | None, pose: dict[str, Any] | None, weight: float):
     """The loss ``fn(net, batch)``: the ELBO (``bootstrap`` None = the plain sum), plus ``weight`` × the
-    pose heads' L1 terms when pose-aware (then also reporting deg, px and mm)."""
+    pose heads' terms when pose-aware (:func:`cvampose.train.pose_aware.pose_terms`; then also reporting deg,
+    px and mm)."""
     if pose is None:
         def loss(m, batch):
             recon, mu, logvar = m(batch["image"], batch["label"])
@@ -206,10 +207,10 @@ def _batch_fns(settings: CvaeTrainSettings, train_store, val_store, augment, pos
             sampler.set_epoch(epoch)
         else:
             sampler = torch.utils.data.RandomSampler(ds, generator=epoch_generator(settings.seed, epoch))
-        return _with_pose_targets(_crop_loader(ds, sampler, per_rank_batch, loader_workers, pin), pose)
+        return with_pose_targets(_crop_loader(ds, sampler, per_rank_batch, loader_workers, pin), pose)
 
     def val_batches(epoch: int):
-        return _with_pose_targets(_crop_loader(val_ds, val_idx, max(per_rank_batch, 64), loader_workers, pin), pose)
+        return with_pose_targets(_crop_loader(val_ds, val_idx, max(per_rank_batch, 64), loader_workers, pin), pose)
 
     return train_batches, val_batches
 
