@@ -90,6 +90,8 @@ def test_the_time_model_grows_with_the_size():
     assert all(b > a for a, b in zip(totals, totals[1:]))
     fixed = demo_sizes.fixed_seconds(cal)
     assert all(0 < f < 60 for f in fixed.values())
+    # at fixed head epochs (the recipe's rotation cap rises to its min_steps at 1x only)
+    ladder = {s.name: predict_seconds(s.train_images, cal, head_epochs=30) for s in SIZES}
     for a, b in zip(SIZES, SIZES[1:]):
         for stage in demo_sizes.STAGES:
             if stage in demo_sizes.TAIL:  # the fixed tail: the same test split at every size
@@ -102,6 +104,22 @@ def test_the_time_model_grows_with_the_size():
                                                           "_overhead_s", "_geometry_s"))
                 else 2 * v if k.endswith("_per_s") else v) for k, v in cal.items()}
     assert predict_seconds(2500, fast)["total"] == pytest.approx(one["total"] / 2, rel=0.02)
+
+
+def test_the_time_model_counts_each_heads_epochs_as_train_heads_caps_them():
+    from cvampose.recipes import load_recipe
+
+    heads = load_recipe("cpu").resolved("train_heads")
+    for size in SIZES:
+        w = demo_sizes.workload(size.train_images)
+        rows = int(round(w.train_crops))
+        assert w.rotation_epochs == heads.epoch_cap("rotation", rows)
+        assert w.translation_epochs == heads.epoch_cap("distance", rows) == heads.epoch_cap("centre", rows)
+    one, two = demo_sizes.workload(2500), demo_sizes.workload(5000)
+    assert one.rotation_epochs == 29 and two.rotation_epochs == 20  # 16 steps an epoch at 1x: min_steps 450 rules
+    cal = demo_sizes.REFERENCE["calibration"]
+    fewer = predict_seconds(5000, cal)["stages"]["train-heads"]
+    assert fewer < predict_seconds(5000, cal, head_epochs=30)["stages"]["train-heads"]
 
 
 def test_the_quick_calibration_is_fast_finite_and_leaves_the_random_state(tmp_path):

@@ -98,7 +98,8 @@ def test_paper_recipe_prints_the_published_settings(capsys, command, published):
 # which leaves the demo's caps as they were (16 steps an epoch at 1x, 30 epochs: 480 steps); version 5 adds
 # rotation_decoder auto (the grid head's own rotation or the LUT's re-ranked, whichever wins on val); version
 # 6 a pose-aware code (pose_weight 300 with the grid cross-entropy as its rotation loss,
-# docs/experiments/2026-12-17-pose-aware-grid.md).
+# docs/experiments/2026-12-17-pose-aware-grid.md); version 7 heads on a cosine lr, the rotation head for 20
+# epochs and the translation heads for 30 (docs/experiments/2026-12-18-heads-cosine.md).
 DEMO_BEFORE = {
     "preprocess-train": {"size": 64, "border": "pad", "interpolation": "auto", "visib_min": 0.1, "val_fraction": 0.1,
                          "seed": 0, "limit_per_object": None, "score_min": 0.0, "clean_targets": True,
@@ -110,15 +111,15 @@ DEMO_BEFORE = {
                    "patience": 50, "early_stop": 50, "min_lr": 1e-06, "bootstrap": 1.0, "grad_clip": 1000.0,
                    "pose_weight": 300.0, "pose_rotation": "grid", "jitter_shift": 0.0, "jitter_scale": 0.0,
                    "seed": 0, "val_criterion": "elbo"},
-    "train-heads": {"labels": True, "epochs": 30, "translation_epochs": None, "min_steps": 450, "batch_size": 1024,
+    "train-heads": {"labels": True, "epochs": 20, "translation_epochs": 30, "min_steps": 450, "batch_size": 1024,
                     "rotation_hidden": "512,256,128,64", "translation_hidden": "256,128,64,32,16,8",
                     "coding": "normalized", "rotation_loss": "symmetric", "rotation_frame": "allocentric",
                     "latent_sampling": "posterior", "rotation_head": "grid", "rotation_cells": 4096,
-                    "grid_sigma": 20.0, "rotation_hypotheses": 6, "rotation_decoder": "auto", "lr": 0.003, "lr_schedule": "plateau",
+                    "grid_sigma": 20.0, "rotation_hypotheses": 6, "rotation_decoder": "auto", "lr": 0.003, "lr_schedule": "cosine",
                     "patience": None, "early_stop": None, "min_lr": 1e-06, "seed": 0},
 }
 QUICK_BEFORE = {"preprocess-train": {"size": 16}, "train-cvae": {"preset": "smoke", "epochs": 2},
-                "train-heads": {"epochs": 50, "min_steps": 0, "rotation_hidden": "128,64,32,16",
+                "train-heads": {"epochs": 50, "translation_epochs": 50, "min_steps": 0, "rotation_hidden": "128,64,32,16",
                                 "translation_hidden": "128,64,32,16,8,4"}}
 
 

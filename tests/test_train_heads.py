@@ -233,8 +233,20 @@ def test_translation_epochs_cap_the_centre_and_distance_heads_only(tmp_path):
     assert epochs == {"rotation": 4, "centre": 2, "distance": 2}
 
 
+def test_the_cosine_schedule_ends_at_each_heads_own_cap(tmp_path):
+    run = _toy_run(tmp_path, n_train=32, n_val=16)
+    assert cli.main(["train", "heads", str(run), "--recipe", "quick", "--epochs", "5", "--translation-epochs", "3",
+                     "--lr-schedule", "cosine", "--lr", "0.002", "--quiet"]) == 0
+    lrs: dict[str, list[float]] = {}
+    for r in _rows(run / "heads" / "metrics.csv"):
+        lrs.setdefault(r["head"], []).append(float(r["lr"]))
+    assert lrs["rotation"] == pytest.approx([0.002, 0.0017074, 0.0010005, 0.0002936, 1e-6], rel=1e-3)
+    for head in ("centre", "distance"):  # half a cosine over 3 epochs: the midpoint at epoch 2
+        assert lrs[head] == pytest.approx([0.002, 0.0010005, 1e-6], rel=1e-3)
+
+
 def test_epochs_for_steps_counts_the_minibatches_of_an_epoch():
-    from cvampose.train.heads import epochs_for_steps
+    from cvampose.train.config import epochs_for_steps
 
     assert epochs_for_steps(450, 4968, 1024) == 90  # 5 steps an epoch (the last one short)
     assert epochs_for_steps(450, 16001, 1024) == 29  # 16 steps an epoch: the demo's 30 epochs are more

@@ -550,19 +550,25 @@ class Workload:
     val_crops: float
     test_crops: float
     cvae_epochs: int
-    head_epochs: int
+    rotation_epochs: int
+    translation_epochs: int  # of the centre head and of the distance head
 
 
 def workload(train_images: int, recipe: str = "cpu", cvae_epochs: int | None = None,
              head_epochs: int | None = None) -> Workload:
     """The images, crops and epochs of a demo with ``train_images`` synthetic training images (the epochs:
-    the recipe's, or as given)."""
+    the recipe's, each head's cap raised to its ``min_steps`` as ``train heads`` does, or ``head_epochs`` for
+    every head)."""
     r = load_recipe(recipe)
+    heads = r.resolved("train_heads")
+    train_crops = TRAIN_CROPS_PER_IMAGE * train_images
+    rows = int(round(train_crops))
     return Workload(train_images=int(train_images), images=int(train_images) + TEST_IMAGES,
-                    train_crops=TRAIN_CROPS_PER_IMAGE * train_images, val_crops=VAL_CROPS_PER_IMAGE * train_images,
+                    train_crops=train_crops, val_crops=VAL_CROPS_PER_IMAGE * train_images,
                     test_crops=float(TEST_CROPS),
                     cvae_epochs=int(cvae_epochs or r.resolved("train_cvae").resolved_epochs()),
-                    head_epochs=int(head_epochs or r.resolved("train_heads").epochs))
+                    rotation_epochs=int(head_epochs or heads.epoch_cap("rotation", rows)),
+                    translation_epochs=int(head_epochs or heads.epoch_cap("centre", rows)))
 
 
 def _reranked(recipe: str) -> bool:
@@ -581,7 +587,8 @@ def _modelled(w: Workload, cal: Mapping[str, Any]) -> dict[str, float]:
     heads = 0.0
     for head in HEADS:
         key = "rotation" if head == "rotation" else "centre"
-        heads += w.head_epochs * (w.train_crops * (cal[f"heads_{key}_s_per_row"] + cal["heads_draw_s_per_row"])
+        epochs = w.rotation_epochs if head == "rotation" else w.translation_epochs
+        heads += epochs * (w.train_crops * (cal[f"heads_{key}_s_per_row"] + cal["heads_draw_s_per_row"])
                                   + w.val_crops * cal[f"heads_{key}_val_s_per_row"]
                                   + HEAD_EPOCH_OVERHEAD_S * machine_speed(cal))
     return {

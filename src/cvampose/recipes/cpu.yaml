@@ -3,13 +3,14 @@
 # (docs/design.md, docs/experiments/), never on test targets.
 # Bump `version` when a value changes: run folders record the recipe's name and version.
 name: cpu
-version: 6
+version: 7
 description: >
   The demo's settings for a CPU budget: 64 px padded crops with pixel-aligned (crop) targets, the compact
   preset for 3 epochs (bf16 where native), lr 1e-3, the plain reconstruction sum, gradient clipping at
   1000 and the ELBO as validation loss, and a pose-aware code (small heads on mu trained with the CVAE,
   weight 300, the rotation as a grid classification); 4x (rotation) and 2x (translation) wider heads on shuffled
-  minibatches of 1024 for 30 epochs (more where that is under 450 steps), the rotation as a
+  minibatches of 1024 for 20 (rotation) and 30 (centre, distance) epochs (more where that is under 450 steps),
+  the lr along half a cosine to 1e-6 at each head's cap, the rotation as a
   classification over a 4,096-cell grid about the viewing ray (soft labels up to symmetry, validated on
   the rotation recall), trained on posterior draws, normalized coding.
 preprocess:
@@ -29,7 +30,9 @@ train_cvae:
   pose_weight: 300.0       # 1x val AR_MSSD/MSPD 0.150/0.365 vs 0.120/0.316 at W=0 (W=100: 0.143/0.355, W=1000: 0.110/0.289)
   pose_rotation: grid      # with the L1 6D regression as the pose loss, W=100 did not beat W=0 (rotation 66.0 vs 65.0 deg)
 train_heads:
-  epochs: 30               # with the grid head: val AR_MSSD/MSPD 0.196 vs 0.199 at 80 epochs, 2.7x cheaper
+  epochs: 20               # the rotation head; its best val epoch was 16-18 of 30 at sizes 2x-8x (1x: min_steps makes it 29)
+  translation_epochs: 30   # centre and distance still improve at 30 (2x, plateau: val AR_MSSD 0.246 at 60 vs 0.237)
+  lr_schedule: cosine      # val AR_MSSD/MSPD vs plateau: 2x 0.252/0.524 vs 0.237/0.510, 4x 0.338/0.620 vs 0.321/0.602, 8x 0.381/0.668 vs 0.363/0.650; 1x 0.137/0.363 vs 0.148/0.367
   min_steps: 450           # unseen-mesh set (5 steps an epoch): val 0.070/0.269 vs 0.052/0.250 at 30 epochs; the demo takes 480
   batch_size: 1024
   rotation_hidden: 512,256,128,64

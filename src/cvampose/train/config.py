@@ -8,6 +8,7 @@ these fields by :mod:`cvampose.settings`. Recipes (:mod:`cvampose.recipes`) over
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Mapping
@@ -156,6 +157,12 @@ class HeadsTrainSettings:
     min_lr: float = setting(1e-6, "minimum learning rate")
     seed: int = setting(0, "random seed")
 
+    def epoch_cap(self, head: str, rows: int) -> int:
+        """The epoch cap of one head (rotation, centre, distance) over ``rows`` training rows: ``--epochs`` for
+        the rotation head, ``--translation-epochs`` where set for the others, raised to reach ``--min-steps``."""
+        cap = self.translation_epochs if head != "rotation" and self.translation_epochs is not None else self.epochs
+        return max(int(cap), epochs_for_steps(self.min_steps, rows, self.batch_size))
+
     def resolved_patience(self) -> int:
         """Patience: the setting, or 500 full batch (published) / 20 with minibatches."""
         return self.patience if self.patience is not None else (500 if self.batch_size == 0 else 20)
@@ -194,6 +201,15 @@ class HeadsTrainSettings:
             raise CvamInputError(None, "--rotation-decoder", "rerank re-ranks by the grid head's probabilities: it "
                                  f"needs --rotation-head grid, not {self.rotation_head}")
         _choice(self.lr_schedule, "--lr-schedule", LR_SCHEDULES)
+
+
+def epochs_for_steps(steps: int, rows: int, batch_size: int) -> int:
+    """The epochs that take at least ``steps`` optimizer steps over ``rows`` training rows in minibatches of
+    ``batch_size`` (0: the whole set per step, as the heads' minibatches cut them); 0 for no steps."""
+    if steps <= 0:
+        return 0
+    per_epoch = 1 if batch_size <= 0 or batch_size >= rows else math.ceil(rows / batch_size)
+    return math.ceil(steps / per_epoch)
 
 
 def _flag(name: str) -> str:

@@ -115,15 +115,6 @@ def minibatches(batch: dict[str, torch.Tensor], batch_size: int, epoch: int, see
     return [{k: v[order[i:i + batch_size]] for k, v in batch.items()} for i in range(0, n, batch_size)]
 
 
-def epochs_for_steps(steps: int, rows: int, batch_size: int) -> int:
-    """The epochs that take at least ``steps`` optimizer steps over ``rows`` training rows in minibatches of
-    ``batch_size`` (0: the whole set per step, as :func:`minibatches` cuts them); 0 for no steps."""
-    if steps <= 0:
-        return 0
-    per_epoch = 1 if batch_size <= 0 or batch_size >= rows else math.ceil(rows / batch_size)
-    return math.ceil(steps / per_epoch)
-
-
 def parse_widths(text: str, flag: str) -> tuple[int, ...]:
     """'512,256,128' → (512, 256, 128); anything else is a CvamInputError naming the flag."""
     try:
@@ -302,12 +293,11 @@ def _fit_heads(heads, settings: HeadsTrainSettings, train_b, val_b, losses, out:
         drawn = posterior_sample(train_b, epoch, settings.seed) if settings.latent_sampling == "posterior" else train_b
         return minibatches(drawn, settings.batch_size, epoch, settings.seed)
 
-    floor = epochs_for_steps(settings.min_steps, int(train_b["mu"].shape[0]), settings.batch_size)  # --min-steps
+    train_rows = int(train_b["mu"].shape[0])
     try:
         for name in HEAD_NAMES:
             t0 = time.perf_counter()
-            cap = settings.epochs if name == "rotation" or settings.translation_epochs is None else settings.translation_epochs
-            cap = max(cap, floor)
+            cap = settings.epoch_cap(name, train_rows)
             val_loss = losses.get(f"{name}_val", losses[name])
             res = fit(getattr(heads, name), train_batches, lambda e: [val_b], losses[name], val_loss,
                       dataclasses.replace(fit_cfg, max_epochs=cap),
