@@ -63,8 +63,9 @@ def test_help_lists_the_sizes_with_their_crop_steps(capsys):
 def test_choose_size_takes_the_largest_that_fits_else_the_smallest():
     minutes = {"1x": 4.0, "2x": 8.5, "4x": 17.0, "8x": 35.0, "16x": 70.0}
     size, note = choose_size(minutes, 20)
-    assert size.name == "4x" and "largest" in note
-    assert choose_size(minutes, 17.0)[0].name == "4x"  # fits exactly
+    assert size.name == "4x" and "largest" in note and "17.0 of 18.0 min" in note
+    assert choose_size(minutes, 19.0)[0].name == "4x"  # 17.0 of 17.1 minutes: fits, with the headroom
+    assert choose_size(minutes, 18.0)[0].name == "2x"  # 17 minutes predicted is too close to 18
     assert choose_size(minutes, 1000)[0].name == "16x"
     size, note = choose_size(minutes, 3)
     assert size.name == "1x" and "no size" in note and "smallest" in note

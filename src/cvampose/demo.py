@@ -240,7 +240,8 @@ def plan_size(out: str | Path, size: str | None = None, minutes: float = DEFAULT
               say: Callable[[str], None] = print) -> dict:
     """The size the demo in ``out`` runs, recorded in ``OUT/demo_size.json`` before any stage: the recorded
     one where the folder has one (a different ``size`` or ``quick`` is a CvamInputError), else ``quick``,
-    else ``size``, else the largest size predicted to fit ``minutes`` (the smallest if none does).
+    else ``size``, else the largest size predicted to fit ``minutes`` with headroom
+    (:func:`cvampose.demo_sizes.choose_size`; the smallest if none does).
     ``calibrate`` (default: only when choosing by ``minutes``) measures the machine first
     (:func:`cvampose.demo_sizes.calibrate`), unless a ``calibration`` is given; with one, the predicted
     minutes of every size are printed (``say``) and recorded. Returns the record."""

@@ -645,14 +645,20 @@ def predict_ladder(cal: Mapping[str, Any], recipe: str = "cpu") -> dict[str, dic
     return {s.name: predict_seconds(s.train_images, cal, recipe) for s in SIZES}
 
 
+# The share of --minutes a size's prediction may take: the headroom is for the prediction's error (within
+# 5 % on the reference runs) and a virtual machine whose speed drifts, so that --minutes is a deadline.
+FIT_SHARE = 0.9
+
+
 def choose_size(predicted_minutes: Mapping[str, float], minutes: float) -> tuple[DemoSize, str]:
-    """The largest size whose predicted minutes fit ``minutes``, else the smallest; and a line saying which
-    and why."""
-    fitting = [s for s in SIZES if s.name in predicted_minutes and predicted_minutes[s.name] <= minutes]
+    """The largest size whose predicted minutes fit ``FIT_SHARE`` of ``minutes``, else the smallest; and a
+    line saying which and why."""
+    budget = FIT_SHARE * minutes
+    fitting = [s for s in SIZES if s.name in predicted_minutes and predicted_minutes[s.name] <= budget]
     if fitting:
         size = fitting[-1]
-        return size, f"running size {size.name}: the largest predicted to fit {minutes:g} minutes " \
-                     f"({predicted_minutes[size.name]:.1f} min)"
+        return size, f"running size {size.name}: the largest predicted to fit {minutes:g} minutes with " \
+                     f"{100 * (1 - FIT_SHARE):.0f} % to spare ({predicted_minutes[size.name]:.1f} of {budget:.1f} min)"
     size = SIZES[0]
     return size, f"no size is predicted to fit {minutes:g} minutes: running the smallest, {size.name} " \
                  f"({predicted_minutes.get(size.name, math.nan):.1f} min)"

@@ -20,13 +20,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
             "Generate the embedded synthetic BOP dataset, crop it, train the compact CVAE and the pose heads,\n"
             "predict the test split with CVAM-Pose and the LUT baseline, evaluate both with the BOP19 protocol\n"
             "and write the report. Without --size it first measures this machine (~30 s), prints the predicted\n"
-            "minutes of every size and runs the largest that fits --minutes. The size is recorded in\n"
-            "OUT/demo_size.json before the first stage: a rerun resumes it, skipping the finished stages.\n"
+            "minutes of every size and runs the largest predicted to take at most 90 % of --minutes (the rest\n"
+            "is headroom for the prediction). The size is recorded in OUT/demo_size.json before the first\n"
+            "stage: a rerun resumes it, skipping the finished stages.\n"
             "Writes OUT/summary.json (AR, size, calibration, predicted and actual minutes).\n\n"
             "Sizes (each next one doubles the training images at the same epochs; the test split is the same):\n"
             + sizes_table(epochs)
         ),
-        epilog=("Example: cvampose demo --out demo_out      (the largest size that fits 20 minutes here)\n"
+        epilog=("Example: cvampose demo --out demo_out      (the largest size that fits 20 minutes here, with headroom)\n"
                 "         cvampose demo --out demo_4x --size 4x\n"
                 "         cvampose demo --out demo_quick --quick   (a tiny version in under 2 minutes)"),
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -35,7 +36,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--size", default=None, metavar="SIZE",
                    help=f"run this size ({', '.join(SIZE_NAMES)}) without choosing by --minutes")
     p.add_argument("--minutes", type=float, default=20.0, metavar="M",
-                   help="choose the largest size predicted to finish within M minutes (default: 20)")
+                   help="choose the largest size predicted to finish within 90 %% of M minutes (default: 20)")
     p.add_argument("--calibrate", action="store_true",
                    help="with --size: measure the machine anyway, to print and record the predicted minutes")
     p.add_argument("--quick", action="store_true", help="a tiny version in under 2 minutes (smoke test; no calibration)")

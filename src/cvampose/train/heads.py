@@ -4,10 +4,10 @@ Inputs are the CVAE codes (``RUN/latents/{train,val}.safetensors``; validated an
 trained on ``mu`` as published, or with ``latent_sampling="posterior"`` on one draw z = mu + sigma·eps per
 row and epoch, :func:`posterior_sample`), the one-hot label and the crop boxes coded by
 :class:`cvampose.models.coding.HeadCoding` (fitted on the training rows). Each head is trained on its own
-with lr 3e-3, ReduceLROnPlateau and an epoch cap, validated on the val latents. The defaults (recipe
-``paper``) are the published heads trained full batch (patience 500, early stop 1000); the ``cpu`` recipe
-takes 4x wider heads on shuffled minibatches of 1024 (patience 20, early stop 40), which on the demo data
-reached a lower validation error in a quarter of the time (README, "Demo diagnosis"). Losses:
+with lr 3e-3, ReduceLROnPlateau (or half a cosine to the min lr at the head's cap) and an epoch cap
+(:meth:`HeadsTrainSettings.epoch_cap`), validated on the val latents. The defaults (recipe ``paper``) are the
+published heads trained full batch (patience 500, early stop 1000); the ``cpu`` recipe takes 4x wider heads
+on shuffled minibatches of 1024 on the cosine schedule (docs/experiments/2026-12-18-heads-cosine.md). Losses:
 
 - rotation: L1 between ``rot6d_to_rotmat(head(mu, y))`` and the GT rotation matrix (mean over entries),
   as published (``l1``) or to the closest symmetric equivalent of the GT (``symmetric``);
