@@ -51,6 +51,11 @@ HEADLINES: dict[str, dict[str, Callable[[dict], Any]]] = {
         "paper_train_ms_per_crop": lambda j: j["paper_train_ms_per_crop"],
         "paper_encoder_forward_ms_per_crop": lambda j: j["paper_encoder_forward_ms_per_crop"],
     },
+    "heads_step.py": {
+        "heads_rotation_fp32_us_per_row": lambda j: _dig(j, "rotation", "fp32_us_per_row"),
+        "heads_rotation_bf16_ratio": lambda j: _dig(j, "rotation", "bf16_ratio"),
+        "heads_centre_bf16_ratio": lambda j: _dig(j, "centre", "bf16_ratio"),
+    },
     "predict.py": {
         "paper_infer_ms_per_crop_eager": lambda j: j["paper_infer_ms_per_crop_eager"],
         "paper_infer_ms_per_crop_fast": lambda j: j["paper_infer_ms_per_crop_fast"],

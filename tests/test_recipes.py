@@ -99,7 +99,7 @@ def test_paper_recipe_prints_the_published_settings(capsys, command, published):
 # rotation_decoder auto (the grid head's own rotation or the LUT's re-ranked, whichever wins on val); version
 # 6 a pose-aware code (pose_weight 300 with the grid cross-entropy as its rotation loss,
 # docs/experiments/2026-12-17-pose-aware-grid.md); version 7 heads on a cosine lr, the rotation head for 20
-# epochs and the translation heads for 30 (docs/experiments/2026-12-18-heads-cosine.md).
+# epochs and the translation heads for 30 (docs/experiments/2026-12-18-heads-cosine.md), in bf16 where native.
 DEMO_BEFORE = {
     "preprocess-train": {"size": 64, "border": "pad", "interpolation": "auto", "visib_min": 0.1, "val_fraction": 0.1,
                          "seed": 0, "limit_per_object": None, "score_min": 0.0, "clean_targets": True,
@@ -116,7 +116,7 @@ DEMO_BEFORE = {
                     "coding": "normalized", "rotation_loss": "symmetric", "rotation_frame": "allocentric",
                     "latent_sampling": "posterior", "rotation_head": "grid", "rotation_cells": 4096,
                     "grid_sigma": 20.0, "rotation_hypotheses": 6, "rotation_decoder": "auto", "lr": 0.003, "lr_schedule": "cosine",
-                    "patience": None, "early_stop": None, "min_lr": 1e-06, "seed": 0},
+                    "patience": None, "early_stop": None, "min_lr": 1e-06, "bf16": "native", "seed": 0},
 }
 QUICK_BEFORE = {"preprocess-train": {"size": 16}, "train-cvae": {"preset": "smoke", "epochs": 2},
                 "train-heads": {"epochs": 50, "translation_epochs": 50, "min_steps": 0, "rotation_hidden": "128,64,32,16",
@@ -136,7 +136,8 @@ def _stage_settings(stage) -> dict:
         s = resolve_cvae(args)
         return asdict(s) | {"epochs": s.resolved_epochs(), "bf16": s.resolved_bf16()}  # as RUN/config.json
     if stage.name == "train-heads":
-        return asdict(resolve_heads(args))
+        s = resolve_heads(args)
+        return asdict(s) | {"bf16": s.resolved_bf16()}  # as RUN/HEADS/config.json
     return asdict(stage_settings(args, PreprocessConfig, "preprocess"))
 
 

@@ -245,6 +245,23 @@ def test_the_cosine_schedule_ends_at_each_heads_own_cap(tmp_path):
         assert lrs[head] == pytest.approx([0.002, 0.0010005, 1e-6], rel=1e-3)
 
 
+def test_bf16_heads_train_under_autocast_and_stay_fp32(tmp_path):
+    from safetensors.torch import load_file
+
+    losses = {}
+    for bf16 in (False, True):
+        run = _toy_run(tmp_path / str(bf16), n_train=32, n_val=16)
+        flag = "--bf16" if bf16 else "--no-bf16"
+        assert cli.main(["train", "heads", str(run), "--recipe", "quick", "--epochs", "3", flag, "--quiet"]) == 0
+        config = json.loads((run / "heads" / "config.json").read_text())
+        assert config["train"]["bf16"] is bf16
+        weights = load_file(str(run / "heads" / "model.safetensors"))
+        assert all(t.dtype == torch.float32 for t in weights.values())  # autocast leaves the parameters fp32
+        losses[bf16] = [float(r["train_loss"]) for r in _rows(run / "heads" / "metrics.csv")]
+    assert losses[True] != losses[False]  # the forward passes ran in bf16: the same steps, other roundings
+    assert losses[True] == pytest.approx(losses[False], rel=0.1)
+
+
 def test_epochs_for_steps_counts_the_minibatches_of_an_epoch():
     from cvampose.train.config import epochs_for_steps
 

@@ -388,8 +388,10 @@ def _heads_figures(store: Path, heads_settings, latent_dim: int, device, steps: 
     def centre_loss(m, b):
         return {"loss": (m(b["mu"], b["feat"], b["y"]).float() - b["centre_t"]).abs().mean()}
 
-    fit_cfg = FitConfig(lr=heads_settings.lr, max_epochs=1, seed=int(heads_settings.seed))
-    figures: dict[str, Any] = {"heads_batch_size": int(heads_settings.batch_size), "rotation_head": cfg.rotation_head,
+    bf16 = heads_settings.resolved_bf16(device.type)
+    fit_cfg = FitConfig(lr=heads_settings.lr, max_epochs=1, seed=int(heads_settings.seed), bf16=bf16)
+    figures: dict[str, Any] = {"heads_batch_size": int(heads_settings.batch_size), "heads_bf16": bool(bf16),
+                               "rotation_head": cfg.rotation_head,
                                "rotation_hidden": list(cfg.rotation_hidden),
                                "translation_hidden": list(cfg.translation_hidden)}
     denormal = torch.set_flush_denormal(True)  # as train heads

@@ -43,3 +43,4 @@ train_heads:
   latent_sampling: posterior
   rotation_head: grid      # val AR_MSSD 0.114 / AR_MSPD 0.301 (sigma 20) vs L1 regression 0.088 / 0.234, LUT 0.085 / 0.254
   rotation_decoder: auto   # unseen-mesh set: rerank val 0.078/0.293 vs head 0.070/0.269; the demo's 1x: head 0.119/0.315 vs 0.114/0.308
+  bf16: null               # where native, as the CVAE; 1x val (bf16 emulated) 0.142/0.364 vs fp32 0.137/0.363

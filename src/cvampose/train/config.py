@@ -78,13 +78,8 @@ class CvaeTrainSettings:
         return int(self.epochs if self.epochs is not None else DEFAULT_CVAE_EPOCHS.get(self.preset, 30))
 
     def resolved_bf16(self, device_type: str | None = None) -> bool:
-        """``bf16``, or for none whether ``device_type`` (default: cuda if available, else cpu) runs bf16
-        natively (:func:`cvampose.hardware.native_bf16`)."""
-        if self.bf16 is not None:
-            return bool(self.bf16)
-        if device_type is None:
-            device_type = "cuda" if _cuda_available() else "cpu"
-        return native_bf16(device_type)
+        """``bf16``, or for none whether ``device_type`` runs bf16 natively (:func:`resolve_bf16`)."""
+        return resolve_bf16(self.bf16, device_type)
 
     def resolved(self) -> "CvaeTrainSettings":
         """A copy with the derived defaults filled in (epoch cap, bf16 on this machine), as ``--print-config``
@@ -155,7 +150,14 @@ class HeadsTrainSettings:
     early_stop: int | None = setting(None, "early-stop window once lr is minimal (none: 1000 full batch, "
                                      "40 with minibatches)")
     min_lr: float = setting(1e-6, "minimum learning rate")
+    bf16: bool | None = setting(False, "bfloat16 autocast of the heads' forward passes while training (none: where "
+                                "the device has it natively, as train cvae's --bf16); the losses and the "
+                                "predictions stay fp32")
     seed: int = setting(0, "random seed")
+
+    def resolved_bf16(self, device_type: str | None = None) -> bool:
+        """``bf16``, or for none whether ``device_type`` runs bf16 natively (:func:`resolve_bf16`)."""
+        return resolve_bf16(self.bf16, device_type)
 
     def epoch_cap(self, head: str, rows: int) -> int:
         """The epoch cap of one head (rotation, centre, distance) over ``rows`` training rows: ``--epochs`` for
@@ -173,7 +175,8 @@ class HeadsTrainSettings:
 
     def resolved(self) -> "HeadsTrainSettings":
         """A copy with the derived defaults filled in, as ``--print-config`` shows it."""
-        return dataclasses.replace(self, patience=self.resolved_patience(), early_stop=self.resolved_early_stop())
+        return dataclasses.replace(self, patience=self.resolved_patience(), early_stop=self.resolved_early_stop(),
+                                   bf16=self.resolved_bf16())
 
     def validate(self) -> None:
         """Refuse, before anything is written, a setting outside its range (CvamInputError naming the flag)."""
@@ -201,6 +204,16 @@ class HeadsTrainSettings:
             raise CvamInputError(None, "--rotation-decoder", "rerank re-ranks by the grid head's probabilities: it "
                                  f"needs --rotation-head grid, not {self.rotation_head}")
         _choice(self.lr_schedule, "--lr-schedule", LR_SCHEDULES)
+
+
+def resolve_bf16(bf16: bool | None, device_type: str | None = None) -> bool:
+    """A ``bf16`` setting: as set, or for none whether ``device_type`` (default: cuda if available, else cpu)
+    runs bf16 natively (:func:`cvampose.hardware.native_bf16`)."""
+    if bf16 is not None:
+        return bool(bf16)
+    if device_type is None:
+        device_type = "cuda" if _cuda_available() else "cpu"
+    return native_bf16(device_type)
 
 
 def epochs_for_steps(steps: int, rows: int, batch_size: int) -> int:

@@ -279,7 +279,7 @@ def _fit_heads(heads, settings: HeadsTrainSettings, train_b, val_b, losses, out:
     """Fit each head in turn; (per-head results, metrics rows)."""
     fit_cfg = FitConfig(lr=settings.lr, max_epochs=settings.epochs, patience=settings.resolved_patience(),
                         early_stop=settings.resolved_early_stop(), min_lr=settings.min_lr, seed=settings.seed,
-                        schedule=settings.lr_schedule)
+                        schedule=settings.lr_schedule, bf16=settings.resolved_bf16(device.type))
     results: dict[str, dict[str, Any]] = {}
     rows: list[dict[str, Any]] = []
     # Flushing denormals keeps Adam's sqrt of near-zero second moments from crawling. On an idle 2-core CPU
@@ -363,7 +363,8 @@ def train_heads(settings: HeadsTrainSettings, run: str | Path, name: str = "head
         "heads": hcfg.to_dict(), "coding": coding.to_dict(), "objects": objects,
         "cvae_sha1": file_sha1(run / "cvae" / "model.safetensors"),
         "train": settings_dict(settings) | {"threads": threads if device.type == "cpu" and threads else
-                                            torch.get_num_threads(), "device": device.type},
+                                            torch.get_num_threads(), "device": device.type,
+                                            "bf16": settings.resolved_bf16(device.type)},
         "results": results, "seconds": seconds,
         "rotation_loss": sym_note, "train_crops": int(train_b["mu"].shape[0]), "val_crops": int(val_b["mu"].shape[0]),
         "val_score": val_score, "rotation_decoder": decoder,
