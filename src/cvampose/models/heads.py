@@ -193,9 +193,10 @@ class PoseHeads(nn.Module):
         for head in (self.rotation, self.centre, self.distance):
             head.use_labels = c.use_labels
 
-    def predict(self, mu: Tensor, bbox_feat: Tensor, y: Tensor, distance_feat: Tensor | None = None
-                ) -> dict[str, Tensor]:
-        """All three outputs: dict(r6 (B,6), centre (B,2), dist (B,1)), in the coding's target space.
+    def raw_outputs(self, mu: Tensor, bbox_feat: Tensor, y: Tensor, distance_feat: Tensor | None = None
+                    ) -> dict[str, Tensor]:
+        """The three heads' raw outputs, differentiable: dict(rotation (the rotation head's own output: 6D,
+        grid logits or hypotheses), centre (B,2), dist (B,1)), in the coding's target space.
 
         ``bbox_feat`` (B, centre_in) are the centre head's features; the distance head gets
         ``distance_feat``, by default the last ``distance_in`` columns of ``bbox_feat`` — exactly what
@@ -204,10 +205,17 @@ class PoseHeads(nn.Module):
         if distance_feat is None:
             distance_feat = bbox_feat[..., bbox_feat.shape[-1] - self.config.distance_in:]
         return {
-            "r6": self.rotation.r6(self.rotation(mu, y)),
+            "rotation": self.rotation(mu, y),
             "centre": self.centre(mu, bbox_feat, y),
             "dist": self.distance(mu, distance_feat, y),
         }
+
+    def predict(self, mu: Tensor, bbox_feat: Tensor, y: Tensor, distance_feat: Tensor | None = None
+                ) -> dict[str, Tensor]:
+        """All three outputs: dict(r6 (B,6): the one rotation the head chooses, centre (B,2), dist (B,1)),
+        from :meth:`raw_outputs`."""
+        out = self.raw_outputs(mu, bbox_feat, y, distance_feat)
+        return {"r6": self.rotation.r6(out["rotation"]), "centre": out["centre"], "dist": out["dist"]}
 
     def forward(self, mu: Tensor, bbox_feat: Tensor, y: Tensor, distance_feat: Tensor | None = None
                 ) -> dict[str, Tensor]:

@@ -69,10 +69,8 @@ class PoseAwareCvae(nn.Module):
         recon, mu, logvar = self.cvae(x, y)
         if self.pose_config.rotation_head == "regress":
             return recon, mu, logvar, self.pose(mu, feat, y)
-        heads = self.pose
-        dist_feat = feat[..., feat.shape[-1] - heads.config.distance_in:]
-        return recon, mu, logvar, {"logits": heads.rotation(mu, y), "centre": heads.centre(mu, feat, y),
-                                   "dist": heads.distance(mu, dist_feat, y)}
+        out = self.pose.raw_outputs(mu, feat, y)
+        return recon, mu, logvar, {"logits": out["rotation"], "centre": out["centre"], "dist": out["dist"]}
 
 
 class PoseTargets:
