@@ -12,7 +12,7 @@ description: >
   minibatches of 1024 for 20 (rotation) and 30 (centre, distance) epochs (more where that is under 450 steps),
   the lr along half a cosine to 1e-6 at each head's cap, the rotation as a
   classification over a 4,096-cell grid about the viewing ray (soft labels up to symmetry, validated on
-  the rotation recall), trained on posterior draws, normalized coding.
+  the rotation recall), trained on posterior draws (bf16 where native), normalized coding.
 preprocess:
   size: 64                 # the compact preset's input
   border: pad              # keeps the aspect of truncated objects (and is what crop targets align with)
