@@ -379,11 +379,11 @@ def _heads_figures(store: Path, heads_settings, latent_dim: int, device, steps: 
         return {k: v.to(device) for k, v in out.items()}
 
     train_b, val_b = batch(rows), batch(val_rows)
+    sigma = float(heads_settings.grid_sigma)
     if cfg.rotation_head == "grid":  # as train heads: the soft labels are computed once per row, not per step
         for b in (train_b, val_b):
-            add_grid_targets(b, heads.rotation, syms, float(heads_settings.grid_sigma))
-    rotation_loss = rotation_loss_fn(heads.rotation, syms, heads_settings.rotation_loss == "symmetric",
-                                     float(getattr(heads_settings, "grid_sigma", 10.0)))
+            add_grid_targets(b, heads.rotation, syms, sigma)
+    rotation_loss = rotation_loss_fn(heads.rotation, syms, heads_settings.rotation_loss == "symmetric", sigma)
 
     def centre_loss(m, b):
         return {"loss": (m(b["mu"], b["feat"], b["y"]).float() - b["centre_t"]).abs().mean()}

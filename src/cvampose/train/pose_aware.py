@@ -34,12 +34,12 @@ from cvampose.models.losses import symmetric_rotation_deg, symmetric_rotation_l1
 from cvampose.models.rotation import rot6d_to_rotmat
 from cvampose.models.rotation_grid import soft_label_cross_entropy, sparse_soft_labels
 from cvampose.train.common import gt_pose_rows
-from cvampose.train.config import POSE_ROTATIONS
+from cvampose.train.config import POSE_ROTATIONS, HeadsTrainSettings
 
 POSE_HIDDEN = (256, 128)
 """Hidden widths of the three auxiliary heads: small next to the encoder (their job is the gradient)."""
-POSE_GRID_SIGMA_DEG = 20.0
-"""Width of the grid head's soft labels, as ``train heads --grid-sigma``'s default."""
+POSE_GRID_SIGMA_DEG = HeadsTrainSettings().grid_sigma
+"""Width of the grid head's soft labels: ``train heads --grid-sigma``'s default."""
 
 
 class PoseAwareCvae(nn.Module):
