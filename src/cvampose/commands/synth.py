@@ -34,7 +34,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "on 2 free cores) or tiny (16 images, seconds, for tests)")
     p.add_argument("--models", metavar="DIR", default=None,
                    help="your meshes instead of the procedural objects: a BOP models/ folder with "
-                        "models_info.json, or PLY/OBJ files in mm (ids 1..N in name order)")
+                        "models_info.json, or PLY/OBJ files in mm (ids from obj_NNNNNN names, else 1..N in name order)")
     p.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
     p.add_argument("--train-images", type=int, default=None, metavar="N", help="train_pbr images (preset's by default)")
     p.add_argument("--test-images", type=int, default=None, metavar="N", help="test images (preset's by default)")

@@ -33,7 +33,6 @@ from cvampose import fileio
 from cvampose.bop import layout
 from cvampose.bop.detections import read_detections, write_detections
 from cvampose.bop.files import (
-    read_models_info,
     read_scene_gt,
     read_scene_gt_info,
     read_test_targets,
@@ -44,7 +43,8 @@ from cvampose.bop.files import (
     write_scene_gt_info,
     write_test_targets,
 )
-from cvampose.bop.models import MODEL_SUFFIXES, compute_object_info, load_model, save_model_ply
+from cvampose.bop.model_checks import model_files
+from cvampose.bop.models import compute_object_info, load_model, save_model_ply
 from cvampose.bop.records import Camera, GtPose, ObjectInfo, ObjectModel, SceneCamera
 from cvampose.errors import CvamInputError
 from cvampose.render.gt_info import gt_info_from_masks
@@ -167,28 +167,12 @@ def procedural_object_set() -> ObjectSet:
 def user_object_set(models_dir: str | os.PathLike, progress: bool | None = None) -> ObjectSet:
     """The user's meshes: a BOP ``models/`` folder (with models_info.json) or plain PLY/OBJ files in mm.
 
-    Plain files get ids 1..N in name order and computed info (no symmetries). Meshes without vertex
+    Plain files get ids from their names where all are ``obj_NNNNNN``, else 1..N in name order, and computed
+    info (no symmetries; :func:`cvampose.bop.model_checks.model_files`). Meshes without vertex
     colours get a plain colour each. A malformed mesh raises CvamInputError naming the file. ``progress``
     shows the diameter's progress where it is long (None: on a terminal; False: never).
     """
-    d = Path(models_dir)
-    if not d.is_dir():
-        raise CvamInputError(d, None, "--models must be a folder of PLY/OBJ meshes (or a BOP models/ folder)")
-    info_path = d / "models_info.json"
-    given: dict[int, ObjectInfo] | None = None
-    if info_path.is_file():
-        given = read_models_info(info_path)
-        files = []
-        for obj_id in sorted(given):
-            p = d / layout.model_name(obj_id)
-            if not p.is_file():
-                raise CvamInputError(p, None, f"models_info.json lists obj_id {obj_id} but its model file is missing")
-            files.append((obj_id, p))
-    else:
-        paths = sorted(p for p in d.iterdir() if p.is_file() and p.suffix.lower() in MODEL_SUFFIXES)
-        files = [(i + 1, p) for i, p in enumerate(paths)]
-    if not files:
-        raise CvamInputError(d, None, "no .ply or .obj meshes found")
+    files, given, _ = model_files(models_dir)  # the ids as cvampose.bop.model_checks reads them
     palette = plain_colors(len(files))
     models, infos, names = [], {}, []
     for k, (obj_id, p) in enumerate(files):
