@@ -141,3 +141,36 @@ def test_reconstruction_mosaic_puts_each_crop_in_its_tile():
         np.testing.assert_array_equal(m[7 * i:7 * i + 5, 0:5], a[i])  # row i, column 0: input i
         np.testing.assert_array_equal(m[7 * i:7 * i + 5, 7:12], b[i])  # row i, column 1: output i
     assert (m[5:7] == 255).all() and (m[:, 5:7] == 255).all()  # white gaps between tiles
+
+
+def test_report_names_the_objects_whose_val_score_is_low(run_with_results, tmp_path):
+    from cvampose.eval.report import low_objects
+
+    tmp, root, run, ds = run_with_results
+    path = run / "heads" / "config.json"
+    before = path.read_text()
+
+    def score(ar1, ar5):
+        per = {"1": {"AR_MSSD": ar1, "AR_MSPD": ar1, "AR_MSSD_MSPD": ar1, "crops": 30},
+               "5": {"AR_MSSD": ar5, "AR_MSPD": ar5, "AR_MSSD_MSPD": ar5, "crops": 10}}
+        mean = (30 * ar1 + 10 * ar5) / 40
+        return {"AR_MSSD": mean, "AR_MSPD": mean, "AR_MSSD_MSPD": mean, "crops": 40, "per_object": per}
+
+    assert low_objects({"cvam": score(0.5, 0.2)}) == [(5, 0.2)]  # under 60 % of all objects' 0.425
+    assert low_objects({"cvam": score(0.3, 0.2)}) == []  # within 60 % of 0.275 and over the floor
+    assert low_objects({"cvam": score(0.09, 0.09)}) == [(1, 0.09), (5, 0.09)]  # under the floor: all of them
+    assert low_objects({"cvam": {"AR_MSSD_MSPD": 0.3}}) == []  # heads from before the per-object score
+    config = json.loads(before)
+    config["val_score"] = {"cvam": score(0.5, 0.2), "lut": score(0.3, 0.1)}
+    path.write_text(json.dumps(config))
+    try:
+        assert main(["report", str(run), str(root), "--out", str(tmp_path / "r"), "--quiet"]) == 0
+    finally:
+        path.write_text(before)
+    page = (tmp_path / "r" / "report.md").read_text()
+    assert "| 5 | 10 | 0.200 | 0.200 | 0.100 | 0.100 |" in page
+    colours = ds.load_model(5).vertex_colors
+    plain = colours is None or len(np.unique(colours, axis=0)) == 1
+    assert f"object 5 (0.20, {'plain colour' if plain else 'vertex-coloured'}, " in page
+    assert "**Low val score**" in page and "object 1 (" not in page and "look alike" in page
+    assert json.loads((tmp_path / "r" / "summary.json").read_text())["val_low_objects"] == [5]

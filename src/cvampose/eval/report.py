@@ -169,6 +169,7 @@ def build_report(
     summary["dataset"] = str(ds_root) if ds_root else None
 
     _val_section(page, run, summary)
+    _section(page, "val score per object", _val_objects, page, summary.get("val_score") or {}, ds, summary)
     evals = _accuracy_section(page, run, summary)
     records, estimates = _read_records(page, run, ds_root, ds, evals, summary, progress)
     _mae_section(page, records, evals, out, summary)
@@ -225,6 +226,58 @@ def _val_section(page: _Page, run: Path, summary: dict, heads: str = "heads") ->
     if errs:
         page.add("Mean val errors of the heads: " + ", ".join(f"{k[4:]} {_fmt(v, 2)}" for k, v in errs.items()), "")
     summary["val_score"] = score
+
+
+# An object's val score is low under LOW_FLOOR, or under LOW_SHARE of the score of all objects together.
+LOW_FLOOR = 0.1
+LOW_SHARE = 0.6
+
+
+def low_objects(score: dict[str, Any]) -> list[tuple[int, float]]:
+    """``[(obj_id, its AR_MSSD_MSPD)]`` of the objects whose val score (the heads', ``score["cvam"]`` of a heads
+    config's ``val_score``) is low (:data:`LOW_FLOOR`, :data:`LOW_SHARE`); empty where it has no per-object part."""
+    cvam = score.get("cvam") or {}
+    overall = cvam.get("AR_MSSD_MSPD")
+    per = cvam.get("per_object") or {}
+    if overall is None:
+        return []
+    limit = max(LOW_FLOOR, LOW_SHARE * float(overall))
+    return [(int(o), float(r["AR_MSSD_MSPD"])) for o, r in sorted(per.items(), key=lambda kv: int(kv[0]))
+            if float(r["AR_MSSD_MSPD"]) < limit]
+
+
+def _val_objects(page: _Page, score: dict, ds: Any, summary: dict) -> None:
+    """The val score per object (heads vs LUT) and, for the objects where it is low, what that usually means,
+    with what the dataset says of each (plain colour, declared symmetries)."""
+    per = (score.get("cvam") or {}).get("per_object")
+    if not per:
+        return  # heads trained before the per-object score, or no val score at all
+    lut = (score.get("lut") or {}).get("per_object") or {}
+    page.add("| object | val crops | CVAM-Pose AR_MSSD | AR_MSPD | LUT AR_MSSD | AR_MSPD |",
+             "| --- | --- | --- | --- | --- | --- |")
+    for o in sorted(per, key=int):
+        r, q = per[o], lut.get(o, {})
+        page.add(f"| {o} | {r['crops']} | {_fmt(r['AR_MSSD'])} | {_fmt(r['AR_MSPD'])} | {_fmt(q.get('AR_MSSD'))} | "
+                 f"{_fmt(q.get('AR_MSPD'))} |")
+    page.add("")
+    low = low_objects(score)
+    summary["val_low_objects"] = [o for o, _ in low]
+    if not low:
+        return
+    facts = []
+    for o, value in low:
+        what = [f"{value:.2f}"]
+        if ds is not None and o in ds.obj_ids:
+            colors = ds.load_model(o).vertex_colors
+            what.append("plain colour" if colors is None or len(np.unique(colors, axis=0)) == 1 else "vertex-coloured")
+            what.append("symmetries declared" if ds.models_info[o].is_symmetric else "no symmetry declared")
+        facts.append(f"object {o} ({', '.join(what)})")
+    page.add(f"**Low val score** (the mean of AR_MSSD and AR_MSPD under {LOW_FLOOR:g}, or under {100 * LOW_SHARE:.0f} % "
+             f"of all objects' {score['cvam']['AR_MSSD_MSPD']:.2f}): {'; '.join(facts)}. This usually means views "
+             "that look alike: a plain colour leaves only the silhouette and the shading to tell the rotation, and a "
+             "nearly symmetric shape (or a symmetric one without a declared symmetry) looks the same from several "
+             "sides. More training images (a larger demo `--size`), the symmetries declared in `models_info.json`, "
+             "or texture help; a LUT as low points to the views themselves rather than the heads.", "")
 
 
 def _accuracy_section(page: _Page, run: Path, summary: dict) -> dict[str, dict]:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -142,8 +143,9 @@ def _project(xyz: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
 
 
 def pose_ar(R_e: np.ndarray, t_e: np.ndarray, R_g: np.ndarray, t_g: np.ndarray, K: np.ndarray,
-            obj_ids: np.ndarray, geometry: dict[int, ObjectGeometry], image_width: int) -> dict[str, float]:
-    """AR_MSSD, AR_MSPD (and their mean, ``AR_MSSD_MSPD``) of one estimate per crop against its GT pose.
+            obj_ids: np.ndarray, geometry: dict[int, ObjectGeometry], image_width: int) -> dict[str, Any]:
+    """AR_MSSD, AR_MSPD (and their mean, ``AR_MSSD_MSPD``) of one estimate per crop against its GT pose, over
+    all crops and per object (``per_object``: obj id as a string → the same keys and ``crops``).
 
     A non-finite estimate counts as wrong at every threshold (a miss, as on a test split)."""
     obj_ids = np.asarray(obj_ids).reshape(-1)
@@ -161,4 +163,13 @@ def pose_ar(R_e: np.ndarray, t_e: np.ndarray, R_g: np.ndarray, t_g: np.ndarray, 
     th_mspd = np.asarray(pe.MSPD_THRESHOLDS, np.float64)
     ar_mssd = float((mssd_rel[:, None] < th_mssd[None]).mean()) if n else 0.0
     ar_mspd = float((mspd_640[:, None] < th_mspd[None]).mean()) if n else 0.0
-    return {"AR_MSSD": ar_mssd, "AR_MSPD": ar_mspd, "AR_MSSD_MSPD": 0.5 * (ar_mssd + ar_mspd), "crops": int(n)}
+    per_object = {}
+    for obj in np.unique(obj_ids).tolist():
+        rows = obj_ids == obj
+        o_mssd = float((mssd_rel[rows, None] < th_mssd[None]).mean())
+        o_mspd = float((mspd_640[rows, None] < th_mspd[None]).mean())
+        per_object[str(int(obj))] = {"AR_MSSD": o_mssd, "AR_MSPD": o_mspd, "AR_MSSD_MSPD": 0.5 * (o_mssd + o_mspd),
+                                     "crops": int(rows.sum())}
+    return {"AR_MSSD": ar_mssd, "AR_MSPD": ar_mspd, "AR_MSSD_MSPD": 0.5 * (ar_mssd + ar_mspd), "crops": int(n),
+            "per_object": per_object}
+
