@@ -77,29 +77,74 @@ def test_refined_argmax_lands_between_cells_and_top_modes_find_two_peaks():
     R_ref = quaternion_to_rotmat(refine_argmax(logits, q.float(), nb).double())
     assert float(rotation_angle_deg(R_ref, R_a)) < float(rotation_angle_deg(R_cell, R_a)) + 0.5
     assert float(rotation_angle_deg(R_ref, R_a)) < 4.0
-    # two peaks, 60/40: the two modes in that order with about that mass, each a real rotation near its peak
+    # two peaks, 60/40: the two first modes are the two, each a real rotation near its peak with about its
+    # mass, in the order of their peak cells' probabilities (which the grid's offsets decide, not the masses)
     theta_b = cell_angles(q, R_b, torch.tensor([0]), [torch.eye(3, dtype=torch.float64)[None]])
     p = 0.6 * torch.softmax(logits, 1) + 0.4 * torch.softmax((-0.5 * (theta_b / math.radians(6)) ** 2).float(), 1)
     modes, mass = top_modes(p.log(), q.float(), nb, k=3, radius_rad=math.radians(28))
     R_modes = quaternion_to_rotmat(modes[0].double())
-    assert float(rotation_angle_deg(R_modes[0], R_a[0])) < 5.0 and float(rotation_angle_deg(R_modes[1], R_b[0])) < 5.0
-    assert abs(float(mass[0, 0]) - 0.6) < 0.05 and abs(float(mass[0, 1]) - 0.4) < 0.05 and float(mass[0, 2]) < 0.05
+    a_first = float(rotation_angle_deg(R_modes[0], R_a[0])) < 5.0
+    R_first, R_second = (R_a, R_b) if a_first else (R_b, R_a)
+    assert float(rotation_angle_deg(R_modes[0], R_first[0])) < 5.0
+    assert float(rotation_angle_deg(R_modes[1], R_second[0])) < 5.0
+    m_a, m_b = (mass[0, 0], mass[0, 1]) if a_first else (mass[0, 1], mass[0, 0])
+    assert abs(float(m_a) - 0.6) < 0.05 and abs(float(m_b) - 0.4) < 0.05 and float(mass[0, 2]) < 0.05
+    assert torch.equal(modes[:, 0], refine_argmax(p.log(), q.float(), nb))  # the first mode: the head's rotation
 
 
 @pytest.mark.parametrize("kind", ["regress", "grid", "hypotheses"])
-def test_every_head_kind_gives_rotations_and_ranked_hypotheses(kind):
+def test_every_head_kind_gives_rotations_and_one_ranking_of_hypotheses(kind):
+    """Issue 29, classes 1 and 2: K hypotheses are the first K of one ranking (K = 3 is a prefix of K = the
+    head's maximum), the first is the head's own rotation to the bit, every one is distinct, and no head gives
+    more than it has (regress 1, hypotheses its K, grid its guaranteed modes)."""
     torch.manual_seed(0)
     heads = PoseHeads(HeadsConfig(latent_dim=8, num_labels=2, rotation_head=kind, rotation_cells=512,
                                   rotation_hypotheses=4, rotation_hidden=(16,), translation_hidden=(8,)))
     mu, y = torch.randn(5, 8), torch.nn.functional.one_hot(torch.tensor([0, 1, 0, 1, 1]), 2).float()
     out = heads.predict(mu, torch.randn(5, 4), y)
-    R = rot6d_to_rotmat(out["r6"])
-    assert R.shape == (5, 3, 3) and torch.allclose(torch.linalg.det(R), torch.ones(5), atol=1e-5)
-    R_k, prob = heads.rotation.hypotheses(heads.rotation(mu, y), 3)
-    assert R_k.shape == (5, 3, 3, 3) and prob.shape == (5, 3)
-    assert bool((prob[:, :-1] >= prob[:, 1:] - 1e-6).all()) and bool((prob.sum(1) <= 1 + 1e-5).all())
-    if kind != "grid":  # the grid's first mode is refined around the arg-max: same as r6 up to its refinement
-        assert torch.allclose(R_k[:, 0], R, atol=1e-5)
+    R = rot6d_to_rotmat(out["r6"].double())
+    assert R.shape == (5, 3, 3) and torch.allclose(torch.linalg.det(R), torch.ones(5, dtype=R.dtype), atol=1e-5)
+    top = heads.rotation.max_hypotheses
+    assert top == {"regress": 1, "hypotheses": 4, "grid": 13}[kind]  # 512 cells: 13 modes in every row
+    raw = heads.rotation(mu, y).detach()
+    R_all, p_all = heads.rotation.hypotheses(raw, top)
+    assert R_all.shape == (5, top, 3, 3) and p_all.shape == (5, top)
+    assert torch.equal(R_all[:, 0], R)  # the first hypothesis is the pose
+    assert bool((p_all > 0).all()) and bool((p_all.sum(1) <= 1 + 1e-5).all())
+    if top > 1:  # distinct rotations: no copy of another at probability 0
+        gaps = rotation_angle_deg(R_all[:, :, None], R_all[:, None])
+        assert float((gaps + 1e3 * torch.eye(top)).amin()) > 1.0
+    for k in range(1, top + 1):  # any K is a prefix of the ranking
+        R_k, p_k = heads.rotation.hypotheses(raw, k)
+        assert torch.equal(R_k, R_all[:, :k]) and torch.equal(p_k, p_all[:, :k])
+    if kind == "hypotheses":  # by confidence
+        assert bool((p_all[:, :-1] >= p_all[:, 1:]).all())
+    with pytest.raises(ValueError, match=f"1 to {top}"):
+        heads.rotation.hypotheses(raw, top + 1)
+
+
+def test_grid_modes_come_by_peak_probability_each_with_its_mass():
+    """Issue 29, class 1: a broad peak of more mass below a sharp one comes second, with its mass; the greedy
+    order does not depend on K, and every row of any logits has guaranteed_modes distinct modes."""
+    from cvampose.models.rotation_grid import guaranteed_modes
+
+    q = super_fibonacci_quaternions(1024)
+    nb = grid_neighbours(q, 12)
+    R_a = torch.as_tensor(Rotation.random(1, random_state=3).as_matrix())
+    R_b = R_a @ torch.as_tensor(Rotation.from_euler("y", 120, degrees=True).as_matrix())
+    eye = [torch.eye(3, dtype=torch.float64)[None]]
+    sharp = torch.softmax(-0.5 * (cell_angles(q, R_a, torch.tensor([0]), eye) / math.radians(4)) ** 2, 1)
+    broad = torch.softmax(-0.5 * (cell_angles(q, R_b, torch.tensor([0]), eye) / math.radians(25)) ** 2, 1)
+    p = (0.3 * sharp + 0.7 * broad).float()
+    modes, mass = top_modes(p.log(), q.float(), nb, k=2, radius_rad=math.radians(60))
+    R_modes = quaternion_to_rotmat(modes[0].double())
+    assert float(rotation_angle_deg(R_modes[0], R_a[0])) < 8.0 and float(mass[0, 0]) < float(mass[0, 1])
+    n_modes = guaranteed_modes(q.float(), math.radians(60))
+    logits = torch.randn(64, 1024) * 20  # sharp, random: the pool must not run dry (no probability underflow)
+    modes, mass = top_modes(logits, q.float(), nb, k=n_modes, radius_rad=math.radians(60))
+    assert bool((mass > 0).all())
+    small, small_mass = top_modes(logits, q.float(), nb, k=3, radius_rad=math.radians(60))
+    assert torch.equal(small, modes[:, :3]) and torch.equal(small_mass, mass[:, :3])
 
 
 @pytest.mark.parametrize("kind", ["grid", "hypotheses"])
@@ -128,7 +173,7 @@ def test_picking_heads_learn_every_look_alike_of_an_ambiguity(kind):
     look_alikes = R0[:, None] @ turns[None]  # (4 codes, 3, 3, 3)
     to_each = rotation_angle_deg(R[:, None], look_alikes)  # (4, 3)
     assert float(to_each.amin(dim=1).max()) < 8.0
-    hyp_to_each = rotation_angle_deg(R_k[:, :, None], look_alikes[:, None])  # (4, K, 3)
+    hyp_to_each = rotation_angle_deg(R_k[:, :, None].float(), look_alikes[:, None])  # (4, K, 3)
     assert float(hyp_to_each.amin(dim=1).max()) < 8.0  # every look-alike is one of the hypotheses
     assert float((prob - 1 / 3).abs().max()) < 0.12
 
@@ -215,18 +260,24 @@ def test_predictor_gives_ranked_hypotheses_beside_the_one_pose(kind, tmp_path):
     rgb = np.random.default_rng(0).integers(0, 255, (120, 160, 3), dtype=np.uint8)
     dets = [{"obj_id": 5, "bbox": [10, 20, 30, 40], "score": 0.7}, {"obj_id": 1, "bbox": [90, 20, 20, 20], "score": 0.9}]
     plain = pred.predict(rgb, dets, K)
-    out = pred.predict(rgb, dets, K, hypotheses=3)
-    for one, many in zip(plain, out):
-        assert np.allclose(one["R"], many["R"]) and np.allclose(one["t"], many["t"])  # the one pose is unchanged
+    k = min(3, pred.max_hypotheses())
+    out = pred.predict(rgb, dets, K, hypotheses=np.int64(k))  # numpy integers are integers (class 10)
+    most = pred.predict(rgb, dets, K, hypotheses=pred.max_hypotheses())
+    for one, many, every in zip(plain, out, most):
+        assert np.array_equal(one["R"], many["R"]) and np.array_equal(one["t"], many["t"])  # the pose is unchanged
         hyps = many["hypotheses"]
         probs = [h["probability"] for h in hyps]
-        assert len(hyps) == 3 and probs == sorted(probs, reverse=True) and sum(probs) <= 1 + 1e-6
+        assert len(hyps) == k and sum(probs) <= 1 + 1e-6 and all(0 < p <= 1 for p in probs)
+        if kind == "hypotheses":
+            assert probs == sorted(probs, reverse=True)
         for h in hyps:
-            assert np.allclose(h["R"].T @ h["R"], np.eye(3), atol=1e-6) and np.allclose(h["t"], many["t"])
-        if kind != "grid":
-            assert np.allclose(hyps[0]["R"], many["R"], atol=1e-5)
-    with pytest.raises(CvamInputError, match="hypotheses"):
-        pred.predict(rgb, dets, K, hypotheses=-1)
+            assert np.allclose(h["R"].T @ h["R"], np.eye(3), atol=1e-6) and np.array_equal(h["t"], many["t"])
+        assert np.array_equal(hyps[0]["R"], many["R"])  # the first hypothesis is the pose, for every head
+        for a, b in zip(hyps, every["hypotheses"]):  # K is a prefix of the largest K
+            assert np.array_equal(a["R"], b["R"]) and a["probability"] == b["probability"]
+    for bad in (-1, pred.max_hypotheses() + 1, "3", 3.0, True):
+        with pytest.raises(CvamInputError, match="hypotheses"):
+            pred.predict(rgb, dets, K, hypotheses=bad)
 
     from cvampose.bop.records import PoseEstimate
     from cvampose.fileio import read_json
@@ -237,10 +288,10 @@ def test_predictor_gives_ranked_hypotheses_beside_the_one_pose(kind, tmp_path):
     assert path.name == "cvam_synlmo-test_hypotheses.json"
     write_hypotheses(path, est, [o["hypotheses"] for o in out])
     saved = read_json(path)["estimates"]
-    assert [r["obj_id"] for r in saved] == [5, 1] and len(saved[0]["hypotheses"]) == 3
-    assert np.allclose(np.reshape(saved[1]["hypotheses"][2]["R"], (3, 3)), out[1]["hypotheses"][2]["R"])
-    back = read_hypotheses(path)
-    assert np.allclose(back[(2, 3, 1, 0.9)][1]["R"], out[1]["hypotheses"][1]["R"])
+    assert [r["obj_id"] for r in saved] == [5, 1] and len(saved[0]["hypotheses"]) == k
+    assert np.allclose(np.reshape(saved[1]["hypotheses"][k - 1]["R"], (3, 3)), out[1]["hypotheses"][k - 1]["R"])
+    back = read_hypotheses(path, est)
+    assert np.array_equal(back[(2, 3, 1, 0.9)][k - 1]["R"], out[1]["hypotheses"][k - 1]["R"])
 
 
 def test_sparse_soft_labels_give_the_dense_cross_entropy():

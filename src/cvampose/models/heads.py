@@ -20,6 +20,7 @@ from torch import Tensor, nn
 from cvampose.models.rotation import rot6d_to_rotmat, rotmat_to_rot6d
 from cvampose.models.rotation_grid import (
     grid_neighbours,
+    guaranteed_modes,
     mean_neighbour_deg,
     quaternion_to_rotmat,
     refine_argmax,
@@ -144,30 +145,46 @@ class _RotationHead(ConditionedMLP):
             return raw
         if self.kind == "grid":
             return rotmat_to_rot6d(quaternion_to_rotmat(refine_argmax(raw.float(), self.grid_quats, self.grid_neighbours)))
-        hyps, conf = self.split_hypotheses(raw)
-        return hyps[torch.arange(len(raw), device=raw.device), conf.argmax(dim=1)]
+        hyps, conf = self.split_hypotheses(raw)  # a gather, not an index by arange: it exports as (batch, 6)
+        return hyps.gather(1, conf.argmax(dim=1)[:, None, None].expand(-1, 1, 6))[:, 0]
+
+    @property
+    def mode_radius_rad(self) -> float:
+        """A grid head's suppression radius between two of its modes: 2.5 x the grid's resolution."""
+        return math.radians(2.5 * self.grid_resolution_deg)
+
+    @property
+    def max_hypotheses(self) -> int:
+        """The most rotations :meth:`hypotheses` gives, each a distinct one: 1 for a regression head, K for a
+        hypotheses head, and for a grid head the modes every row has whatever its logits
+        (:func:`~cvampose.models.rotation_grid.guaranteed_modes`: 147 of a 4,096-cell grid)."""
+        if self.kind == "regress":
+            return 1
+        if self.kind == "hypotheses":
+            return self.num_hypotheses
+        if getattr(self, "_max_modes", None) is None:  # n^2 work once, only where hypotheses are asked for
+            self._max_modes = guaranteed_modes(self.grid_quats, self.mode_radius_rad)
+        return self._max_modes
 
     def hypotheses(self, raw: Tensor, k: int) -> tuple[Tensor, Tensor]:
-        """The ``k`` most likely rotations: (R (B, k, 3, 3), probability (B, k)), most likely first.
-        A regression head has one, with probability 1 (k > 1 repeats it at probability 0)."""
+        """The first ``k`` (1 .. :attr:`max_hypotheses`) of one ranking of distinct rotations: (R (B, k, 3, 3),
+        probability (B, k)); the first is the head's own rotation (:meth:`r6`), and a smaller ``k`` gives a
+        prefix of a larger one. A hypotheses head ranks by confidence; a grid head's modes come by their peak
+        cell's probability, each with its mass (:func:`~cvampose.models.rotation_grid.top_modes`), so a later
+        mode may hold more; a regression head has its one rotation at probability 1."""
         k = int(k)
+        if not 1 <= k <= self.max_hypotheses:
+            raise ValueError(f"k: this {self.kind} head gives 1 to {self.max_hypotheses} rotations, not {k}")
+        # every rotation through its 6D code in float64, as heads_poses decodes r6: the first is the pose, bit for bit
         if self.kind == "regress":
-            R = rot6d_to_rotmat(raw.float())[:, None].expand(-1, k, 3, 3)
-            p = torch.zeros(len(raw), k, device=raw.device)
-            p[:, 0] = 1.0
-            return R, p
+            return rot6d_to_rotmat(raw.double())[:, None], torch.ones(len(raw), 1, device=raw.device)
         if self.kind == "grid":
-            radius = math.radians(2.5 * self.grid_resolution_deg)
-            q, p = top_modes(raw.float(), self.grid_quats, self.grid_neighbours, k, radius)
-            return quaternion_to_rotmat(q), p
-        hyps, conf = self.split_hypotheses(raw.float())
-        p, order = torch.softmax(conf, dim=1).sort(dim=1, descending=True)
-        R = rot6d_to_rotmat(hyps.gather(1, order[..., None].expand(-1, -1, 6)))
-        if k > R.shape[1]:  # fewer hypotheses than asked: repeat the last at probability 0
-            pad = k - R.shape[1]
-            R = torch.cat((R, R[:, -1:].expand(-1, pad, 3, 3)), dim=1)
-            p = torch.cat((p, torch.zeros(len(p), pad, device=p.device)), dim=1)
-        return R[:, :k], p[:, :k]
+            q, p = top_modes(raw.float(), self.grid_quats, self.grid_neighbours, k, self.mode_radius_rad)
+            return rot6d_to_rotmat(rotmat_to_rot6d(quaternion_to_rotmat(q)).double()), p
+        hyps, conf = self.split_hypotheses(raw)
+        order = conf.argsort(dim=1, descending=True, stable=True)[:, :k]  # ties as argmax breaks them, as r6
+        R = rot6d_to_rotmat(hyps.gather(1, order[..., None].expand(-1, -1, 6)).double())
+        return R, torch.softmax(conf.float(), dim=1).gather(1, order)
 
 
 class _TranslationHead(ConditionedMLP):

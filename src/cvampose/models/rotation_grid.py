@@ -15,7 +15,8 @@ What the head does with it:
 - prediction: the arg-max cell, refined as the probability-weighted mean of the quaternions of it and its
   nearest cells (:func:`refine_argmax`): a real rotation near the most likely cell, never the average of
   two distant look-alikes;
-- hypotheses: the K most likely modes with their probability mass (:func:`top_modes`).
+- hypotheses: the modes in the order greedy suppression finds them, by peak probability, each with its
+  probability mass (:func:`top_modes`); the first is the prediction, and K modes are the first K of any more.
 """
 
 from __future__ import annotations
@@ -155,30 +156,45 @@ def _weighted_mean(logits: Tensor, quats: Tensor, cells: Tensor) -> Tensor:
 
 def top_modes(logits: Tensor, quats: Tensor, neighbours: Tensor, k: int, radius_rad: float
               ) -> tuple[Tensor, Tensor]:
-    """The ``k`` most likely modes per row: (quaternions (B, k, 4), probabilities (B, k)).
+    """The first ``k`` modes of each row's one ranking: (quaternions (B, k, 4), probabilities (B, k)).
 
-    Greedy non-maximum suppression: the most likely remaining cell is a mode (refined as in
-    :func:`refine_argmax`), and every cell within ``radius_rad`` of it is its mass and leaves the pool.
-    A mode's probability is that mass; modes come most massive first; rows with fewer than ``k`` modes
-    repeat their last one at 0.
+    Greedy non-maximum suppression: the most likely cell left is the next mode, refined as in
+    :func:`refine_argmax` (so the first mode is exactly the head's own rotation), and every cell left within
+    ``radius_rad`` of that cell is its mass and leaves the pool. Modes come in the order they are found, by
+    their peak cell's probability, which does not depend on ``k``: a smaller ``k`` gives a prefix of a larger
+    one. A mode's probability is its mass, which may exceed an earlier mode's (a broad peak below a sharp
+    one). Only past :func:`guaranteed_modes` can a row run out of cells; its last mode then repeats at 0.
     """
-    prob = torch.softmax(logits.float(), dim=1)
+    logits = logits.float()
+    quats_f = quats.float()
     cos_r = math.cos(float(radius_rad) / 2.0)
-    pool = prob.clone()
+    total = torch.logsumexp(logits, dim=1)  # (B,)
+    pool = logits.clone()  # a cell taken by a mode is -inf: logits, not probabilities, so nothing underflows to 0
+    rows = torch.arange(len(logits), device=logits.device)
     out_q, out_p = [], []
     for _ in range(int(k)):
-        best = pool.argmax(dim=1)  # (B,)
-        alive = pool.gather(1, best[:, None])[:, 0] > 0
+        best = pool.argmax(dim=1)  # (B,): the first pass is logits.argmax, as refine_argmax's
+        alive = torch.isfinite(pool[rows, best])
         cells = torch.cat((best[:, None], neighbours[best]), dim=1)
-        q = _weighted_mean(logits.float(), quats.float(), cells)
-        near = (q.to(quats) @ quats.T).abs() >= cos_r  # (B, n)
-        near[torch.arange(len(best)), best] = True
-        mass = (pool * near).sum(dim=1)
-        pool = pool.masked_fill(near, 0.0)
+        q = _weighted_mean(logits, quats_f, cells)
+        near = (quats[best] @ quats.T).abs() >= cos_r  # (B, n): the cells within the radius of the peak cell
+        near[rows, best] = True
+        mass = (torch.logsumexp(pool.masked_fill(~near, -math.inf), dim=1) - total).exp()
+        pool = pool.masked_fill(near, -math.inf)
         if out_q:
             q = torch.where(alive[:, None], q, out_q[-1])
         out_q.append(q)
         out_p.append(torch.where(alive, mass, torch.zeros_like(mass)))
-    q_all, p_all = torch.stack(out_q, dim=1), torch.stack(out_p, dim=1)
-    p_all, order = p_all.sort(dim=1, descending=True, stable=True)  # a mode's mass can exceed an earlier one's
-    return q_all.gather(1, order[..., None].expand(-1, -1, 4)), p_all
+    if not out_q:
+        return logits.new_zeros((len(logits), 0, 4)), logits.new_zeros((len(logits), 0))
+    return torch.stack(out_q, dim=1), torch.stack(out_p, dim=1)
+
+
+def guaranteed_modes(quats: Tensor, radius_rad: float, chunk: int = 1024) -> int:
+    """How many modes :func:`top_modes` finds in every row, whatever the logits: each mode takes at most
+    the largest ball of cells within ``radius_rad`` of a cell, so ceil(n / that ball) modes always exist."""
+    cos_r = math.cos(float(radius_rad) / 2.0)
+    largest = 1
+    for s in range(0, len(quats), chunk):
+        largest = max(largest, int(((quats[s:s + chunk] @ quats.T).abs() >= cos_r).sum(dim=1).max()))
+    return math.ceil(len(quats) / largest)
