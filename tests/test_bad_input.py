@@ -637,3 +637,169 @@ def test_sweep_of_mutations_never_tracebacks(tiny, tmp_path, capsys):
         assert line, what
         n += 1
     assert n >= 300
+
+
+# -------------------------------------------------------------------------------- issue 29 (third sweep)
+
+
+def runs(argv: list) -> bool:
+    """``cvampose ARGV`` (paths as strings) exits 0."""
+    return main([str(a) for a in argv]) == 0
+
+
+def _hypotheses_of(csv: Path) -> list[dict]:
+    return json.loads((csv.parent / (csv.stem + "_hypotheses.json")).read_text())["estimates"]
+
+
+def test_hypotheses_are_one_ranking_bounded_by_the_head(tiny, tmp_path, capsys):
+    """Classes 1 and 2: `predict --hypotheses K` gives the first K of one ranking (K = 3 is the first 3 of the
+    head's maximum, K = 1 is the CSV's pose to the bit), and a K past the head's maximum is one line naming
+    the flag and the maximum, with nothing written; the API the same, numpy integers included."""
+    from cvampose.bop.results import read_results_csv
+    from cvampose.predict import Predictor
+
+    run, ds = tiny["run"], tiny["ds"]
+    top = Predictor.from_run(run, device="cpu").max_hypotheses()
+    assert top == 147  # the cpu recipe's 4,096-cell grid: its modes every row has
+    files = {}
+    for k in (1, 3, top):
+        files[k] = tmp_path / f"k{k}" / "cvam_ds-test.csv"
+        assert runs(predict_argv(run, ds, files[k]) + ["--hypotheses", str(k)])
+    rows = read_results_csv(files[1])
+    first, three, every = (_hypotheses_of(files[k]) for k in (1, 3, top))
+    assert len(first) == len(three) == len(every) == len(rows) > 0
+    for row, a, b, c in zip(rows, first, three, every):
+        assert [len(x["hypotheses"]) for x in (a, b, c)] == [1, 3, top]
+        assert np.array_equal(np.reshape(a["hypotheses"][0]["R"], (3, 3)), row.R_m2c)  # the CSV's pose
+        assert b["hypotheses"] == c["hypotheses"][:3] and a["hypotheses"] == c["hypotheses"][:1]
+        R = np.reshape([h["R"] for h in c["hypotheses"]], (-1, 3, 3))
+        cos = (np.einsum("aij,bij->ab", R, R) - 1) / 2  # distinct modes: no copies at probability 0
+        assert (cos - 2 * np.eye(len(R))).max() < 0.9999
+        assert all(0 < h["probability"] <= 1 for h in c["hypotheses"])
+    out = tmp_path / "over" / "cvam_ds-test.csv"
+    fails(capsys, predict_argv(run, ds, out) + ["--hypotheses", str(top + 1)], "--hypotheses", f"<= {top}", "4,096")
+    fails(capsys, predict_argv(run, ds, out) + ["--hypotheses", "1000000000"], "--hypotheses", f"<= {top}")
+    assert not out.parent.exists()
+    pred = Predictor.from_run(run, device="cpu")
+    rgb = np.zeros((480, 640, 3), np.uint8)
+    K = np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1.0]])
+    det = [{"obj_id": pred.objects[0], "bbox": [100, 100, 50, 60], "score": 0.9}]
+    one = pred.predict(rgb, det, K, hypotheses=np.int64(1))[0]
+    assert np.array_equal(one["hypotheses"][0]["R"], one["R"])
+    for bad in (top + 1, 10**9, "3", np.float64(3.0)):
+        with pytest.raises(CvamInputError, match="hypotheses"):
+            pred.predict(rgb, det, K, hypotheses=bad)
+
+
+def test_vis_checks_its_hypotheses_file_as_a_results_csv(tiny, tmp_path, capsys):
+    """Class 4: a hypotheses file is checked as a results CSV is (a rotation, finite, probabilities in [0, 1])
+    and must be the CSV's own (every row, in order, at the row's t): one line each, nothing drawn; a file too
+    large for the CSV's rows is refused before it is parsed."""
+    run, ds = tiny["run"], tiny["ds"]
+    csv = tmp_path / "good" / "cvam_ds-test.csv"
+    assert runs(predict_argv(run, ds, csv) + ["--hypotheses", "3"])
+    hyp = csv.parent / "cvam_ds-test_hypotheses.json"
+    good = json.loads(hyp.read_text())
+    other = tmp_path / "other" / "cvam_ds-test.csv"  # a stale file of another run on the same detections
+    assert runs(["train", "heads", run, "--heads", "heads-other", "--epochs", "2", "--min-steps", "0", "--seed", "7",
+                 "--threads", "1", "--quiet", "--rotation-decoder", "head"])
+    assert runs(predict_argv(run, ds, other) + ["--hypotheses", "3", "--heads", "heads-other"])
+    shutil.rmtree(run / "heads-other")
+    vis_out = tmp_path / "vis"
+
+    def mutated(change) -> Path:
+        data = json.loads(json.dumps(good))
+        change(data)
+        path = tmp_path / "bad_hypotheses.json"
+        path.write_text(json.dumps(data))
+        return path
+
+    def h0(data):
+        return data["estimates"][0]["hypotheses"][0]
+
+    cases = [
+        (lambda d: h0(d).update(R=[float("nan")] * 9), "estimates[0].hypotheses[0].R", "not finite"),
+        (lambda d: h0(d).update(R=(5 * np.eye(3)).reshape(-1).tolist()), "hypotheses[0].R", "not a rotation"),
+        (lambda d: h0(d).update(probability=7.5), "hypotheses[0].probability", "[0, 1]"),
+        (lambda d: h0(d).update(t=[1e30, 1e30, 1e30]), "hypotheses[0].t", "another prediction"),
+        (lambda d: h0(d).update(t=[float("inf"), 0, 1]), "hypotheses[0].t", "not finite"),
+        (lambda d: h0(d).update(R=["1"] * 9), "hypotheses[0]", "9 numbers"),
+        (lambda d: d["estimates"][0].update(hypotheses=[]), "estimates[0].hypotheses", "1 to"),
+        (lambda d: d["estimates"].pop(), "estimates", "match"),
+        (lambda d: [e.update(scene_id=e["scene_id"] + 100) for e in d["estimates"]], "estimates", "0 match"),
+    ]
+    for change, *names in cases:
+        fails(capsys, ["vis", ds, csv, "--out", vis_out, "--quiet", "--hypotheses", mutated(change)], *names)
+    fails(capsys, ["vis", ds, csv, "--out", vis_out, "--quiet", "--hypotheses",
+                   other.parent / "cvam_ds-test_hypotheses.json"], "another prediction")
+    big = tmp_path / "big_hypotheses.json"
+    with open(big, "wb") as f:
+        f.truncate(len(_rows(csv)) * 1024 * 1024 + 10**6)  # sparse: larger than the CSV's rows can take
+    fails(capsys, ["vis", ds, csv, "--out", vis_out, "--quiet", "--hypotheses", big], "big_hypotheses.json", "bytes")
+    assert not vis_out.exists()
+    assert runs(["vis", ds, csv, "--out", vis_out, "--n", "1", "--quiet", "--hypotheses", hyp])
+
+
+def test_a_results_csv_and_its_hypotheses_are_one_output(tiny, tmp_path, capsys, monkeypatch):
+    """Class 9: `predict --hypotheses` on a full disk leaves neither file new; predicting into a CSV without
+    --hypotheses removes the hypotheses of the CSV it replaces; `--out NAME_hypotheses.json` is refused."""
+    import errno
+
+    run, ds = tiny["run"], tiny["ds"]
+    csv = tmp_path / "cvam_ds-test.csv"
+    hyp = tmp_path / "cvam_ds-test_hypotheses.json"
+    assert runs(predict_argv(run, ds, csv) + ["--hypotheses", "2"])
+    before = csv.read_bytes(), hyp.read_bytes()
+    real_write_text = Path.write_text
+
+    def full_disk(self, text, *args, **kwargs):
+        if "_hypotheses" in self.name:  # the hypotheses file's temporary file
+            raise OSError(errno.ENOSPC, "No space left on device", str(self))
+        return real_write_text(self, text, *args, **kwargs)
+
+    with monkeypatch.context() as m:
+        m.setattr(Path, "write_text", full_disk)
+        fails(capsys, predict_argv(run, ds, csv) + ["--hypotheses", "5"], "cvam_ds-test_hypotheses.json",
+              "no space left")
+    assert (csv.read_bytes(), hyp.read_bytes()) == before  # the old pair, whole
+    assert sorted(p.name for p in tmp_path.iterdir()) == [csv.name, hyp.name]  # no temporary file left
+    assert runs(predict_argv(run, ds, csv))
+    assert csv.exists() and not hyp.exists()  # no stale hypotheses beside the new CSV
+    assert "removed" in capsys.readouterr().err
+    fails(capsys, predict_argv(run, ds, tmp_path / "a_hypotheses.json"), "--out", "a.csv")
+    assert not (tmp_path / "a_hypotheses.json").exists()
+
+
+def test_no_output_goes_into_a_bop_dataset(tiny, tmp_path, capsys):
+    """Class 9: no command writes into a BOP dataset folder, its own input or not (export, demo)."""
+    other = copy(tiny, "ds", tmp_path)  # a dataset that is no input of these commands
+    before = sorted(str(p) for p in other.rglob("*"))
+    fails(capsys, ["export", tiny["run"], "--out", other / "test" / "000002" / "m.onnx"], "--out", "BOP dataset")
+    fails(capsys, ["demo", "--out", other, "--quick"], "--out", "BOP dataset")
+    fails(capsys, ["demo", "--out", other / "demo", "--quick"], "--out", "BOP dataset")
+    fails(capsys, ["report", tiny["run"], "--out", other / "report", "--quiet"], "--out", "BOP dataset")
+    assert sorted(str(p) for p in other.rglob("*")) == before
+
+
+def test_one_rule_for_numbers_in_the_python_api(tiny):
+    """Class 10: numpy numbers are numbers, strings are not, wherever the API takes numbers."""
+    from cvampose.predict import Predictor
+
+    pred = Predictor.from_run(tiny["run"], device="cpu")
+    rgb = np.zeros((480, 640, 3), np.uint8)
+    K = np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1.0]])
+    good = {"obj_id": pred.objects[0], "bbox": [100, 100, 50, 60], "score": 0.9}
+    ref = pred.predict(rgb, [good], K)[0]
+    numpy_det = {"obj_id": np.int32(pred.objects[0]), "bbox": np.array([100, 100, 50, 60], np.float32),
+                 "score": np.float32(0.9)}
+    same = pred.predict(rgb, [numpy_det], K.astype(np.float32), hypotheses=np.int64(1))[0]
+    assert np.allclose(same["R"], ref["R"]) and np.allclose(same["t"], ref["t"])
+    for det, KK, field in (({**good, "bbox": ["1", "2", "3", "4"]}, K, "detections[0].bbox"),
+                           ({**good, "bbox": np.array(["1", "2", "3", "4"])}, K, "detections[0].bbox"),
+                           ({**good, "bbox": [100, 100, "50", 60]}, K, "detections[0].bbox"),
+                           ({**good, "bbox": [True, 1, 2, 3]}, K, "detections[0].bbox"),
+                           ({**good, "score": "0.9"}, K, "detections[0].score"),
+                           ({**good, "obj_id": str(pred.objects[0])}, K, "detections[0].obj_id"),
+                           (good, K.astype(str), "K")):
+        with pytest.raises(CvamInputError, match=field.replace("[", r"\[").replace("]", r"\]")):
+            pred.predict(rgb, [det], KK)

@@ -50,6 +50,8 @@ def check_rotation(R: Any, path: PathLike | None, field: str, tol: float = ROTAT
 
 def intrinsics_problem(K: Any) -> str | None:
     """Why ``K`` is not a pinhole intrinsic matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] (None if it is)."""
+    if numbers_problem(K) is not None:  # strings are refused, not converted (numbers_problem)
+        return "expected a 3x3 matrix of numbers"
     try:
         K = np.asarray(K, dtype=np.float64)
     except (TypeError, ValueError):
@@ -111,12 +113,34 @@ def _refuse_input(path: Path, flag: str, inputs: Iterable[PathLike | None], what
     raise CvamInputError(shown or path, flag, f"{what}is inside the input folder {root}; write outputs elsewhere")
 
 
+def bop_dataset_holding(path: PathLike) -> Path | None:
+    """The BOP dataset folder that ``path`` is or lies inside (a folder with a ``camera*.json`` file and a
+    ``models/`` or ``models_eval/`` folder), or None."""
+    target = Path(path).resolve()
+    for folder in (target, *target.parents):
+        if ((folder / "models").is_dir() or (folder / "models_eval").is_dir()) \
+                and any(p.is_file() for p in folder.glob("camera*.json")):
+            return folder
+    return None
+
+
+def _refuse_dataset(path: Path, flag: str, itself_ok: bool = False) -> None:
+    """A CvamInputError if ``path`` is (unless ``itself_ok``) or lies inside a BOP dataset folder: no command
+    writes into a dataset, its own input or another one."""
+    root = bop_dataset_holding(path.parent if itself_ok else path)
+    if root is None:
+        return
+    where = "is the BOP dataset folder" if root == path.resolve() else "is inside the BOP dataset"
+    raise CvamInputError(path, flag, f"{where} {root}; write outputs elsewhere")
+
+
 def check_output_file(path: PathLike, flag: str, inputs: Iterable[PathLike | None] = (),
-                      companions: Iterable[PathLike] = ()) -> Path:
+                      companions: Iterable[PathLike] = (), own_dataset: PathLike | None = None) -> Path:
     """Refuse, before any work, an output file that cannot be written: an existing folder, a parent that is
     a file or not writable, or a path equal to one of the ``inputs`` (files or folders: the dataset, the run's
     own files, the store, the detections, targets or results the command reads) or inside one. Each of the
-    ``companions`` (the files written beside it, e.g. the ``.json`` of an ``.onnx``) is held to the same rule."""
+    ``companions`` (the files written beside it, e.g. the ``.json`` of an ``.onnx``) is held to the same rule.
+    No output goes into a BOP dataset folder, except into ``own_dataset``, the one the command writes."""
     path = Path(path)
     inputs = [p for p in inputs if p is not None]
     if path.is_dir():
@@ -125,6 +149,8 @@ def check_output_file(path: PathLike, flag: str, inputs: Iterable[PathLike | Non
         raise CvamInputError(path, flag, "exists and is not writable")
     _check_writable_parent(path, flag)
     _refuse_input(path, flag, inputs)
+    if own_dataset is None or _inside(path, [own_dataset]) is None:
+        _refuse_dataset(path, flag)
     for other in companions:
         other = Path(other)
         if other.is_dir():
@@ -133,9 +159,11 @@ def check_output_file(path: PathLike, flag: str, inputs: Iterable[PathLike | Non
     return path
 
 
-def check_output_dir(path: PathLike, flag: str, inputs: Iterable[PathLike | None] = ()) -> Path:
+def check_output_dir(path: PathLike, flag: str, inputs: Iterable[PathLike | None] = (),
+                     dataset: bool = False) -> Path:
     """Refuse, before any work, an output folder that cannot be made or written: an existing file, a parent
-    that is a file, no write permission, or a folder inside (or equal to) one of the ``inputs``."""
+    that is a file, no write permission, a folder inside (or equal to) one of the ``inputs``, or one that is
+    or lies inside a BOP dataset folder (``dataset``: the output is a dataset, so only inside one)."""
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise CvamInputError(path, flag, "is a file, expected a folder")
@@ -147,6 +175,7 @@ def check_output_dir(path: PathLike, flag: str, inputs: Iterable[PathLike | None
     root = _inside(path, inputs)
     if root is not None:
         raise CvamInputError(path, flag, f"is inside the input folder {root}; write outputs elsewhere")
+    _refuse_dataset(path, flag, itself_ok=dataset)
     return path
 
 
@@ -216,12 +245,48 @@ def check_finite_tensors(tensors: dict, path: PathLike) -> None:
             raise CvamInputError(path, name, "holds NaN or infinite values (a diverged or corrupted training?)")
 
 
+def is_integer(value: Any) -> bool:
+    """The package's one rule for an integer of the Python API and the CLI: a Python or numpy integer, not a
+    bool, a float or a string (``np.int64(3)`` yes, ``True``, ``3.0`` and ``"3"`` no)."""
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+
+def is_number(value: Any) -> bool:
+    """The one rule for a number: a Python or numpy integer or float, not a bool or a string."""
+    return is_integer(value) or isinstance(value, (float, np.floating))
+
+
+def numbers_problem(values: Any, n: int | None = None) -> str | None:
+    """Why ``values`` (a number, a nested sequence or an array) is not ``n`` numbers by :func:`is_number`'s
+    rule (None if it is): strings, bools and other objects are refused, not converted (``["1", "2"]`` is not
+    two numbers)."""
+    count, stack = 0, [values]
+    while stack:
+        item = stack.pop()
+        if isinstance(item, np.ndarray):
+            if item.dtype.kind in "iuf":  # the dtype says numbers
+                count += item.size
+                continue
+            if item.dtype.kind != "O":
+                return f"expected numbers, got {'strings' if item.dtype.kind in 'SU' else item.dtype}"
+            stack.extend(item.reshape(-1).tolist())
+        elif isinstance(item, (list, tuple)):
+            stack.extend(item)
+        elif type(item) is float or type(item) is int or is_number(item):
+            count += 1
+        else:
+            return f"expected numbers, got {type(item).__name__} {item!r:.20}"
+    if n is not None and count != n:
+        return f"expected {n} numbers, got {count}"
+    return None
+
+
 def finite_number(value: Any, flag: str, *, low: float | None = None, high: float | None = None,
                   low_open: bool = False, allow_none: bool = False) -> None:
     """Refuse a flag value that is not a finite number in [low, high] (``low_open``: (low, high])."""
     if value is None and allow_none:
         return
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+    if not is_number(value) or not math.isfinite(value):
         raise CvamInputError(None, flag, f"must be a finite number, got {value!r}")
     if low is not None and (value < low or (low_open and value == low)):
         raise CvamInputError(None, flag, f"must be {'>' if low_open else '>='} {low:g}, got {value!r}")
@@ -229,14 +294,19 @@ def finite_number(value: Any, flag: str, *, low: float | None = None, high: floa
         raise CvamInputError(None, flag, f"must be <= {high:g}, got {value!r}")
 
 
-def integer(value: Any, flag: str, *, low: int | None = None, allow_none: bool = False) -> None:
-    """Refuse a flag value that is not an integer >= ``low``."""
+def integer(value: Any, flag: str, *, low: int | None = None, high: int | None = None,
+            allow_none: bool = False, why_high: str = "") -> int | None:
+    """Refuse a flag value that is not an integer (:func:`is_integer`) in [``low``, ``high``] (``why_high``:
+    what the upper bound is, for the message); returns it as a Python int."""
     if value is None and allow_none:
-        return
-    if isinstance(value, bool) or not isinstance(value, int):
+        return None
+    if not is_integer(value):
         raise CvamInputError(None, flag, f"must be an integer, got {value!r}")
     if low is not None and value < low:
         raise CvamInputError(None, flag, f"must be >= {low}, got {value}")
+    if high is not None and value > high:
+        raise CvamInputError(None, flag, f"must be <= {high}{' (' + why_high + ')' if why_high else ''}, got {value}")
+    return int(value)
 
 
 def heads_name(value: Any, flag: str = "--heads") -> str:

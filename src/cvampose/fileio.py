@@ -87,7 +87,12 @@ def write_text(path: str | os.PathLike, text: str) -> None:
 
 def write_json(path: str | os.PathLike, obj: Any, indent: int | None = 2) -> None:
     """Write ``obj`` as JSON to ``path`` atomically (numpy scalars and arrays are converted)."""
-    write_text(path, json.dumps(obj, indent=indent, default=_json_default) + "\n")
+    write_text(path, json_text(obj, indent))
+
+
+def json_text(obj: Any, indent: int | None = 2) -> str:
+    """The text :func:`write_json` writes."""
+    return json.dumps(obj, indent=indent, default=_json_default) + "\n"
 
 
 MAX_JSON_BYTES = 2_000_000_000

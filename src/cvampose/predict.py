@@ -25,7 +25,7 @@ from tqdm import tqdm
 from cvampose.baselines.lut import LutBaseline
 from cvampose.bop.images import check_image_size, read_rgb
 from cvampose.bop.records import PoseEstimate
-from cvampose.checks import check_intrinsics, heads_name, integer
+from cvampose.checks import check_intrinsics, heads_name, integer, is_integer, is_number, numbers_problem
 from cvampose.data.crop import CropError, crop_and_resize
 from cvampose.devices import resolve_device
 from cvampose.errors import CvamInputError
@@ -222,14 +222,16 @@ class Predictor:
         4 numbers, a score that is not a finite number), a bad K or a non-finite network output is a
         :class:`CvamInputError` naming ``detections[i].field``.
 
-        ``hypotheses=K`` (K ≥ 1, regression heads on the torch backend) adds to every pose
-        ``"hypotheses"``: the K most likely rotations of the rotation head, most likely first, as
-        ``[{R, t, probability}]`` (t is the one translation of the centre and distance heads); a grid head
-        gives its K most massive modes, a hypotheses head its K hypotheses by confidence, a plain regression
-        head its one rotation at probability 1. Heads whose rotation decoder is ``rerank`` still give the grid
-        head's modes here, so the first hypothesis may differ from the re-ranked pose.
+        ``hypotheses=K`` (1 to :meth:`max_hypotheses`, a Python or numpy integer; the cvam method on the torch
+        backend) adds to every pose ``"hypotheses"``: the first K of one ranking of the rotation head's
+        distinct rotations, as ``[{R, t, probability}]`` (t is the one translation of the centre and distance
+        heads), so K = 3 is the first 3 of K = 10 and the first is the pose's own R. A grid head ranks its
+        modes by their peak cell's probability and gives each its mass (which need not decrease along the
+        ranking), a hypotheses head its hypotheses by confidence, a regression head its one rotation at
+        probability 1. Heads whose rotation decoder is ``rerank`` give the grid head's modes too, so their
+        first hypothesis is the grid head's own rotation, not the re-ranked LUT pose ``R``.
         """
-        self._check_hypotheses(hypotheses)
+        hypotheses = self.check_hypotheses(hypotheses)
         rgb = np.asarray(rgb)
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
             raise CvamInputError(None, "rgb", f"expected an H×W×3 uint8 image, got {rgb.dtype} {rgb.shape}")
@@ -285,16 +287,31 @@ class Predictor:
                 out[-1]["hypotheses"] = hyps[j]
         return out
 
-    def _check_hypotheses(self, hypotheses: int) -> None:
-        """CvamInputError for a hypotheses count this Predictor cannot give (before any work)."""
-        integer(hypotheses, "hypotheses", low=0)
-        if hypotheses and (self.method != "cvam" or self.onnx is not None):
-            raise CvamInputError(None, "hypotheses", "pose hypotheses come from the rotation head: use the cvam "
+    def check_hypotheses(self, hypotheses: Any, flag: str = "hypotheses") -> int:
+        """``hypotheses`` as an int from 0 to :meth:`max_hypotheses`, else a CvamInputError naming ``flag``
+        (before any work): a Python or numpy integer, on the cvam method and the torch backend."""
+        k = integer(hypotheses, flag, low=0)
+        if k and (self.method != "cvam" or self.onnx is not None):
+            raise CvamInputError(None, flag, "pose hypotheses come from the rotation head: use the cvam "
                                  "method on the torch backend")
+        if k and self.heads is None:
+            raise ValueError("this Predictor has no heads (an encoder-only Predictor cannot predict poses)")
+        if k:
+            head = self.heads.rotation
+            grid = f" of {len(head.grid_quats):,} cells" if head.kind == "grid" else ""
+            integer(k, flag, high=head.max_hypotheses,
+                    why_high=f"the distinct rotations this run's {head.kind} rotation head{grid} gives")
+        return k
+
+    def max_hypotheses(self) -> int:
+        """The most hypotheses :meth:`predict` gives per pose (0 where it gives none: the LUT, ONNX)."""
+        if self.method != "cvam" or self.onnx is not None or self.heads is None:
+            return 0
+        return self.heads.rotation.max_hypotheses
 
     def _hypotheses_from_codes(self, mu: torch.Tensor, labels: np.ndarray, bbox: np.ndarray, K: np.ndarray,
                                t: np.ndarray, k: int) -> list[list[dict]]:
-        """Per row the ``k`` most likely rotations of the rotation head, decoded to R_m2c like the chosen one."""
+        """Per row the first ``k`` rotations of the rotation head's ranking, decoded to R_m2c like the chosen one."""
         p = next(self.heads.parameters())
         raw = self.heads.rotation(mu.to(p.dtype), self._labels_onehot(labels).to(p.dtype))
         R_k, prob = self.heads.rotation.hypotheses(raw, k)
@@ -324,7 +341,7 @@ class Predictor:
         With ``hypotheses=K``, ``hypotheses_out`` (a list) receives per estimate, in the same order, its K
         hypotheses as :meth:`predict` gives them.
         """
-        self._check_hypotheses(hypotheses)
+        hypotheses = self.check_hypotheses(hypotheses)
         if hypotheses and hypotheses_out is None:
             raise ValueError("hypotheses: pass a list as hypotheses_out to receive them")
         per_image: dict[tuple[int, int], list] = {}
@@ -367,21 +384,17 @@ def _parse_detection(i: int, det: Any) -> tuple[int, np.ndarray, float]:
         raise CvamInputError(None, f"detections[{i}]", f"expected a dict with obj_id, bbox, score, got "
                              f"{type(det).__name__}")
     obj = det.get("obj_id")
-    is_int = isinstance(obj, (int, np.integer)) and not isinstance(obj, (bool, np.bool_))
-    if not is_int and not (isinstance(obj, (float, np.floating)) and float(obj).is_integer()):
+    if not is_integer(obj) and not (isinstance(obj, (float, np.floating)) and float(obj).is_integer()):
         raise CvamInputError(None, f"detections[{i}].obj_id", f"expected an integer, got {obj!r:.40}")
     raw = det.get("bbox")
-    if raw is None or isinstance(raw, (str, bytes, dict)):
+    problem = numbers_problem(raw)  # numpy numbers yes, strings no: the package's one rule (cvampose.checks)
+    if problem is not None:
         raise CvamInputError(None, f"detections[{i}].bbox", f"expected 4 numbers [x, y, w, h], got {raw!r:.40}")
-    try:
-        box = np.asarray(raw, dtype=np.float64).reshape(-1)
-    except (TypeError, ValueError):
-        raise CvamInputError(None, f"detections[{i}].bbox", f"expected 4 numbers [x, y, w, h], got {raw!r:.40}") from None
+    box = np.asarray(raw, dtype=np.float64).reshape(-1)
     if box.shape != (4,):
         raise CvamInputError(None, f"detections[{i}].bbox", f"expected 4 numbers [x, y, w, h], got {box.size}")
     score = det.get("score", 1.0)
-    if isinstance(score, (bool, np.bool_)) or not isinstance(score, (int, float, np.integer, np.floating)) \
-            or not math.isfinite(float(score)):
+    if not is_number(score) or not math.isfinite(float(score)):
         raise CvamInputError(None, f"detections[{i}].score", f"expected a finite number, got {score!r:.40}")
     return int(obj), box, float(score)
 

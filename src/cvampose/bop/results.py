@@ -99,6 +99,11 @@ def _fmt(x: float) -> str:
 
 def write_results_csv(path: PathLike, estimates: Sequence[PoseEstimate]) -> None:
     """Write a BOP19 results CSV (rows in the given order). Non-finite numbers are refused."""
+    fileio.write_text(path, results_csv_text(estimates, path))
+
+
+def results_csv_text(estimates: Sequence[PoseEstimate], path: PathLike | None = None) -> str:
+    """The text of the BOP19 results CSV of ``estimates`` (``path`` names the file in errors)."""
     lines = [HEADER]
     for i, e in enumerate(estimates):
         R = np.asarray(e.R_m2c, dtype=np.float64).reshape(-1)
@@ -121,7 +126,7 @@ def write_results_csv(path: PathLike, estimates: Sequence[PoseEstimate]) -> None
                 ]
             )
         )
-    fileio.write_text(path, "\n".join(lines) + "\n")
+    return "\n".join(lines) + "\n"
 
 
 def _int(s: str, path: PathLike, line: int, col: str) -> int:

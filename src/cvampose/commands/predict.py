@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 import warnings
 from pathlib import Path
@@ -78,10 +79,9 @@ def run(args: argparse.Namespace) -> int:
     # local: torch and numpy load when the command runs, not when the CLI builds its parser
     from cvampose.bop.dataset import BopDataset
     from cvampose.bop.detections import read_detections, require_detections
-    from cvampose.bop.results import write_results_csv
     from cvampose.checks import check_output_file, finite_number, run_inputs
     from cvampose.eval.paper import first_confident_detections
-    from cvampose.hypotheses import hypotheses_path, write_hypotheses
+    from cvampose.hypotheses import HYPOTHESES_SUFFIX, hypotheses_path, write_results
     from cvampose.predict import Predictor
 
     resolve_device(args.device)  # refused before any work
@@ -90,10 +90,13 @@ def run(args: argparse.Namespace) -> int:
     dataset = BopDataset(args.dataset, split=args.split, dataset_name=args.dataset_name)
     out = output_path(args.out, args.method, dataset.name, dataset.results_split)
     onnx = [args.onnx, Path(args.onnx).with_suffix(".json")] if args.onnx else []
-    check_output_file(out, "--out", inputs=(args.dataset, args.detections, *onnx, *run_inputs(args.run)))
-    if args.hypotheses:
-        check_output_file(hypotheses_path(out), "--hypotheses",
-                          inputs=(args.dataset, args.detections, *onnx, *run_inputs(args.run)))
+    if out.name.endswith(HYPOTHESES_SUFFIX):
+        raise CvamInputError(out, "--out", f"is the name of a results CSV's hypotheses file "
+                             f"({out.name[:-len(HYPOTHESES_SUFFIX)]}.csv's): name the CSV, e.g. METHOD_DATASET-SPLIT.csv")
+    # the CSV and its hypotheses file are one output: both written (--hypotheses), or the CSV and an earlier
+    # CSV's hypotheses file removed
+    check_output_file(out, "--out", inputs=(args.dataset, args.detections, *onnx, *run_inputs(args.run)),
+                      companions=(hypotheses_path(out),))
     det_path = Path(args.detections)
     if not det_path.is_file():
         raise CvamInputError(det_path, None, "detection file not found")
@@ -106,6 +109,11 @@ def run(args: argparse.Namespace) -> int:
     predictor = Predictor.from_run(args.run, device=device, heads=args.heads, method=args.method,
                                    backend=args.backend, onnx_path=args.onnx)
     require_detections(detections, det_path, obj_ids=predictor.label_of)
+    predictor.check_hypotheses(args.hypotheses, "--hypotheses")  # at most what the run's rotation head gives
+    if args.hypotheses and predictor.rerank_lut is not None:
+        logging.getLogger("cvampose").warning(
+            "%s re-ranks the LUT's poses (rotation_decoder: rerank): the CSV's R is the re-ranked pose, the "
+            "first hypothesis the grid head's own rotation", Path(args.run) / args.heads)
     n_known = sum(1 for d in detections if d.obj_id in predictor.label_of)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -117,9 +125,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"cvampose predict: warning: {w.message}", file=sys.stderr)
     if len(caught) > 20:
         print(f"cvampose predict: warning: ... {len(caught) - 20} more skipped detections", file=sys.stderr)
-    write_results_csv(out, estimates)
-    if args.hypotheses:
-        write_hypotheses(hypotheses_path(out), estimates, hypotheses)
+    write_results(out, estimates, hypotheses if args.hypotheses else None)
     n_img = len({(e.scene_id, e.im_id) for e in estimates})
     mean_t = sum({(e.scene_id, e.im_id): e.time for e in estimates}.values()) / max(n_img, 1)
     print(f"{len(estimates)} estimates for {n_img} images from {n_known} detections of the run's objects "

@@ -61,11 +61,11 @@ def run(args: argparse.Namespace) -> int:
         raise CvamInputError(None, "--workers", f"must be >= 1, got {args.workers}")
     if args.seed is not None and not 0 <= args.seed < 2**32:
         raise CvamInputError(None, "--seed", f"must be in 0..2**32-1, got {args.seed}")
-    check_output_dir(args.out_dir, "DATASET", inputs=(args.models,))
+    check_output_dir(args.out_dir, "DATASET", inputs=(args.models,), dataset=True)
     png = None
     if args.preview is not None:
         png = Path(args.preview) if args.preview else Path(args.out_dir) / "preview.png"
-        check_output_file(png, "--preview", inputs=(args.models,))
+        check_output_file(png, "--preview", inputs=(args.models,), own_dataset=args.out_dir)
     configure_threads(args.threads, torch_threads=False)
     config = SynthConfig.preset_config(
         args.preset, seed=args.seed, train_images=args.train_images, test_images=args.test_images

@@ -37,7 +37,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--image", type=int, default=None, help="only this image (needs --scene)")
     p.add_argument("--hypotheses", default=None, metavar="FILE",
                    help="also draw each estimate's other pose hypotheses (amber) from the NAME_hypotheses.json "
-                        "that `predict --hypotheses K` wrote beside the CSV")
+                        "that `predict --hypotheses K` wrote beside the CSV (checked to be that CSV's: one entry "
+                        "per row, rotations, the row's t, probabilities in [0, 1])")
     add_threads_argument(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -65,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
     check_output_dir(args.out, "--out", inputs=(args.dataset, csv, *([hyp_path] if hyp_path else [])))
     dataset = BopDataset(args.dataset, split=args.split)
     estimates = read_results_csv(csv)
-    hypotheses = read_hypotheses(hyp_path) if hyp_path is not None else None
+    hypotheses = read_hypotheses(hyp_path, estimates) if hyp_path is not None else None  # this CSV's, checked
     res = write_vis(dataset, estimates, args.out, n=args.n, scene=args.scene, image=args.image,
                     csv_name=csv.name, progress=not args.quiet, hypotheses=hypotheses)
     print(f"{len(res['pngs'])} images drawn -> {res['index']}")
