@@ -12,7 +12,7 @@ K = np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1]])
 OBJECTS = [1, 5, 8]
 
 
-def make_run(run, preset="smoke", rotation="allocentric"):
+def make_run(run, preset="smoke", rotation="allocentric", rotation_head="regress"):
     """A run folder (config, CVAE, heads) with random weights and random BatchNorm statistics, so that the
     export has to carry every parameter and running statistic to agree with PyTorch."""
     from cvampose.models.coding import HeadCoding
@@ -33,7 +33,8 @@ def make_run(run, preset="smoke", rotation="allocentric"):
                                                  "crop_size": cvae.config.input_size, "border": "pad",
                                                  "cvae": cvae.config.to_dict()}))
     save_module(run / "cvae" / "model.safetensors", cvae)
-    hc = HeadsConfig(latent_dim=cvae.config.latent_dim, num_labels=len(OBJECTS))
+    hc = HeadsConfig(latent_dim=cvae.config.latent_dim, num_labels=len(OBJECTS), rotation_head=rotation_head,
+                     rotation_cells=512, rotation_hypotheses=4)
     boxes = np.array([[100, 80, 60, 60], [300, 200, 40, 50.0], [200, 300, 80, 70]])
     coding = HeadCoding(rotation=rotation).fit(boxes, K, boxes[:, :2] + boxes[:, 2:] / 2,
                                                np.array([[0, 0, 500], [0, 0, 800.0], [10, 0, 600]]))
@@ -139,6 +140,45 @@ def test_predictor_onnx_backend_exports_once_and_follows_the_weights(tmp_path):
         Predictor.from_run(run, device="cpu", backend="onnx", method="lut")
     with pytest.raises(ValueError, match="objects"):
         Predictor(p.cvae, p.heads, p.coding, OBJECTS[::-1], 16, onnx_session=p.onnx)
+
+
+@pytest.mark.parametrize("head", ["grid", "hypotheses"])
+def test_heads_that_pick_a_rotation_export_a_graph_that_gives_their_pose(head, tmp_path, capsys, monkeypatch):
+    """Issue 29, class 8: a grid or hypotheses rotation head exports (rot6d (batch, 6), the head's own choice),
+    ONNX Runtime gives the torch poses on a batch of another size than the trace's, and `predict --backend
+    onnx` takes the graph; a graph of other shapes is refused before anything is written."""
+    from cvampose.errors import CvamInputError
+    from cvampose.export import check_exported_shapes
+    from cvampose.predict import Predictor
+
+    run = make_run(tmp_path / "run", rotation_head=head)
+    out = tmp_path / "m.onnx"
+    assert main(["export", str(run), "--out", str(out)]) == 0, capsys.readouterr().err
+    assert "max |ONNX - torch|" in capsys.readouterr().out
+    rgb = np.random.default_rng(3).integers(0, 256, (480, 640, 3), dtype=np.uint8)
+    dets = [{"obj_id": o, "bbox": [50 + 90 * i, 150, 60, 80], "score": 0.9} for i, o in enumerate(OBJECTS * 2)]
+    torch_poses = Predictor.from_run(run, device="cpu").predict(rgb, dets, K)
+    onnx_poses = Predictor.from_run(run, device="cpu", backend="onnx", onnx_path=out).predict(rgb, dets, K)
+    for a, b in zip(onnx_poses, torch_poses, strict=True):
+        np.testing.assert_allclose(a["R"], b["R"], atol=1e-4)
+        np.testing.assert_allclose(a["t"], b["t"], rtol=1e-4)
+    fixed = tmp_path / "fixed.onnx"  # a graph traced without a dynamic batch: (2, 6)
+    from cvampose.export import INPUTS, OUTPUTS, PoseGraph, load_run_networks
+
+    nets = load_run_networks(run, "heads", "cpu")
+    args = (torch.rand(2, 3, 16, 16), torch.eye(3)[:2], torch.randn(2, 4))
+    torch.onnx.export(PoseGraph(nets.cvae, nets.heads).eval(), args, str(fixed), dynamo=False,
+                      input_names=list(INPUTS), output_names=list(OUTPUTS), opset_version=17)
+    with pytest.raises(CvamInputError, match=r"fixed.onnx: inputs.crops: .*\[2, 3, 16, 16\], not \[batch, 3, 16, 16\]"):
+        check_exported_shapes(fixed, 16, 3)
+    import cvampose.export
+
+    monkeypatch.setattr(cvampose.export, "_export_graph", lambda graph, args, path: path.write_bytes(fixed.read_bytes()))
+    bad = tmp_path / "bad.onnx"
+    assert main(["export", str(run), "--out", str(bad)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "bad.onnx: inputs.crops" in err[0] and "do not export" in err[0], err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fixed.onnx", "m.json", "m.onnx", "run"]  # nothing left
 
 
 def test_bad_input_is_one_line(exported, tmp_path, capsys):

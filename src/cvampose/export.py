@@ -223,6 +223,7 @@ def export_onnx(run_dir: str | Path, out_path: str | Path, heads: str = "heads",
     with atomic_path(out) as tmp, warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
         _export_graph(graph, args, tmp)
+        check_exported_shapes(tmp, s, L, shown=out)  # before anything is written: a graph of other shapes is no export
     desc = _description(pred, pred.cvae.config)
     desc.update(sources=sources, run=str(Path(run_dir).resolve()), heads=heads, onnx=out.name,
                 onnx_sha256=_sha256(out), tool_version=f"cvampose {__version__}", torch_version=torch.__version__)
@@ -311,6 +312,23 @@ def check_graph_signature(onnx_path: Path, session: Any, meta: dict[str, Any]) -
             if len(a.shape) != len(want[a.name]) + 1 or tail != want[a.name]:
                 raise CvamInputError(onnx_path, f"{kind}.{a.name}", f"shape {list(a.shape)}, but its description "
                                      f"says [batch, {', '.join(map(str, want[a.name]))}] ({s} px crops, {L} objects)")
+
+
+def check_exported_shapes(onnx_path: Path, size: int, labels: int, shown: Path | None = None) -> None:
+    """Refuse a freshly exported graph whose inputs and outputs are not [batch, ...] as the description says
+    (a head whose forward pass traces to fixed or other shapes): one line naming the output, nothing kept."""
+    import onnx  # local: the exporter's own dependency (cvampose[onnx]), loaded only when exporting
+
+    graph = onnx.load(str(onnx_path), load_external_data=False).graph
+    want = {"crops": [3, size, size], "labels": [labels], "box_features": [4], "rot6d": [6], "centre": [2],
+            "distance": [1]}
+    for kind, values in (("inputs", graph.input), ("outputs", graph.output)):
+        for v in values:
+            dims = [d.dim_param or d.dim_value for d in v.type.tensor_type.shape.dim]
+            if v.name in want and (len(dims) != len(want[v.name]) + 1 or not isinstance(dims[0], str)
+                                   or dims[1:] != want[v.name]):
+                raise CvamInputError(shown or onnx_path, f"{kind}.{v.name}", f"the exported graph has shape {dims}, "
+                                     f"not [batch, {', '.join(map(str, want[v.name]))}]: these heads do not export")
 
 
 def check_description_matches_run(run_dir: str | Path, json_path: Path, meta: dict[str, Any]) -> None:
