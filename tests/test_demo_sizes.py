@@ -278,3 +278,25 @@ def test_an_ablation_takes_the_size_of_its_demo_folder(tmp_path, no_stages):
     assert _demo_size_settings(tmp_path / "new").train_images == 2500
     assert cli.main(["demo", "--out", str(tmp_path / "d"), "--size", "8x"]) == 0
     assert _demo_size_settings(tmp_path / "d").train_images == 20000
+
+
+@pytest.mark.parametrize("state", [[], {"stages": []}, {"stages": {"synth": "x"}}, {"stages": {"synth": {"argv": 5}}},
+                                   {"stages": {"synth": {"argv": ["synth"], "seconds": "9"}}}, {"stages": None}, 7])
+def test_a_demo_folder_state_file_of_another_shape_is_one_line(tmp_path, capsys, state):
+    """Issue 29, class 7: a stages.json that is JSON of another shape is one line naming the file, whether
+    the size is read from it (an older folder) or the stages are (a folder with its size record), and no
+    stage runs; a torn one (no JSON) starts afresh with a note."""
+    from cvampose.pipeline import StageRunner
+
+    for with_record in (False, True):
+        out = tmp_path / f"d{with_record}"
+        out.mkdir()
+        if with_record:
+            (out / demo.SIZE_RECORD).write_text(json.dumps({"size": "quick", "chosen_by": "--quick"}))
+        (out / "stages.json").write_text(json.dumps(state))
+        assert cli.main(["demo", "--out", str(out)]) == 2
+        assert "stages.json" in _one_line_error(capsys, "stages")
+        assert sorted(p.name for p in out.iterdir()) == sorted(["stages.json"] + [demo.SIZE_RECORD] * with_record)
+    torn = tmp_path / "torn.json"
+    torn.write_text('{"stages": {"synth": {"ar')
+    assert StageRunner(torn).state == {"stages": {}}

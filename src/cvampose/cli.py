@@ -109,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     logger.addHandler(notes)
     try:
         rc = int(args.func(args) or 0)
-        for msg in notes.messages:
+        for msg in dict.fromkeys(notes.messages):  # each once (two readers of one file may note the same)
             print(f"cvampose {args.command}: note: {msg}", file=sys.stderr)
         return rc
     except CvamInputError as exc:

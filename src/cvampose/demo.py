@@ -17,7 +17,7 @@ from cvampose import demo_sizes
 from cvampose.demo_sizes import QUICK, SIZE_NAMES, SIZES, size_named, size_of_train_images
 from cvampose.errors import CvamInputError
 from cvampose.fileio import read_json, write_json
-from cvampose.pipeline import Stage, StageFailed, StageRunner
+from cvampose.pipeline import Stage, StageFailed, StageRunner, read_state
 from cvampose.recipes import load_recipe
 
 DATASET_NAME = "synlmo"  # the folder name, hence the DATASET part of the BOP results file names
@@ -189,10 +189,7 @@ def read_size_record(out: str | Path) -> dict | None:
     stages = out / "stages.json"
     if not stages.is_file():
         return None
-    try:
-        argv = read_json(stages).get("stages", {}).get("synth", {}).get("argv")
-    except CvamInputError:
-        return None  # a torn state file: the stages rerun, the folder counts as new
+    argv = read_state(stages)["stages"].get("synth", {}).get("argv")  # torn: the folder counts as new
     if not argv:
         return None
     opt = lambda flag: argv[argv.index(flag) + 1] if flag in argv[:-1] else None  # noqa: E731

@@ -29,18 +29,41 @@ class Stage:
     outputs: tuple[Path, ...] = ()  # files that must exist for the stage to count as finished
 
 
+def read_state(path: Path) -> dict:
+    """``OUT/stages.json`` as ``{"stages": {name: {"argv": [str, ...], "seconds": float}}}`` (empty where the
+    file is missing). A file that is no JSON is a torn state file: the stages start afresh (one logged note,
+    it only costs their rerun); JSON of another shape (a hand edit, another tool) is a CvamInputError naming
+    the file and the field, since its records would decide which stages are skipped."""
+    path = Path(path)
+    if not path.exists():
+        return {"stages": {}}
+    try:
+        state = read_json(path, kind=None)
+    except CvamInputError:
+        _log.warning("%s: torn state file: the stages start afresh", path)
+        return {"stages": {}}
+    stages = state.get("stages") if isinstance(state, dict) else None
+    if not isinstance(stages, dict):
+        raise CvamInputError(path, "stages", "expected an object of finished stages (delete the file to run "
+                             "every stage again)")
+    for name, record in stages.items():
+        argv = record.get("argv") if isinstance(record, dict) else None
+        seconds = record.get("seconds") if isinstance(record, dict) else None
+        if not isinstance(argv, list) or not all(isinstance(a, str) for a in argv) \
+                or isinstance(seconds, bool) or not isinstance(seconds, (int, float)) \
+                or not 0 <= seconds < float("inf"):
+            raise CvamInputError(path, f"stages.{name}", "expected {\"argv\": [strings], \"seconds\": a number >= 0} "
+                                 "(delete the file to run every stage again)")
+    return state
+
+
 class StageRunner:
     """Runs :class:`Stage` s in order, records times in ``state_path``, skips stages already done."""
 
     def __init__(self, state_path: Path, log: Callable[[str], None] | None = None):
         self.state_path = Path(state_path)
         self.log = log or _log.info
-        self.state: dict = {"stages": {}}
-        if self.state_path.exists():
-            try:
-                self.state = read_json(self.state_path)
-            except CvamInputError:
-                self.state = {"stages": {}}  # a torn state file only costs a rerun of stages
+        self.state: dict = read_state(self.state_path)
 
     def is_done(self, stage: Stage) -> bool:
         record = self.state["stages"].get(stage.name)
