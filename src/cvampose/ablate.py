@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from cvampose.demo import DATASET_NAME, METRIC_KEYS, DemoSettings, demo_stages, read_size_record
+from cvampose.demo import METRIC_KEYS, DemoSettings, demo_stages, read_size_record
 from cvampose.demo_sizes import QUICK
 from cvampose.fileio import read_json, write_json, write_text
 from cvampose.pipeline import Stage, StageRunner
@@ -61,7 +61,7 @@ def plan_ablation(name: str, demo_dir: Path, epochs: int | None, settings: DemoS
     plan = AblationPlan()
     base_stages = demo_stages(demo_dir, settings)
     plan.stages += [s for s in base_stages if s.name in ("synth", "preprocess-train", "preprocess-test")]
-    dataset, store = demo_dir / DATASET_NAME, demo_dir / "store"
+    dataset, store = demo_dir / settings.dataset_name(), demo_dir / "store"
     detections = dataset / "detections" / "synth-detector_test.json"
     root = demo_dir / "ablations" / name
     torch_opts = ([] if settings.threads is None else ["--threads", str(settings.threads)]) + \
@@ -90,7 +90,7 @@ def plan_ablation(name: str, demo_dir: Path, epochs: int | None, settings: DemoS
         plan.stages.append(Stage(f"{name}/{slug}/train-heads",
                                  ["train", "heads", str(run), "--recipe", settings.recipe,
                                   *variant.heads_flags, *torch_opts], (heads_dir / "model.safetensors",)))
-        csv = root / "results" / f"{slug}_{DATASET_NAME}-test.csv"
+        csv = root / "results" / f"{slug}_{settings.dataset_name()}-test.csv"
         plan.stages.append(Stage(f"{name}/{slug}/predict",
                                  ["predict", str(run), str(dataset), "--split", "test",
                                   "--detections", str(detections), "--out", str(csv), "--heads", variant.heads_name,
@@ -119,7 +119,8 @@ def _demo_size_settings(demo_dir: Path) -> DemoSettings:
     """The demo settings of the size the demo folder holds (``demo_size.json``; 1x for a new folder), so
     that the ablation reuses that demo's dataset and store rather than asking for another size's."""
     record = read_size_record(demo_dir)
-    return DemoSettings.for_size(record["size"]) if record and record["size"] != QUICK else DemoSettings()
+    settings = DemoSettings.for_size(record["size"]) if record and record["size"] != QUICK else DemoSettings()
+    return replace(settings, models=(record or {}).get("models"))  # a demo of the user's meshes: the same meshes
 
 
 def run_ablation(name: str, demo_dir: str | Path, epochs: int | None = None, quick: bool = False,
@@ -129,7 +130,7 @@ def run_ablation(name: str, demo_dir: str | Path, epochs: int | None = None, qui
     (the demo's own stages are reused where the demo ran with the same ones)."""
     demo_dir = Path(demo_dir)
     settings = replace(DemoSettings.quick() if quick else _demo_size_settings(demo_dir), threads=threads,
-                       device=device)
+                       device=device, models=(read_size_record(demo_dir) or {}).get("models"))
     plan = plan_ablation(name, demo_dir, epochs, settings)
     runner = StageRunner(demo_dir / "stages.json")  # shared with the demo: its finished stages are skipped
     seconds = runner.run_all(plan.stages)

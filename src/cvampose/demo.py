@@ -1,5 +1,6 @@
 """The whole method in one command: synthesise → preprocess → train CVAE and heads → predict (CVAM-Pose and
-the LUT baseline) → evaluate (BOP19) → report, on the embedded synthetic dataset.
+the LUT baseline) → evaluate (BOP19) → report, on the embedded synthetic dataset, or on a synthetic dataset of
+the user's meshes (``--models``: checked first by :mod:`cvampose.bop.model_checks`).
 
 Each stage is a ``cvampose`` command (see :mod:`cvampose.pipeline`), so what the demo does is exactly what a
 user would type, and a rerun skips the stages already finished.
@@ -7,6 +8,7 @@ user would type, and a rerun skips the stages already finished.
 
 from __future__ import annotations
 
+import logging
 import sys
 import time
 from dataclasses import asdict, dataclass, replace
@@ -14,6 +16,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping
 
 from cvampose import demo_sizes
+from cvampose.bop.model_checks import ModelsCheck, check_models
 from cvampose.demo_sizes import QUICK, SIZE_NAMES, SIZES, size_named, size_of_train_images
 from cvampose.errors import CvamInputError
 from cvampose.fileio import read_json, write_json
@@ -21,9 +24,13 @@ from cvampose.pipeline import Stage, StageFailed, StageRunner, read_state
 from cvampose.recipes import load_recipe
 
 DATASET_NAME = "synlmo"  # the folder name, hence the DATASET part of the BOP results file names
+MODELS_DATASET_NAME = "objects"  # the same for a demo of the user's meshes (--models)
+MODEL_CHECKS = "model_checks.json"  # what the check of the user's meshes found, written before the first stage
 METRIC_KEYS = ("AR", "AR_VSD", "AR_MSSD", "AR_MSPD")
 SIZE_RECORD = "demo_size.json"  # the size a demo folder holds, written before its first stage
 DEFAULT_MINUTES = 20.0
+
+_log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -44,6 +51,9 @@ class DemoSettings:
     threads: int | None = None
     # Compute device of the torch stages (None: cuda if available, else cpu).
     device: str | None = None
+    # The user's meshes instead of the procedural objects (a BOP models/ folder or PLY/OBJ files in mm; an
+    # absolute path, so that a rerun from another folder names the same synth stage). None: the procedural ones.
+    models: str | None = None
 
     @classmethod
     def quick(cls) -> "DemoSettings":
@@ -58,11 +68,16 @@ class DemoSettings:
     def size_name(self) -> str | None:
         """The ladder's name of these settings (``quick`` for the tiny version), None for other workloads
         (e.g. ``benchmarks/accuracy_budget.py``'s 0.5x)."""
-        if self == replace(DemoSettings.quick(), threads=self.threads, device=self.device):
+        if self == replace(DemoSettings.quick(), threads=self.threads, device=self.device, models=self.models):
             return QUICK
         size = size_of_train_images(self.train_images)
-        plain = replace(DemoSettings(), train_images=self.train_images, threads=self.threads, device=self.device)
+        plain = replace(DemoSettings(), train_images=self.train_images, threads=self.threads, device=self.device,
+                        models=self.models)
         return size.name if size is not None and self == plain else None
+
+    def dataset_name(self) -> str:
+        """The dataset folder's name (the DATASET part of the results file names)."""
+        return DATASET_NAME if self.models is None else MODELS_DATASET_NAME
 
     def cvae_epochs(self) -> int:
         """The CVAE epoch cap of the recipe."""
@@ -79,15 +94,17 @@ def demo_stages(out: Path, settings: DemoSettings) -> list[Stage]:
     # the run-time options of the stages that compute with torch (training and prediction)
     torch_opts = ([] if settings.threads is None else ["--threads", str(settings.threads)]) + \
         ([] if settings.device is None else ["--device", settings.device])
-    dataset = out / DATASET_NAME
+    name = settings.dataset_name()
+    dataset = out / name
     store = out / "store"
     run = out / "run"
     detections = dataset / "detections" / "synth-detector_test.json"
-    csv = {m: run / "results" / f"{m}_{DATASET_NAME}-test.csv" for m in ("cvam", "lut")}
+    csv = {m: run / "results" / f"{m}_{name}-test.csv" for m in ("cvam", "lut")}
     evals = {m: run / "eval" / f"{m}.json" for m in ("cvam", "lut")}
     stages = [
         Stage("synth", ["synth", str(dataset), "--preset", settings.synth_preset, "--seed", str(settings.seed),
-                        *([] if settings.train_images is None else ["--train-images", str(settings.train_images)])],
+                        *([] if settings.train_images is None else ["--train-images", str(settings.train_images)]),
+                        *([] if settings.models is None else ["--models", settings.models])],
               (detections, dataset / "test_targets_bop19.json")),
         Stage("preprocess-train", ["preprocess", str(dataset), "--split", "train_pbr", "--out", str(store), *recipe],
               (store / "train" / "manifest.json", store / "val" / "manifest.json")),
@@ -140,12 +157,26 @@ def run_demo(out: str | Path, settings: DemoSettings, sizing: Mapping[str, Any] 
         calibration=sizing.get("calibration"),
         settings=asdict(settings),
         threads_used=_threads_used(run),
-        dataset=str(out / DATASET_NAME),
+        dataset=str(out / settings.dataset_name()),
         run=str(run),
         report=str(run / "report" / "report.md"),
     )
+    if settings.models is not None:
+        summary["models"] = _models_summary(out, settings.models)
     write_json(out / "summary.json", summary)
     return summary
+
+
+def _models_summary(out: Path, models: str) -> dict[str, Any]:
+    """The summary's part of a demo of the user's meshes: the meshes, the check's warnings, the val score
+    (AR_MSSD / AR_MSPD of the heads and the LUT) and the objects whose val score the report calls low."""
+    checks = read_json(out / MODEL_CHECKS) if (out / MODEL_CHECKS).is_file() else {}
+    heads = read_json(out / "run" / "heads" / "config.json").get("val_score", {})
+    report = out / "run" / "report" / "summary.json"
+    low = read_json(report).get("val_low_objects", []) if report.is_file() else []
+    return {"path": models, "checks": str(out / MODEL_CHECKS), "warnings": checks.get("warnings", []),
+            "val_score": {m: {k: heads[m][k] for k in ("AR_MSSD", "AR_MSPD")} for m in ("cvam", "lut") if m in heads},
+            "val_low_objects": low}
 
 
 def _threads_used(run: Path) -> dict[str, int | None]:
@@ -167,6 +198,16 @@ def format_summary(summary: dict) -> str:
     timing += f"; predicted {predicted['total']:.1f} min)" if predicted else ")"
     size = f"size {summary['size']}; " if summary.get("size") else ""
     lines.append(f"{size}{timing}; report: {summary['report']}")
+    models = summary.get("models")
+    if models and models.get("val_score"):
+        val = models["val_score"]
+        line = "val AR_MSSD / AR_MSPD: " + "; ".join(
+            f"{label} {val[m]['AR_MSSD']:.3f} / {val[m]['AR_MSPD']:.3f}" for m, label in (("cvam", "CVAM-Pose"),
+                                                                                       ("lut", "LUT")) if m in val)
+        if models.get("val_low_objects"):
+            line += (f"; low for objects {', '.join(str(o) for o in models['val_low_objects'])} (the report's "
+                     "Validation section says what that usually means)")
+        lines.append(line)
     return "\n".join(lines)
 
 
@@ -220,13 +261,15 @@ def format_calibration(cal: Mapping[str, Any]) -> str:
     return line
 
 
-def format_ladder(ladder_minutes: Mapping[str, float], recipe: str = "cpu", chosen: str | None = None) -> str:
-    """One line per size: name, training images, CVAE crop-steps, predicted minutes."""
+def format_ladder(ladder_minutes: Mapping[str, float], recipe: str = "cpu", chosen: str | None = None,
+                  crop_share: float = 1.0) -> str:
+    """One line per size: name, training images, CVAE crop-steps (``crop_share`` of the procedural objects'
+    crops per image, :func:`cvampose.demo_sizes.crop_share`), predicted minutes."""
     epochs = load_recipe(recipe).resolved("train_cvae").resolved_epochs()
     lines = []
     for s in SIZES:
         mark = "  <- runs" if s.name == chosen else ""
-        lines.append(f"  {s.name:>4}  {s.train_images:>6,} training images  ~{s.crop_steps(epochs) / 1000:,.0f}k "
+        lines.append(f"  {s.name:>4}  {s.train_images:>6,} training images  ~{s.crop_steps(epochs) * crop_share / 1000:,.0f}k "
                      f"CVAE crop-steps  {ladder_minutes[s.name]:6.1f} min predicted{mark}")
     return "\n".join(lines)
 
@@ -234,18 +277,25 @@ def format_ladder(ladder_minutes: Mapping[str, float], recipe: str = "cpu", chos
 def plan_size(out: str | Path, size: str | None = None, minutes: float = DEFAULT_MINUTES, *,
               quick: bool = False, calibrate: bool | None = None, threads: int | None = None,
               device: str | None = None, calibration: Mapping[str, Any] | None = None,
-              say: Callable[[str], None] = print) -> dict:
+              say: Callable[[str], None] = print, models: str | None = None, n_objects: int | None = None) -> dict:
     """The size the demo in ``out`` runs, recorded in ``OUT/demo_size.json`` before any stage: the recorded
     one where the folder has one (a different ``size`` or ``quick`` is a CvamInputError), else ``quick``,
     else ``size``, else the largest size predicted to fit ``minutes`` with headroom
     (:func:`cvampose.demo_sizes.choose_size`; the smallest if none does).
     ``calibrate`` (default: only when choosing by ``minutes``) measures the machine first
     (:func:`cvampose.demo_sizes.calibrate`), unless a ``calibration`` is given; with one, the predicted
-    minutes of every size are printed (``say``) and recorded. Returns the record."""
+    minutes of every size are printed (``say``) and recorded. ``models``: the user's meshes (``n_objects`` of
+    them), which the calibration renders and the record names (a folder of other objects is a CvamInputError).
+    Returns the record."""
     out = Path(out)
     requested = demo_sizes.QUICK if quick else (demo_sizes.size_named(size).name if size is not None else None)
     record = read_size_record(out)
     if record is not None:
+        if record.get("models") != models:
+            held = f"the meshes of {record['models']}" if record.get("models") else "the procedural objects"
+            again = f"--models {record['models']}" if record.get("models") else "no --models"
+            raise CvamInputError(out / SIZE_RECORD, "--models", f"this folder holds the demo of {held}: rerun with "
+                                 f"{again} to resume it, or choose another --out")
         if requested is not None and requested != record["size"]:
             flag = "--quick" if quick else "--size"
             same = "--quick" if record["size"] == demo_sizes.QUICK else f"--size {record['size']}"
@@ -261,19 +311,23 @@ def plan_size(out: str | Path, size: str | None = None, minutes: float = DEFAULT
     settings = DemoSettings.quick() if quick else DemoSettings()
     if calibration is None and (calibrate if calibrate is not None else requested is None) and not quick:
         say("calibrating this machine (~30 s: a few images, crops and training steps with the demo's code) ...")
-        calibration = demo_sizes.calibrate(settings.recipe, settings.synth_preset, threads=threads, device=device)
+        calibration = demo_sizes.calibrate(settings.recipe, settings.synth_preset, threads=threads, device=device,
+                                           models_dir=models)
     record = {"size": requested, "chosen_by": "--quick" if quick else ("--size" if requested else f"--minutes {minutes:g}"),
               "calibration": dict(calibration) if calibration is not None and not quick else None,
               "predicted_minutes": None, "ladder_predicted_minutes": None}
+    if models is not None:
+        record["models"] = models
+    share = 1.0 if models is None else demo_sizes.crop_share(int(n_objects or demo_sizes.PROCEDURAL_OBJECTS))
     if record["calibration"] is not None:
-        ladder = demo_sizes.predict_ladder(record["calibration"], settings.recipe)
+        ladder = demo_sizes.predict_ladder(record["calibration"], settings.recipe, crop_share=share)
         totals = {name: _minutes(p)["total"] for name, p in ladder.items()}
         if requested is None:
             chosen, note = demo_sizes.choose_size(totals, minutes)
             record.update(size=chosen.name, note=note)
         record.update(ladder_predicted_minutes=totals, predicted_minutes=_minutes(ladder[record["size"]]))
         say(format_calibration(record["calibration"]))
-        say(format_ladder(totals, settings.recipe, record["size"]))
+        say(format_ladder(totals, settings.recipe, record["size"], crop_share=share))
         say(record.get("note") or f"running size {record['size']} (--size)")
     else:
         if requested is None:  # told not to calibrate, with no size: the smallest
@@ -284,11 +338,32 @@ def plan_size(out: str | Path, size: str | None = None, minutes: float = DEFAULT
     return record
 
 
+def check_meshes(models: str | Path, say: Callable[[str], None] = print) -> ModelsCheck:
+    """Check the user's meshes (:func:`cvampose.bop.model_checks.check_models`) and say what was found and
+    assumed, one line each, then the warnings (logged too, so they close the command's output again)."""
+    say(f"checking the meshes of {models} (ids, units, colours, surfaces, symmetries) ...")
+    check = check_models(models)
+    for line in check.found():
+        say(f"  {line}")
+    for line in check.warnings():
+        say(f"  warning: {line}")
+        _log.warning("%s", line)
+    return check
+
+
 def main_demo(out: str | Path, quick: bool, threads: int | None = None, device: str | None = None,
-              size: str | None = None, minutes: float = DEFAULT_MINUTES, calibrate: bool = False) -> int:
-    """CLI body of ``cvampose demo``."""
-    record = plan_size(out, size, minutes, quick=quick, calibrate=calibrate or None, threads=threads, device=device)
-    settings = replace(DemoSettings.for_size(record["size"]), threads=threads, device=device)
+              size: str | None = None, minutes: float = DEFAULT_MINUTES, calibrate: bool = False,
+              models: str | Path | None = None) -> int:
+    """CLI body of ``cvampose demo``; ``models``: the user's meshes, checked before anything else."""
+    check = None
+    if models is not None:
+        models = str(Path(models).resolve())
+        check = check_meshes(models)
+    record = plan_size(out, size, minutes, quick=quick, calibrate=calibrate or None, threads=threads, device=device,
+                       models=models, n_objects=None if check is None else len(check.meshes))
+    if check is not None:
+        write_json(Path(out) / MODEL_CHECKS, check.to_json())
+    settings = replace(DemoSettings.for_size(record["size"]), threads=threads, device=device, models=models)
     try:
         summary = run_demo(out, settings, record)
     except StageFailed as exc:

@@ -53,6 +53,14 @@ TEST_IMAGES = 100  # the demo preset's test split, the same at every size
 TRAIN_CROPS_PER_IMAGE = 16001 / 2500
 VAL_CROPS_PER_IMAGE = 1779 / 2500
 TEST_CROPS = 693
+# The procedural objects, all annotated in every image; a demo of fewer user meshes has fewer crops per image.
+PROCEDURAL_OBJECTS = 8
+
+
+def crop_share(n_objects: int) -> float:
+    """The crops per image of a demo of ``n_objects`` meshes against the procedural objects': an image holds
+    min(n, 8) of them (the preset's 8 objects per image), so fewer meshes give proportionally fewer crops."""
+    return min(int(n_objects), PROCEDURAL_OBJECTS) / PROCEDURAL_OBJECTS
 
 
 @dataclass(frozen=True)
@@ -211,17 +219,17 @@ def _cpu_seconds() -> float:
                for f in ("ru_utime", "ru_stime"))
 
 
-def _synth_figures(tmp: Path, preset: str, images: int) -> dict[str, float]:
+def _synth_figures(tmp: Path, preset: str, images: int, models_dir: str | None = None) -> dict[str, float]:
     """Seconds per image and fixed seconds of the generator (one process), from two datasets of 2 and
     ``images`` images (the first images of the same seed: the second holds the first's and ``images - 2``
-    more), after a 1-image run that loads every module it needs."""
+    more), after a 1-image run that loads every module it needs; of the user's meshes with ``models_dir``."""
     # local: numpy and the generator load when calibrating, not when the CLI builds its parser
     from cvampose.synth.generate import SynthConfig, generate_dataset
 
     def run(folder: str, n: int) -> float:
         cfg = replace(SynthConfig.preset_config(preset), train_images=n, test_images=0, images_per_scene=n)
         start = time.perf_counter()
-        generate_dataset(tmp / folder / "synlmo", cfg, workers=1, progress=False)
+        generate_dataset(tmp / folder / "synlmo", cfg, models_dir=models_dir, workers=1, progress=False)
         return time.perf_counter() - start
 
     run("warm", 1)
@@ -444,12 +452,14 @@ def _val_score_figures(store: Path, rows: int = 32) -> dict[str, Any]:
 
 
 def calibrate(recipe: str = "cpu", synth_preset: str = "demo", threads: int | None = None,
-              device: str | None = None, budget_s: float = 30.0, quick: bool = False) -> dict[str, Any]:
+              device: str | None = None, budget_s: float = 30.0, quick: bool = False,
+              models_dir: str | None = None) -> dict[str, Any]:
     """Measure this machine with the demo's own code (see the module docstring); returns JSON-ready figures
     (seconds per image and crop of one process, crops/s of the CVAE steps, seconds per head row, the
     processes the synthesis and cropping stages use, the calibration's own seconds and how many cores other
     processes kept busy meanwhile). The training steps stop early where the whole would pass ``budget_s``.
-    ``quick``: the fewest images and steps (a test of the code path; rough figures)."""
+    ``quick``: the fewest images and steps (a test of the code path; rough figures). ``models_dir``: the images
+    and crops of the user's meshes (``demo --models``), whose rendering costs what their triangles cost."""
     images, cvae_steps, heads_steps = (4, 2, 2) if quick else (14, 6, 10)
     start, cpu0, ticks0 = time.perf_counter(), _cpu_seconds(), cpu_ticks()
     r = load_recipe(recipe)
@@ -463,7 +473,7 @@ def calibrate(recipe: str = "cpu", synth_preset: str = "demo", threads: int | No
     try:
         with _KeptState():
             figures["threads"] = configure_threads(threads, opencv=False)
-            figures.update(_synth_figures(tmp, synth_preset, images))
+            figures.update(_synth_figures(tmp, synth_preset, images, models_dir))
             crops, store = _crop_figures(tmp, r.resolved("preprocess"))
             figures.update(crops)
             cvae, latent_dim = _cvae_figures(store, r.resolved("train_cvae"), dev, cvae_steps, 2, tmp / "fit",
@@ -557,17 +567,17 @@ class Workload:
 
 
 def workload(train_images: int, recipe: str = "cpu", cvae_epochs: int | None = None,
-             head_epochs: int | None = None) -> Workload:
+             head_epochs: int | None = None, crop_share: float = 1.0) -> Workload:
     """The images, crops and epochs of a demo with ``train_images`` synthetic training images (the epochs:
     the recipe's, each head's cap raised to its ``min_steps`` as ``train heads`` does, or ``head_epochs`` for
-    every head)."""
+    every head; the crops: ``crop_share`` of the procedural objects', :func:`crop_share`)."""
     r = load_recipe(recipe)
     heads = r.resolved("train_heads")
-    train_crops = TRAIN_CROPS_PER_IMAGE * train_images
+    train_crops = TRAIN_CROPS_PER_IMAGE * train_images * crop_share
     rows = int(round(train_crops))
     return Workload(train_images=int(train_images), images=int(train_images) + TEST_IMAGES,
-                    train_crops=train_crops, val_crops=VAL_CROPS_PER_IMAGE * train_images,
-                    test_crops=float(TEST_CROPS),
+                    train_crops=train_crops, val_crops=VAL_CROPS_PER_IMAGE * train_images * crop_share,
+                    test_crops=float(TEST_CROPS) * crop_share,
                     cvae_epochs=int(cvae_epochs or r.resolved("train_cvae").resolved_epochs()),
                     rotation_epochs=int(head_epochs or heads.epoch_cap("rotation", rows)),
                     translation_epochs=int(head_epochs or heads.epoch_cap("centre", rows)))
@@ -627,10 +637,12 @@ def fixed_seconds(cal: Mapping[str, Any]) -> dict[str, float]:
 
 
 def predict_seconds(train_images: int, cal: Mapping[str, Any], recipe: str = "cpu", *,
-                    cvae_epochs: int | None = None, head_epochs: int | None = None) -> dict[str, Any]:
+                    cvae_epochs: int | None = None, head_epochs: int | None = None,
+                    crop_share: float = 1.0) -> dict[str, Any]:
     """Predicted seconds of every stage of a demo with ``train_images`` training images on the calibrated
-    machine (epochs: the recipe's, or as given): ``{"stages": {stage: s}, "total": s}``."""
-    w = workload(train_images, recipe, cvae_epochs, head_epochs)
+    machine (epochs: the recipe's, or as given; ``crop_share``: see :func:`workload`):
+    ``{"stages": {stage: s}, "total": s}``."""
+    w = workload(train_images, recipe, cvae_epochs, head_epochs, crop_share)
     fixed = fixed_seconds(cal)
     stages = {name: STAGE_FACTORS[name] * s + fixed[name] for name, s in _modelled(w, cal).items()}
     if cal.get("heads_val_score_s_per_crop") is not None:  # train heads scores the val poses of the heads, the
@@ -642,9 +654,9 @@ def predict_seconds(train_images: int, cal: Mapping[str, Any], recipe: str = "cp
     return {"stages": stages, "total": round(sum(stages.values()), 1)}
 
 
-def predict_ladder(cal: Mapping[str, Any], recipe: str = "cpu") -> dict[str, dict[str, Any]]:
+def predict_ladder(cal: Mapping[str, Any], recipe: str = "cpu", crop_share: float = 1.0) -> dict[str, dict[str, Any]]:
     """:func:`predict_seconds` of every size, by name."""
-    return {s.name: predict_seconds(s.train_images, cal, recipe) for s in SIZES}
+    return {s.name: predict_seconds(s.train_images, cal, recipe, crop_share=crop_share) for s in SIZES}
 
 
 # The share of --minutes a size's prediction may take: the headroom is for the prediction's error (within

@@ -485,9 +485,10 @@ class ModelsCheck:
         for m in self.meshes:
             if not m.surface.closed:
                 s = m.surface
-                out.append(f"{m.name}: the surface is not closed ({s.boundary_edges} edges of one triangle, "
-                           f"{s.nonmanifold_edges} of more than two): it is rendered as it is (ray casting needs "
-                           "no closed surface) and MSSD/MSPD use its vertices, but a hole shows the inside")
+                out.append(f"{m.name}: the surface is not closed and manifold ({s.boundary_edges} edges of one "
+                           f"triangle: holes; {s.nonmanifold_edges} of more than two: parts joined along an edge): it "
+                           "is used as it is (ray casting needs no closed surface, MSSD/MSPD use the vertices), but "
+                           "a hole shows the inside in the training images")
             sym = [t for t in m.suspected if t.geometric and t.coloured_alike]
             if sym:
                 worst = max(t.max_distance for t in sym)

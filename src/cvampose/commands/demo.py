@@ -1,4 +1,4 @@
-"""``cvampose demo``: the whole method on the embedded synthetic dataset, one command."""
+"""``cvampose demo``: the whole method on the embedded synthetic dataset (or on the user's meshes), one command."""
 
 from __future__ import annotations
 
@@ -23,12 +23,18 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
             "minutes of every size and runs the largest predicted to take at most 90 % of --minutes (the rest\n"
             "is headroom for the prediction). The size is recorded in OUT/demo_size.json before the first\n"
             "stage: a rerun resumes it, skipping the finished stages.\n"
-            "Writes OUT/summary.json (AR, size, calibration, predicted and actual minutes).\n\n"
+            "Writes OUT/summary.json (AR, size, calibration, predicted and actual minutes).\n"
+            "With --models MESHES the objects are yours: a BOP models/ folder (models_info.json, obj_NNNNNN.ply)\n"
+            "or PLY/OBJ files in millimetres. They are checked first (ids, units, vertex colours, surfaces,\n"
+            "symmetries: one line each; metres, duplicate ids or an empty mesh stop with one error line), then\n"
+            "the same stages run on OUT/objects; OUT/run is what `cvampose predict` and Predictor.from_run take\n"
+            "for your own images of those objects.\n\n"
             "Sizes (each next one doubles the training images at the same epochs; the test split is the same):\n"
             + sizes_table(epochs)
         ),
         epilog=("Example: cvampose demo --out demo_out      (the largest size that fits 20 minutes here, with headroom)\n"
                 "         cvampose demo --out demo_4x --size 4x\n"
+                "         cvampose demo --models my_cad/models --out mine --size 1x   (your objects)\n"
                 "         cvampose demo --out demo_quick --quick   (a tiny version in under 2 minutes)"),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -40,6 +46,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--calibrate", action="store_true",
                    help="with --size: measure the machine anyway, to print and record the predicted minutes")
     p.add_argument("--quick", action="store_true", help="a tiny version in under 2 minutes (smoke test; no calibration)")
+    p.add_argument("--models", metavar="MESHES", default=None,
+                   help="your objects instead of the procedural ones: a BOP models/ folder with models_info.json, "
+                        "or PLY/OBJ files in mm (ids from obj_NNNNNN names, else 1..N in name order)")
     add_threads_argument(p, help="torch threads of the training and prediction stages (default: every available "
                          "core; recorded in summary.json as threads_used: pass that N to reproduce a summary on "
                          "another machine)")
@@ -53,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
     from cvampose.checks import check_output_dir, finite_number, integer
     from cvampose.demo import main_demo
 
-    check_output_dir(args.out, "--out")
+    check_output_dir(args.out, "--out", inputs=(args.models,))
     integer(args.threads, "--threads", low=1, allow_none=True)
     resolve_device(args.device)
     finite_number(args.minutes, "--minutes", low=0, low_open=True)
@@ -62,4 +71,4 @@ def run(args: argparse.Namespace) -> int:
             raise CvamInputError(None, "--size", "cannot be combined with --quick (the quick demo has one size)")
         size_named(args.size)
     return main_demo(args.out, args.quick, args.threads, args.device, size=args.size, minutes=args.minutes,
-                     calibrate=args.calibrate)
+                     calibrate=args.calibrate, models=args.models)
