@@ -258,3 +258,153 @@ def test_every_train_flag_shows_its_fields_default():
             assert f"default: {format_value(default)}" in text, info.name
         if default != info.default:  # the published value (the field's, recipe paper) is shown beside it
             assert f"recipe paper: {format_value(info.default)}" in text, info.name
+
+
+# ------------------------------------------------------------------------ issue 29: ranges, checked once
+
+
+def _one_line(capsys, argv: list[str], *names: str) -> str:
+    """``cvampose ARGV`` exits 2 with one stderr line naming every one of ``names``, and prints nothing."""
+    rc = cli.main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert rc == 2 and len(lines) == 1 and "Traceback" not in err and out == "", (argv, err, out)
+    for name in names:
+        assert name in lines[0], (name, lines[0])
+    return lines[0]
+
+
+def test_every_numeric_setting_has_a_range_that_help_shows():
+    """Class 3: every int and float setting of every stage has both bounds (a float with none is finite:
+    preprocess's --score-min), and its flag's help shows them."""
+    import argparse
+
+    from cvampose.recipes import stage_classes
+    from cvampose.settings import setting_infos
+
+    for section, cls in stage_classes().items():
+        p = argparse.ArgumentParser()
+        add_setting_flags(p, cls, section)
+        text = " ".join(p.format_help().split())
+        for info in setting_infos(cls):
+            if info.type not in (int, float):
+                continue
+            if info.name != "score_min":
+                assert info.low is not None and info.high is not None, (section, info.name)
+            assert f"[range {info.range_text()}" in text, (section, info.name)
+
+
+# (command, flag, value, settings key or None for a run-time flag): users' numbers a run cannot hold or end on
+UNBOUNDED = [
+    (["train", "heads", "RUN"], "--rotation-cells", "1000000000", "rotation_cells"),
+    (["train", "heads", "RUN"], "--rotation-cells", "0", "rotation_cells"),
+    (["train", "heads", "RUN", "--rotation-head", "hypotheses"], "--rotation-hypotheses", "1000000",
+     "rotation_hypotheses"),
+    (["train", "heads", "RUN"], "--min-steps", "1000000000000", "min_steps"),
+    (["train", "heads", "RUN"], "--epochs", "1000000000", "epochs"),
+    (["train", "heads", "RUN"], "--translation-epochs", "0", "translation_epochs"),
+    (["train", "heads", "RUN"], "--grid-sigma", "1e9", "grid_sigma"),
+    (["train", "heads", "RUN"], "--grid-sigma", "-1", "grid_sigma"),
+    (["train", "heads", "RUN"], "--batch-size", "1000000000", "batch_size"),
+    (["train", "heads", "RUN"], "--rotation-hidden", "1000000000,64", "rotation_hidden"),
+    (["train", "heads", "RUN"], "--lr", "inf", "lr"),
+    (["train", "cvae", "STORE", "--out", "RUN"], "--epochs", "-1", "epochs"),
+    (["train", "cvae", "STORE", "--out", "RUN"], "--batch-size", "1000000", "batch_size"),
+    (["train", "cvae", "STORE", "--out", "RUN"], "--latent-dim", "100000000", "latent_dim"),
+    (["train", "cvae", "STORE", "--out", "RUN"], "--lr", "nan", "lr"),
+    (["train", "cvae", "STORE", "--out", "RUN"], "--patience", "10000000000", "patience"),
+    (["train", "cvae", "STORE", "--out", "RUN"], "--seed", "-3", "seed"),
+    (["preprocess", "DATA", "--out", "STORE"], "--size", "100000", "size"),
+    (["preprocess", "DATA", "--out", "STORE"], "--target-supersample", "9", "target_supersample"),
+    (["preprocess", "DATA", "--out", "STORE"], "--val-fraction", "1", "val_fraction"),
+    (["train", "cvae", "STORE", "--out", "RUN"], "--loader-workers", "1000", None),
+    (["train", "cvae", "STORE", "--out", "RUN"], "--threads", "1000", None),
+    (["train", "heads", "RUN"], "--threads", "0", None),
+    (["preprocess", "DATA", "--out", "STORE"], "--workers", "1000", None),
+]
+
+
+@pytest.mark.parametrize("argv, flag, value, key", UNBOUNDED, ids=[f"{a[1]}{f}={v}" for a, f, v, _ in UNBOUNDED])
+def test_a_number_out_of_its_range_is_one_line_for_flag_config_and_print_config(tmp_path, capsys, argv, flag,
+                                                                                 value, key):
+    """Classes 3 and 5: a flag's number outside its range is refused before anything starts, with one line
+    naming the flag, and --print-config refuses it with the same line; in a --config file the line names the
+    file and the key. Nothing is written (the folders named do not even need to exist)."""
+    argv = [str(tmp_path / a) if a in ("RUN", "STORE", "DATA") else a for a in argv]
+    line = _one_line(capsys, [*argv, flag, value], flag)
+    assert _one_line(capsys, [*argv, flag, value, "--print-config"], flag) == line
+    if key is not None:
+        cfg = tmp_path / "cfg.yaml"
+        cfg.write_text(f"{key}: {value if key != 'rotation_hidden' else repr(value)}\n")
+        for extra in ([], ["--print-config"]):
+            _one_line(capsys, [*argv, "--config", cfg, *extra], str(cfg), key)
+    assert sorted(p.name for p in tmp_path.iterdir()) == (["cfg.yaml"] if key else [])
+
+
+@pytest.mark.parametrize("argv, flag, value", [
+    (["synth", "DATA", "--preset", "tiny"], "--train-images", "1000000000"),
+    (["synth", "DATA", "--preset", "tiny"], "--workers", "1000"),
+    (["evaluate", "DATA", "R.csv"], "--workers", "1000"),
+    (["demo", "--out", "OUT"], "--minutes", "1e9"),
+    (["demo", "--out", "OUT"], "--threads", "1000"),
+    (["ablate", "alpha", "--demo-dir", "OUT"], "--epochs", "1000000000"),
+    (["vis", "DATA", "R.csv", "--out", "OUT"], "--n", "1000000000"),
+    (["inspect", "DATA"], "--rgb-sample", "-1"),
+])
+def test_run_time_numbers_have_ranges_too(tmp_path, capsys, argv, flag, value):
+    """Class 3: the plain numeric flags of the other commands (counts of images, processes, epochs,
+    minutes) are bounded as well: one line naming the flag, nothing written."""
+    argv = [str(tmp_path / a) if a in ("OUT", "DATA", "R.csv") else a for a in argv]
+    (tmp_path / "R.csv").write_text("scene_id,im_id,obj_id,score,R,t,time\n")
+    _one_line(capsys, [*argv, flag, value], flag)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["R.csv"]
+
+
+def test_print_config_refuses_what_the_command_refuses(tmp_path, capsys):
+    """Class 5: --print-config runs the same checks as the command, settings that do not go together and
+    a --resume of no run included; what it prints, --config reads back."""
+    for argv, names in (
+        (["train", "heads", "R", "--rotation-head", "regress", "--rotation-decoder", "rerank"], ("--rotation-decoder",)),
+        (["train", "cvae", "S", "--out", tmp_path / "nowhere", "--resume"], ("nowhere", "--resume")),
+        (["preprocess", "D", "--out", "S", "--target-view", "crop", "--border", "clip"], ("--target-view",)),
+    ):
+        line = _one_line(capsys, argv, *names)
+        assert _one_line(capsys, [*argv, "--print-config"], *names) == line
+    for argv in (["train", "heads", "--rotation-head", "regress"], ["train", "cvae", "--epochs", "7"]):
+        assert cli.main([*argv, "--print-config"]) == 0
+        printed = tmp_path / "printed.yaml"
+        printed.write_text(capsys.readouterr().out)
+        assert cli.main([*argv, "--config", str(printed), "--print-config"]) == 0
+        assert capsys.readouterr().out.split("\n", 1)[1] == printed.read_text().split("\n", 1)[1]
+
+
+def test_a_flag_typed_where_it_does_nothing_is_refused_and_a_recipes_is_not(tmp_path, capsys):
+    """Class 11, one rule: a flag typed where it does not apply is refused with one line saying when it
+    does (as --rotation-decoder rerank with a regression head always was); the same setting coming from a
+    recipe or a --config file (as --print-config writes every setting) is no mistake of the user's."""
+    for argv, names in (
+        (["train", "heads", "R", "--rotation-head", "regress", "--rotation-cells", "1024"],
+         ("--rotation-cells", "--rotation-head grid", "regress")),
+        (["train", "heads", "R", "--rotation-head", "regress", "--grid-sigma", "10"], ("--grid-sigma", "grid")),
+        (["train", "heads", "R", "--rotation-hypotheses", "4"], ("--rotation-hypotheses", "hypotheses", "grid")),
+        (["preprocess", "D", "--out", "S", "--no-clean-targets", "--target-supersample", "1"],
+         ("--target-supersample", "--clean-targets on")),
+        (["preprocess", "D", "--out", "S", "--score-min", "0.5"], ("--score-min", "--detections")),
+        (["preprocess", "D", "--out", "S", "--detections", "d.json", "--visib-min", "0.5"], ("--visib-min",)),
+        (["demo", "--out", tmp_path / "d", "--quick", "--calibrate"], ("--calibrate", "--quick")),
+        (["demo", "--out", tmp_path / "d", "--quick", "--minutes", "5"], ("--minutes", "--quick")),
+        (["demo", "--out", tmp_path / "d", "--size", "1x", "--minutes", "5"], ("--minutes", "--size")),
+    ):
+        line = _one_line(capsys, argv, *names)
+        if argv[0] != "demo":
+            assert _one_line(capsys, [*argv, "--print-config"], *names) == line
+    assert not (tmp_path / "d").exists()
+    # the cpu recipe sets a grid head's settings; a regression or hypotheses head typed over it is fine
+    for head in ("regress", "hypotheses"):
+        assert cli.main(["train", "heads", "--rotation-head", head, "--print-config"]) == 0
+        shown = yaml.safe_load(capsys.readouterr().out)
+        assert shown["rotation_head"] == head and shown["rotation_cells"] == 4096
+    cfg = tmp_path / "all.yaml"
+    cfg.write_text(yaml.safe_dump(shown))  # every setting, the grid's ones too, with a hypotheses head
+    assert cli.main(["train", "heads", "--config", str(cfg), "--print-config"]) == 0
+    capsys.readouterr()

@@ -18,6 +18,8 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import math
+import numbers
 import typing
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -41,12 +43,20 @@ TYPED_NONE = _TypedNone()
 
 
 def setting(default: Any, help: str, *, choices: tuple[str, ...] | None = None, metavar: str | None = None,
-            flag: bool = True, lost: str | None = None) -> Any:
+            flag: bool = True, lost: str | None = None, low: float | None = None, high: float | None = None,
+            low_open: bool = False, high_open: bool = False, only_with: tuple[str, tuple] | None = None,
+            check: Any = None) -> Any:
     """A dataclass field carrying its help line (and choices); ``flag=False``: no command-line flag.
     ``lost``: an experimental option that lost on validation, with the figure (``--help`` lists it under
-    :data:`EXPERIMENTAL_HEADING`)."""
+    :data:`EXPERIMENTAL_HEADING`). A number's range is ``low`` .. ``high`` (``low_open`` / ``high_open``:
+    excluded; a float is always finite), what is sensible and what a machine can hold: checked for flags,
+    settings files and recipes alike (:func:`range_problem`), and shown by ``--help``. ``only_with=(name,
+    values)``: the setting does something only where setting ``name`` is one of ``values``; typed where it
+    does not, it is refused (:func:`cvampose.settings_cli.resolve_settings`). ``check(value) -> problem or
+    None``: the range of a string setting's contents (hidden widths), checked where a range is."""
     return field(default=default, metadata={"help": help, "choices": choices, "metavar": metavar, "flag": flag,
-                                            "lost": lost})
+                                            "lost": lost, "low": low, "high": high, "low_open": low_open,
+                                            "high_open": high_open, "only_with": only_with, "check": check})
 
 
 EXPERIMENTAL_HEADING = "experimental (lost on validation)"
@@ -69,11 +79,61 @@ class SettingInfo:
     metavar: str | None
     flag: bool
     lost: str | None = None
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False
+    high_open: bool = False
+    only_with: tuple[str, tuple] | None = None
+    check: Any = None
 
     @property
     def flag_name(self) -> str:
         """The command-line flag, e.g. ``--latent-dim``."""
         return "--" + self.name.replace("_", "-")
+
+    def range_text(self) -> str | None:
+        """The range as ``--help`` shows it: ``1..100000`` for an integer, ``(0, 1]`` for a number, ``finite``
+        for a number of no bounds (None for a setting that is no number or an unbounded integer)."""
+        if self.type not in (int, float) or (self.type is int and self.low is None and self.high is None):
+            return None
+        if self.low is None and self.high is None:
+            return "finite"
+        if self.type is int and not (self.low_open or self.high_open):
+            return f"{_num(self.low, '-inf')}..{_num(self.high, 'inf')}"
+        return (f"{'(' if self.low_open or self.low is None else '['}{_num(self.low, '-inf')}, "
+                f"{_num(self.high, 'inf')}{')' if self.high_open or self.high is None else ']'}")
+
+
+def _num(value: float | None, none: str) -> str:
+    return none if value is None else (str(value) if isinstance(value, int) else f"{value:g}")
+
+
+def range_problem(info: SettingInfo, value: Any) -> str | None:
+    """Why ``value`` is not a number of the setting's type (Python or numpy) in the setting's range, or None
+    (None passes: whether it may be None is :func:`coerce`'s check)."""
+    if value is not None and info.check is not None:
+        return info.check(value)
+    if value is None or info.type not in (int, float):
+        return None
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral if info.type is int else numbers.Real):
+        return f"must be {'an integer' if info.type is int else 'a number'}, got {value!r}"
+    if info.type is float and not math.isfinite(value):
+        return f"must be a finite number, got {value!r}"
+    low_bad = info.low is not None and (value < info.low or (info.low_open and value == info.low))
+    high_bad = info.high is not None and (value > info.high or (info.high_open and value == info.high))
+    if low_bad or high_bad:
+        text = info.range_text()
+        return f"must be {'in ' if text[0] in '[(' else ''}{text}, got {value!r}"
+    return None
+
+
+def check_ranges(settings: Any) -> None:
+    """Refuse a settings dataclass holding a value outside its field's range (a CvamInputError naming the
+    flag): what the stages' ``validate()`` runs first, whoever built the settings."""
+    for info in setting_infos(type(settings)):
+        problem = range_problem(info, getattr(settings, info.name))
+        if problem:
+            raise CvamInputError(None, info.flag_name, problem)
 
 
 @functools.lru_cache(maxsize=None)
@@ -90,7 +150,9 @@ def setting_infos(cls: type) -> tuple[SettingInfo, ...]:
         if "help" not in meta:
             raise TypeError(f"{cls.__name__}.{f.name} is not declared with cvampose.settings.setting()")
         infos.append(SettingInfo(f.name, base, optional, f.default, meta["help"], meta["choices"],
-                                 meta["metavar"], meta["flag"], meta.get("lost")))
+                                 meta["metavar"], meta["flag"], meta.get("lost"), meta.get("low"), meta.get("high"),
+                                 meta.get("low_open", False), meta.get("high_open", False), meta.get("only_with"),
+                                 meta.get("check")))
     return tuple(infos)
 
 
@@ -121,6 +183,9 @@ def coerce(info: SettingInfo, value: Any, path: str | Path | None, key: str) -> 
         raise CvamInputError(path, key, f"must be a string, got {value!r}")
     if info.choices is not None and value not in info.choices:
         raise CvamInputError(path, key, f"must be one of {', '.join(info.choices)}, got {value!r}")
+    problem = range_problem(info, value)
+    if problem:
+        raise CvamInputError(path, key, problem)
     return value
 
 

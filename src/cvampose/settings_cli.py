@@ -22,6 +22,7 @@ from cvampose.settings import (
     NONE_WORDS,
     TYPED_NONE,
     SettingInfo,
+    coerce,
     coerce_values,
     dump_settings,
     format_value,
@@ -72,7 +73,7 @@ def add_setting_flags(parser: argparse.ArgumentParser, cls: type, section: str,
     for info in setting_infos(cls):
         if not info.flag or info.name in skip:
             continue
-        text = info.help + _defaults_text(info, shown)
+        text = info.help + _range_text(info) + _defaults_text(info, shown)
         target = parser
         if info.lost:
             if experimental is None:
@@ -95,6 +96,15 @@ def _add_switch(parser: Any, info: SettingInfo, defaults: set[Any], text: str) -
         parser.add_argument(negative, action="store_const", const=False, default=None, dest=info.name, help=text)
     else:
         parser.add_argument(info.flag_name, action=argparse.BooleanOptionalAction, default=None, help=text)
+
+
+def _range_text(info: SettingInfo) -> str:
+    """`` [range 1..100000; only with --rotation-head grid]``: what a value may be, and when it applies."""
+    parts = [f"range {info.range_text()}"] if info.range_text() else []
+    if info.only_with:
+        name, values = info.only_with
+        parts.append(f"only with --{name.replace('_', '-')} {' or '.join(format_value(v) for v in values)}")
+    return " [" + "; ".join(parts) + "]" if parts else ""
 
 
 def _defaults_text(info: SettingInfo, shown: Mapping[str, Mapping[str, Any]]) -> str:
@@ -135,15 +145,28 @@ def explicit_values(args: argparse.Namespace, cls: type) -> dict[str, Any]:
 
 def resolve_settings(cls: type, section: str, recipe: str | None, explicit: Mapping[str, Any],
                      config_file: str | Path | None = None, base: Mapping[str, Any] | None = None) -> Any:
-    """``cls`` from its defaults < recipe ``section`` < ``base`` (a resumed run) < config file < ``explicit``."""
+    """``cls`` from its defaults < recipe ``section`` < ``base`` (a resumed run) < config file < ``explicit``,
+    checked once, whatever prints or runs it (``--print-config`` too): every value in its range (a flag's
+    error names the flag, a file's the file and key), a flag typed where it does not apply (``only_with``)
+    refused, then the stage's own ``validate()`` (the settings that must go together)."""
+    infos = {i.name: i for i in setting_infos(cls)}
     values: dict[str, Any] = dict(load_recipe(recipe).section(section))
     if base:
-        known = {i.name for i in setting_infos(cls)}
-        values.update({k: v for k, v in base.items() if k in known})
+        values.update({k: v for k, v in base.items() if k in infos})
     if config_file is not None:
         values.update(config_file_values(config_file, cls, section))
-    values.update(explicit)
-    return cls(**values)
+    values.update({k: coerce(infos[k], v, None, infos[k].flag_name) for k, v in explicit.items()})
+    settings = cls(**values)
+    for name in explicit:  # the recipes' values of settings that do not apply are no user's mistake
+        if infos[name].only_with:
+            other, allowed = infos[name].only_with
+            if getattr(settings, other) not in allowed:
+                raise CvamInputError(None, infos[name].flag_name, f"applies only with --{other.replace('_', '-')} "
+                                     f"{' or '.join(format_value(v) for v in allowed)}, not "
+                                     f"{format_value(getattr(settings, other))}: drop it")
+    if hasattr(settings, "validate"):
+        settings.validate()
+    return settings
 
 
 def add_stage_arguments(parser: argparse.ArgumentParser, cls: type, section: str,

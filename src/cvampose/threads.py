@@ -19,6 +19,7 @@ as the user's choice (as torch itself does), e.g. one thread per process beside 
 from __future__ import annotations
 
 import argparse
+import numbers
 import os
 import sys
 from typing import Any
@@ -29,9 +30,34 @@ THREADS_HELP = ("CPU threads of torch and OpenCV in this process (default: every
                 "OMP_NUM_THREADS where it is set; worker processes run one each)")
 
 
+PER_CORE = 4
+"""Threads or processes a flag may ask for per available core: more only queue for the cores (and each
+process holds its own memory: ``--loader-workers 1000`` started hundreds on 2 cores)."""
+
+
+def most_per_machine() -> int:
+    """The largest ``--threads``, ``--workers`` or ``--loader-workers``: :data:`PER_CORE` per available core."""
+    return PER_CORE * available_cores()
+
+
+def count_range_text(low: int = 1) -> str:
+    """The range of a thread or process count, as ``--help`` shows it."""
+    return f"[range {low}..{most_per_machine()}: {PER_CORE} per core]"
+
+
+def check_count(value: Any, flag: str, low: int = 1) -> int:
+    """``value`` as an int from ``low`` to :func:`most_per_machine` (a Python or numpy integer), else a
+    CvamInputError naming ``flag``."""
+    most = most_per_machine()
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or not low <= value <= most:
+        raise CvamInputError(None, flag, f"must be an integer from {low} to {most} ({PER_CORE} per core of the "
+                             f"{available_cores()} this process may use), got {value!r}")
+    return int(value)
+
+
 def add_threads_argument(parser: argparse.ArgumentParser | Any, help: str = THREADS_HELP) -> None:
     """``--threads N`` (default None: :func:`default_threads`), applied by :func:`configure_threads`."""
-    parser.add_argument("--threads", type=int, default=None, metavar="N", help=help)
+    parser.add_argument("--threads", type=int, default=None, metavar="N", help=f"{help} {count_range_text()}")
 
 
 def prefer_passive_wait() -> bool:
@@ -60,12 +86,12 @@ def default_threads() -> int:
 
 
 def configure_threads(threads: int | None = None, *, torch_threads: bool = True, opencv: bool = True) -> int:
-    """The one place a command's ``--threads`` is applied: ``threads`` (an integer >= 1, else a
-    CvamInputError naming ``--threads``) or :func:`default_threads`, set as torch's intra-op threads (with
+    """The one place a command's ``--threads`` is applied: ``threads`` (an integer from 1 to
+    :func:`most_per_machine`, else a CvamInputError naming ``--threads``) or :func:`default_threads`, set as torch's intra-op threads (with
     ``torch_threads``, or whenever torch is loaded already) and OpenCV's (``opencv``); returns the count in
     force, which a run records so that a rerun can pass it back."""
-    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
-        raise CvamInputError(None, "--threads", f"must be an integer >= 1, got {threads!r}")
+    if threads is not None:
+        threads = check_count(threads, "--threads")
     prefer_passive_wait()
     n = int(threads) if threads is not None else default_threads()
     if torch_threads or "torch" in sys.modules:

@@ -18,6 +18,8 @@ import signal
 import sys
 from typing import Any, Callable, Iterable, Iterator
 
+from cvampose.threads import check_count
+
 _INIT_ERROR: BaseException | None = None
 
 
@@ -105,7 +107,7 @@ def worker_context() -> multiprocessing.context.BaseContext:
 def loader_worker_options(workers: int) -> dict:
     """The DataLoader keywords for ``workers`` loader processes: none for 0; else interrupts left to the parent
     and a start method that never forks a process running torch."""
-    if workers <= 0:
+    if check_count(workers, "loader_workers", low=0) == 0:
         return {}
     return {"num_workers": int(workers), "worker_init_fn": leave_interrupts_to_parent,
             "multiprocessing_context": worker_context()}
@@ -120,8 +122,9 @@ class WorkerPool:
     """
 
     def __init__(self, workers: int, initializer: Callable | None = None, initargs: tuple = ()):
-        self._pool = worker_context().Pool(
-            int(workers), initializer=_safe_init, initargs=(initializer, tuple(initargs)))
+        self._pool = None
+        workers = check_count(workers, "workers")  # 1 to 4 per core: what the machine holds
+        self._pool = worker_context().Pool(workers, initializer=_safe_init, initargs=(initializer, tuple(initargs)))
 
     def __enter__(self) -> "WorkerPool":
         return self

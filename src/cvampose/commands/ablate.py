@@ -6,7 +6,8 @@ import argparse
 import sys
 
 from cvampose.devices import add_device_argument, resolve_device
-from cvampose.threads import add_threads_argument
+from cvampose.threads import add_threads_argument, check_count
+from cvampose.train.config import MAX_EPOCHS
 
 NAMES = ("label-embedding", "alpha", "latent-dim", "pose-weight")
 
@@ -24,7 +25,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("name", choices=NAMES, help="which ablation")
     p.add_argument("--demo-dir", default="demo_out", help="the demo's output folder (default: demo_out)")
-    p.add_argument("--epochs", type=int, default=None, help="CVAE epochs per variant (default: the demo's)")
+    p.add_argument("--epochs", type=int, default=None,
+                   help=f"CVAE epochs per variant (default: the demo's) [range 1..{MAX_EPOCHS}]")
     p.add_argument("--quick", action="store_true", help="tiny data and the smoke preset (for tests)")
     add_threads_argument(p, help="torch threads of the training and prediction stages (default: every available "
                          "core), as `cvampose demo --threads`")
@@ -40,8 +42,9 @@ def run(args: argparse.Namespace) -> int:
     from cvampose.pipeline import StageFailed
 
     check_output_dir(args.demo_dir, "--demo-dir")
-    integer(args.epochs, "--epochs", low=1, allow_none=True)
-    integer(args.threads, "--threads", low=1, allow_none=True)
+    integer(args.epochs, "--epochs", low=1, high=MAX_EPOCHS, allow_none=True)  # train cvae --epochs' range
+    if args.threads is not None:
+        check_count(args.threads, "--threads")
     resolve_device(args.device)
 
     try:

@@ -8,7 +8,9 @@ from cvampose.demo_sizes import SIZE_NAMES, size_named, sizes_table
 from cvampose.devices import add_device_argument, resolve_device
 from cvampose.errors import CvamInputError
 from cvampose.recipes import load_recipe
-from cvampose.threads import add_threads_argument
+from cvampose.threads import add_threads_argument, check_count
+
+MAX_MINUTES = 10080.0  # a week: more than the largest size takes anywhere (the 16x demo is ~1.5 h on 2 cores)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -41,10 +43,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="demo_out", help="output folder (default: demo_out)")
     p.add_argument("--size", default=None, metavar="SIZE",
                    help=f"run this size ({', '.join(SIZE_NAMES)}) without choosing by --minutes")
-    p.add_argument("--minutes", type=float, default=20.0, metavar="M",
-                   help="choose the largest size predicted to finish within 90 %% of M minutes (default: 20)")
+    p.add_argument("--minutes", type=float, default=None, metavar="M",
+                   help="choose the largest size predicted to finish within 90 %% of M minutes (default: 20) "
+                        f"[range (0, {MAX_MINUTES:g}]; not with --size or --quick]")
     p.add_argument("--calibrate", action="store_true",
-                   help="with --size: measure the machine anyway, to print and record the predicted minutes")
+                   help="with --size: measure the machine anyway, to print and record the predicted minutes (not "
+                        "with --quick)")
     p.add_argument("--quick", action="store_true", help="a tiny version in under 2 minutes (smoke test; no calibration)")
     p.add_argument("--models", metavar="MESHES", default=None,
                    help="your objects instead of the procedural ones: a BOP models/ folder with models_info.json, "
@@ -59,16 +63,23 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     # local: numpy and the demo's stages load when the command runs, not when the CLI builds its parser
-    from cvampose.checks import check_output_dir, finite_number, integer
-    from cvampose.demo import main_demo
+    from cvampose.checks import check_output_dir, finite_number
+    from cvampose.demo import DEFAULT_MINUTES, main_demo
 
     check_output_dir(args.out, "--out", inputs=(args.models,))
-    integer(args.threads, "--threads", low=1, allow_none=True)
+    if args.threads is not None:
+        check_count(args.threads, "--threads")
     resolve_device(args.device)
-    finite_number(args.minutes, "--minutes", low=0, low_open=True)
+    finite_number(args.minutes, "--minutes", low=0, low_open=True, high=MAX_MINUTES, allow_none=True)
+    # flags that cannot apply together are refused (as a settings flag typed where it does nothing is)
     if args.size is not None:
         if args.quick:
             raise CvamInputError(None, "--size", "cannot be combined with --quick (the quick demo has one size)")
         size_named(args.size)
-    return main_demo(args.out, args.quick, args.threads, args.device, size=args.size, minutes=args.minutes,
+    if args.minutes is not None and (args.quick or args.size is not None):
+        raise CvamInputError(None, "--minutes", f"chooses a size: it does nothing with {'--quick' if args.quick else '--size'}")
+    if args.calibrate and args.quick:
+        raise CvamInputError(None, "--calibrate", "the quick demo runs no calibration: drop --calibrate or --quick")
+    minutes = args.minutes if args.minutes is not None else DEFAULT_MINUTES
+    return main_demo(args.out, args.quick, args.threads, args.device, size=args.size, minutes=minutes,
                      calibrate=args.calibrate, models=args.models)

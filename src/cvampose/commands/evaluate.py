@@ -7,7 +7,7 @@ from pathlib import Path
 
 from cvampose.bop.conventions import DATASETS, name_from_root
 from cvampose.errors import CvamInputError
-from cvampose.threads import add_threads_argument, available_cores, configure_threads
+from cvampose.threads import add_threads_argument, available_cores, check_count, configure_threads, count_range_text
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -52,7 +52,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="bop (default, the BOP toolkit) or paper (the authors' scripts, see above)")
     p.add_argument("--detections", default=None, metavar="DET.json",
                    help="--protocol paper: the BOP'22 detections the targets were cropped from")
-    p.add_argument("--workers", type=int, default=None, metavar="N", help="processes (default: every available core)")
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help=f"processes (default: every available core) {count_range_text()}")
     add_threads_argument(p)
     p.add_argument(
         "--targets",
@@ -122,8 +123,8 @@ def run(args: argparse.Namespace) -> int:
     from cvampose.checks import check_input_file, check_output_dir, check_output_file
     from cvampose.eval.bop19 import evaluate_bop19, format_table, validate_estimates
 
-    if args.workers is not None and args.workers < 1:
-        raise CvamInputError(None, "--workers", f"must be at least 1, got {args.workers}")
+    if args.workers is not None:
+        check_count(args.workers, "--workers")
     configure_threads(args.threads, torch_threads=False)
     check_input_file(args.results, "RESULTS", "results CSV")
     inputs = (args.dataset, args.results, args.targets, args.detections)

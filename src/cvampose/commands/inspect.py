@@ -38,7 +38,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="BOP'22 detections JSON to check (repeatable; default: DATASET/detections/*.json if present)",
     )
     p.add_argument("--rgb-sample", type=int, default=5, metavar="N",
-                   help="rgb files checked per scene, evenly spaced (default: 5)")
+                   help="rgb files checked per scene, evenly spaced (default: 5) [range 0..1000000]")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -46,12 +46,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     # local: numpy and the BOP readers load when the command runs, not when the CLI builds its parser
     from cvampose.bop.inspect import format_summary, inspect_dataset
+    from cvampose.checks import integer
 
+    integer(args.rgb_sample, "--rgb-sample", low=0, high=1_000_000)
     report = inspect_dataset(
         args.dataset,
         args.split,
         detections=args.detections,
-        rgb_sample=max(0, args.rgb_sample),
+        rgb_sample=args.rgb_sample,
         progress=not args.quiet and sys.stderr.isatty(),
         dataset_name=args.dataset_name,
     )

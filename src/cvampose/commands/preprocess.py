@@ -5,10 +5,10 @@ from __future__ import annotations
 import argparse
 import json
 
-from cvampose.data.config import PreprocessConfig
+from cvampose.data.config import TEST_ONLY, TRAIN_ONLY, PreprocessConfig
 from cvampose.errors import CvamInputError
-from cvampose.settings_cli import add_stage_arguments, print_config, stage_settings
-from cvampose.threads import add_threads_argument, configure_threads
+from cvampose.settings_cli import add_stage_arguments, explicit_values, print_config, stage_settings
+from cvampose.threads import add_threads_argument, check_count, configure_threads, count_range_text
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -40,7 +40,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", metavar="STORE", help="store folder to write (required; gets train/ and val/, or test/)")
     p.add_argument("--objects", default=None, help="comma-separated obj ids (label order = sorted); default: all")
     p.add_argument("--detections", default=None, metavar="FILE", help="BOP'22 detection JSON: build STORE/test")
-    p.add_argument("--workers", type=int, default=None, metavar="N", help="processes (default: every available core)")
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help=f"processes (default: every available core) {count_range_text()}")
     add_threads_argument(p)
     p.add_argument("--overwrite", action="store_true", help="rebuild even if a finished store has these settings")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -60,19 +61,35 @@ def _parse_objects(text: str | None) -> list[int] | None:
     return ids
 
 
+def _refuse_settings_of_the_other_split(args: argparse.Namespace) -> None:
+    """A setting typed for the kind of split it does nothing for (``--score-min`` without --detections,
+    ``--visib-min`` with it, ...; :data:`cvampose.data.config.TRAIN_ONLY` / ``TEST_ONLY``) is refused."""
+    typed = explicit_values(args, PreprocessConfig)
+    test = args.detections is not None
+    for name in (TRAIN_ONLY if test else TEST_ONLY):
+        if name in typed:
+            flag = "--" + name.replace("_", "-")
+            what = "the GT crops of a training split (train/val)" if test else "a test split's detection crops"
+            raise CvamInputError(None, flag, f"applies only to {what}, not {'with' if test else 'without'} "
+                                 "--detections: drop it")
+
+
 def run(args: argparse.Namespace) -> int:
     """Crop the split (train/val from GT, or test from --detections), or print the settings."""
     # local: numpy, not when the CLI builds its parser
-    from cvampose.checks import check_input_file, check_output_dir, integer
+    from cvampose.checks import check_input_file, check_output_dir
 
-    config = stage_settings(args, PreprocessConfig, "preprocess")
+    config = stage_settings(args, PreprocessConfig, "preprocess")  # checked, --print-config or not
+    _refuse_settings_of_the_other_split(args)
+    for flag, value in (("--workers", args.workers), ("--threads", args.threads)):
+        if value is not None:
+            check_count(value, flag)
     if args.print_config:
         print_config(config, "preprocess", args.recipe)
         return 0
     for name, flag in (("dataset", "DATASET"), ("out", "--out")):
         if getattr(args, name) is None:
             raise CvamInputError(None, flag, "is required")
-    integer(args.workers, "--workers", low=1, allow_none=True)
     check_output_dir(args.out, "--out", inputs=(args.dataset,))
     if args.detections is not None:
         check_input_file(args.detections, "--detections", "detection file")

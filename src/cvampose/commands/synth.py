@@ -8,7 +8,9 @@ import sys
 from pathlib import Path
 
 from cvampose.errors import CvamInputError
-from cvampose.threads import add_threads_argument, available_cores, configure_threads
+from cvampose.threads import add_threads_argument, available_cores, check_count, configure_threads, count_range_text
+
+MAX_IMAGES = 1_000_000  # 20 hours of synthesis on 2 cores (the 16x demo has 40,000)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -35,10 +37,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--models", metavar="DIR", default=None,
                    help="your meshes instead of the procedural objects: a BOP models/ folder with "
                         "models_info.json, or PLY/OBJ files in mm (ids from obj_NNNNNN names, else 1..N in name order)")
-    p.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
-    p.add_argument("--train-images", type=int, default=None, metavar="N", help="train_pbr images (preset's by default)")
-    p.add_argument("--test-images", type=int, default=None, metavar="N", help="test images (preset's by default)")
-    p.add_argument("--workers", type=int, default=None, metavar="N", help="processes (default: every available core)")
+    p.add_argument("--seed", type=int, default=None, help="random seed (default 0) [range 0..4294967295]")
+    p.add_argument("--train-images", type=int, default=None, metavar="N",
+                   help=f"train_pbr images (preset's by default) [range 0..{MAX_IMAGES}]")
+    p.add_argument("--test-images", type=int, default=None, metavar="N",
+                   help=f"test images (preset's by default) [range 0..{MAX_IMAGES}]")
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help=f"processes (default: every available core) {count_range_text()}")
     add_threads_argument(p)
     p.add_argument("--preview", nargs="?", const="", default=None, metavar="PNG",
                    help="also write a contact sheet (default DATASET/preview.png)")
@@ -55,10 +60,10 @@ def run(args: argparse.Namespace) -> int:
 
     for name in ("train_images", "test_images"):
         v = getattr(args, name)
-        if v is not None and v < 0:
-            raise CvamInputError(None, "--" + name.replace("_", "-"), f"must be >= 0, got {v}")
-    if args.workers is not None and args.workers < 1:
-        raise CvamInputError(None, "--workers", f"must be >= 1, got {args.workers}")
+        if v is not None and not 0 <= v <= MAX_IMAGES:
+            raise CvamInputError(None, "--" + name.replace("_", "-"), f"must be in 0..{MAX_IMAGES}, got {v}")
+    if args.workers is not None:
+        check_count(args.workers, "--workers")
     if args.seed is not None and not 0 <= args.seed < 2**32:
         raise CvamInputError(None, "--seed", f"must be in 0..2**32-1, got {args.seed}")
     check_output_dir(args.out_dir, "DATASET", inputs=(args.models,), dataset=True)

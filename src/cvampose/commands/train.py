@@ -16,7 +16,7 @@ from cvampose.devices import add_device_argument, resolve_device
 from cvampose.errors import CvamInputError
 from cvampose.recipes import load_recipe
 from cvampose.settings_cli import add_stage_arguments, print_config, stage_settings
-from cvampose.threads import add_threads_argument, configure_threads
+from cvampose.threads import add_threads_argument, check_count, configure_threads, count_range_text
 from cvampose.train.config import CvaeTrainSettings, HeadsTrainSettings, check_resume
 
 _CVAE_EXAMPLE = """Example: cvampose train cvae demo_out/store --out demo_out/run --epochs 30
@@ -62,7 +62,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                          "--resume: the run's); recorded in RUN/config.json")
     c.add_argument("--loader-workers", type=int, default=None, metavar="N",
                    help="DataLoader worker processes (default: 0, the batches are cut in this process; with "
-                   "--resume: the run's)")
+                   f"--resume: the run's) {count_range_text(0)}")
     c.add_argument("--quiet", action="store_true", help="no progress bars or epoch lines")
     add_stage_arguments(c, CvaeTrainSettings, "train_cvae")
     c.set_defaults(func=run)
@@ -120,20 +120,40 @@ def _required(value, flag: str, what: str):
 def run(args: argparse.Namespace) -> int:
     """Train what ``args.what`` names (or print its settings with ``--print-config``)."""
     if args.what == "cvae":
-        settings = resolve_cvae(args)
+        settings = resolve_cvae(args)  # checked, --print-config or not (cvampose.settings_cli.resolve_settings)
+        _check_run_options(args)
         if args.print_config:
             print_config(settings, "train cvae", args.recipe)
             return 0
         return _run_cvae(args, settings)
     settings = resolve_heads(args)
+    _check_run_options(args)
     if args.print_config:
         print_config(settings, "train heads", args.recipe)
         return 0
     return _run_heads(args, settings)
 
 
+def _check_run_options(args: argparse.Namespace) -> None:
+    """The run-time flags as the command would refuse them, checked before ``--print-config`` prints: the
+    thread and loader-worker counts, the device, the heads name, and a ``--resume`` of no run."""
+    from cvampose.checks import heads_name  # local: numpy, not when the CLI builds its parser
+
+    if args.threads is not None:
+        check_count(args.threads, "--threads")
+    resolve_device(args.device)
+    if args.what == "heads":
+        heads_name(args.heads)
+        return
+    if args.loader_workers is not None:
+        check_count(args.loader_workers, "--loader-workers", low=0)
+    if args.resume and args.out and not (Path(args.out) / "config.json").is_file():
+        raise CvamInputError(Path(args.out), "--resume", "holds no run to resume (no config.json): drop --resume "
+                             "to start a run there")
+
+
 def _run_cvae(args: argparse.Namespace, settings) -> int:
-    from cvampose.checks import check_output_dir, integer  # local: numpy, not when the CLI builds its parser
+    from cvampose.checks import check_output_dir  # local: numpy, not when the CLI builds its parser
 
     out = _required(args.out, "--out", "the run folder to write")
     saved = _saved_run(args)
@@ -143,7 +163,7 @@ def _run_cvae(args: argparse.Namespace, settings) -> int:
     if saved is not None:
         check_resume(saved, settings, store, Path(out) / "config.json")
     loader_workers = args.loader_workers if args.loader_workers is not None else recorded.get("loader_workers", 0)
-    integer(loader_workers, "--loader-workers", low=0)
+    check_count(loader_workers, "--loader-workers", low=0)
     check_output_dir(out, "--out", inputs=(store,))
     resolve_device(args.device)  # refused before any work
     # a resumed run keeps its thread count (another count sums in another order), unless --threads says

@@ -32,9 +32,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("results", help="BOP19 results CSV (scene_id,im_id,obj_id,score,R,t,time)")
     p.add_argument("--out", required=True, help="output folder (PNGs and index.html)")
     p.add_argument("--split", default="test", help="split the CSV was predicted on (default: test)")
-    p.add_argument("--n", type=int, default=10, help="number of images (default 10; 0 = all)")
-    p.add_argument("--scene", type=int, default=None, help="only this scene")
-    p.add_argument("--image", type=int, default=None, help="only this image (needs --scene)")
+    p.add_argument("--n", type=int, default=10, help="number of images (default 10; 0 = all) [range 0..1000000]")
+    p.add_argument("--scene", type=int, default=None, help="only this scene [range 0..999999]")
+    p.add_argument("--image", type=int, default=None, help="only this image (needs --scene) [range 0..999999]")
     p.add_argument("--hypotheses", default=None, metavar="FILE",
                    help="also draw each estimate's other pose hypotheses (amber) from the NAME_hypotheses.json "
                         "that `predict --hypotheses K` wrote beside the CSV (checked to be that CSV's: one entry "
@@ -48,15 +48,16 @@ def run(args: argparse.Namespace) -> int:
     # local: numpy and the renderer load when the command runs, not when the CLI builds its parser
     from cvampose.bop.dataset import BopDataset
     from cvampose.bop.results import read_results_csv
-    from cvampose.checks import check_output_dir
+    from cvampose.checks import check_output_dir, integer
     from cvampose.eval.vis import write_vis
     from cvampose.hypotheses import read_hypotheses
 
     configure_threads(args.threads, torch_threads=False)
     if args.image is not None and args.scene is None:
         raise CvamInputError(None, "--image", "needs --scene")
-    if args.n < 0:
-        raise CvamInputError(None, "--n", f"must be >= 0, got {args.n}")
+    integer(args.n, "--n", low=0, high=1_000_000)
+    for flag, value in (("--scene", args.scene), ("--image", args.image)):
+        integer(value, flag, low=0, high=999_999, allow_none=True)  # BOP's 6-digit folder and file names
     csv = Path(args.results)
     if not csv.is_file():
         raise CvamInputError(csv, None, "results file not found")

@@ -15,7 +15,7 @@ from typing import Any, Mapping
 
 from cvampose.errors import CvamInputError
 from cvampose.hardware import native_bf16
-from cvampose.settings import setting
+from cvampose.settings import check_ranges, setting
 
 # Epoch caps per CVAE preset when --epochs is not given. The paper trains until the early-stop rule
 # fires (its cap: 1000 epochs); the cap only bounds the wall time of the smaller presets.
@@ -26,6 +26,24 @@ VAL_CRITERIA = ("recon", "elbo")
 ROTATION_HEADS = ("regress", "grid", "hypotheses")  # as cvampose.models.heads.ROTATION_HEADS (no torch here)
 ROTATION_DECODERS = ("head", "rerank", "auto")  # cvampose.rerank
 POSE_ROTATIONS = ("regress", "grid")  # the auxiliary rotation losses of cvampose.train.pose_aware
+# Upper bounds of the settings' ranges (cvampose.settings.setting): what is sensible, and what a run can hold.
+MAX_EPOCHS = 100_000  # the CVAE: the paper's cap is 1,000 (its stop rule ends training first)
+MAX_HEAD_EPOCHS = 1_000_000  # the heads (published cap 100,000), their --min-steps and stop windows
+MAX_SEED = 2**32 - 1  # numpy's seed range
+MAX_ROTATION_CELLS = 16_384  # the grid's n^2 neighbour table (~20 s at start) and (batch, n) logits
+MAX_ROTATION_HYPOTHESES = 64  # a head of 7 K outputs; more hypotheses than a crop has look-alikes
+MAX_HIDDEN_WIDTH, MAX_HIDDEN_LAYERS = 8192, 16  # --rotation-hidden / --translation-hidden
+
+
+def widths_problem(text: Any) -> str | None:
+    """Why hidden widths are not 1 to :data:`MAX_HIDDEN_LAYERS` comma-separated integers, each 1 to
+    :data:`MAX_HIDDEN_WIDTH` (a width of 10^9 would ask for gigabytes of weights), or None."""
+    parts = str(text).split(",")
+    if 1 <= len(parts) <= MAX_HIDDEN_LAYERS and all(p.strip().isdigit() and 1 <= int(p) <= MAX_HIDDEN_WIDTH
+                                                    for p in parts):
+        return None
+    return (f"must be 1 to {MAX_HIDDEN_LAYERS} comma-separated widths, each 1 to {MAX_HIDDEN_WIDTH}, "
+            f"got {text!r}")
 
 
 def _cuda_available() -> bool:
@@ -40,13 +58,14 @@ class CvaeTrainSettings:
 
     preset: str = setting("paper", "CVAE preset (paper: the published network, 128 px; compact: 64 px)",
                           choices=CVAE_PRESETS)
-    epochs: int | None = setting(None, "epoch cap (none: the preset's, paper 1000, compact 30, smoke 3)")
-    alpha: float = setting(0.1, "KL weight of the ELBO")
-    latent_dim: int | None = setting(None, "latent size n (none: the preset's, 256)")
+    epochs: int | None = setting(None, "epoch cap (none: the preset's, paper 1000, compact 30, smoke 3)", low=1,
+                                 high=MAX_EPOCHS)
+    alpha: float = setting(0.1, "KL weight of the ELBO", low=0, high=1000)
+    latent_dim: int | None = setting(None, "latent size n (none: the preset's, 256)", low=1, high=4096)
     label_embedding: str | None = setting(None, "layerwise (published) or input (original CVAE); none: the "
                                           "preset's", choices=("layerwise", "input"))
-    batch_size: int = setting(128, "global batch size (split over the processes under torchrun)")
-    lr: float = setting(1e-4, "learning rate (AdamW)")
+    batch_size: int = setting(128, "global batch size (split over the processes under torchrun)", low=1, high=8192)
+    lr: float = setting(1e-4, "learning rate (AdamW)", low=0, low_open=True, high=1)
     bf16: bool | None = setting(False, "bfloat16 autocast (none: where the device has it natively, AMX or "
                                 "AVX512_BF16 CPUs and bf16 GPUs; emulated bf16 is slower than fp32)")
     augment: bool = setting(False, "augment the training inputs (cvampose.data.augment; the published code has none)",
@@ -54,24 +73,27 @@ class CvaeTrainSettings:
     lr_schedule: str = setting("plateau", "plateau: ReduceLROnPlateau on the val loss (published); cosine: "
                                "half-cosine decay to --min-lr at the --epochs cap", choices=LR_SCHEDULES,
                                lost="cosine: val recon 495 vs 486 with plateau at epoch 20")
-    patience: int = setting(50, "ReduceLROnPlateau patience in epochs (factor 0.2)")
-    early_stop: int = setting(50, "stop after this many epochs without improvement once lr is at --min-lr")
-    min_lr: float = setting(1e-6, "minimum learning rate")
-    bootstrap: float = setting(0.25, "training loss keeps this fraction of the largest pixel errors (1.0: plain sum)")
+    patience: int = setting(50, "ReduceLROnPlateau patience in epochs (factor 0.2)", low=0, high=MAX_EPOCHS)
+    early_stop: int = setting(50, "stop after this many epochs without improvement once lr is at --min-lr", low=1,
+                              high=MAX_EPOCHS)
+    min_lr: float = setting(1e-6, "minimum learning rate", low=0, high=1)
+    bootstrap: float = setting(0.25, "training loss keeps this fraction of the largest pixel errors (1.0: plain sum)",
+                               low=0, low_open=True, high=1)
     val_criterion: str = setting("recon", "validation loss: recon (reconstruction sum, published) or elbo "
                                  "(recon + alpha * KL)", choices=VAL_CRITERIA)
     grad_clip: float | None = setting(None, "clip the global gradient norm to NORM (none: off, as published)",
-                                      metavar="NORM")
+                                      metavar="NORM", low=0, low_open=True, high=1e12)
     pose_weight: float = setting(0.0, "train small pose heads on mu with the CVAE and add W x their loss "
-                                 "(0: the published two-stage method)", metavar="W")
+                                 "(0: the published two-stage method)", metavar="W", low=0, high=1e6)
     pose_rotation: str = setting("regress", "the rotation loss of --pose-weight's heads: regress (L1 of a 6D "
                                  "regression) or grid (cross-entropy over the 4,096-cell rotation grid, soft "
                                  "labels up to symmetry)", choices=POSE_ROTATIONS)
     jitter_shift: float = setting(0.0, "move each training box's centre by N(0, S x its side) (needs a store made "
-                                  "with preprocess --context); match S to the detector's box error", metavar="S")
+                                  "with preprocess --context); match S to the detector's box error", metavar="S",
+                                  low=0, high=1)
     jitter_scale: float = setting(0.0, "scale each training box's sides by exp(N(0, S)) (needs --context crops)",
-                                  metavar="S")
-    seed: int = setting(0, "random seed")
+                                  metavar="S", low=0, high=1)
+    seed: int = setting(0, "random seed", low=0, high=MAX_SEED)
 
     def resolved_epochs(self) -> int:
         """The epoch cap: ``epochs``, or the preset's default cap."""
@@ -87,21 +109,9 @@ class CvaeTrainSettings:
         return dataclasses.replace(self, epochs=self.resolved_epochs(), bf16=self.resolved_bf16())
 
     def validate(self) -> None:
-        """Refuse, before anything is written, a setting outside its range (CvamInputError naming the flag)."""
-        from cvampose import checks  # local: numpy, not on the path of `--help` (recipes read this module)
-
-        for name, low in (("epochs", 1), ("latent_dim", 1)):
-            checks.integer(getattr(self, name), _flag(name), low=low, allow_none=True)
-        for name, low in (("batch_size", 1), ("patience", 0), ("early_stop", 1), ("seed", 0)):
-            checks.integer(getattr(self, name), _flag(name), low=low)
-        checks.finite_number(self.lr, "--lr", low=0, low_open=True)
-        checks.finite_number(self.min_lr, "--min-lr", low=0)
-        checks.finite_number(self.alpha, "--alpha", low=0)
-        checks.finite_number(self.bootstrap, "--bootstrap", low=0, low_open=True, high=1)
-        checks.finite_number(self.grad_clip, "--grad-clip", low=0, low_open=True, allow_none=True)
-        checks.finite_number(self.pose_weight, "--pose-weight", low=0)
-        checks.finite_number(self.jitter_shift, "--jitter-shift", low=0)
-        checks.finite_number(self.jitter_scale, "--jitter-scale", low=0)
+        """Refuse, before anything is written, a setting outside its range (CvamInputError naming the flag)
+        or a choice that is none of the setting's."""
+        check_ranges(self)
         _choice(self.preset, "--preset", CVAE_PRESETS)
         _choice(self.lr_schedule, "--lr-schedule", LR_SCHEDULES)
         _choice(self.val_criterion, "--val-criterion", VAL_CRITERIA)
@@ -115,15 +125,19 @@ class HeadsTrainSettings:
     """Everything ``cvampose train heads`` uses (the published heads trained full batch by default)."""
 
     labels: bool = setting(True, "the one-hot label at the input of every head layer (--no-labels: the ablation)")
-    epochs: int = setting(100000, "epoch cap per head (published: 100000, the stop rule ends training)")
-    translation_epochs: int | None = setting(None, "epoch cap of the centre and distance heads (none: --epochs)")
+    epochs: int = setting(100000, "epoch cap per head (published: 100000, the stop rule ends training)", low=1,
+                          high=MAX_HEAD_EPOCHS)
+    translation_epochs: int | None = setting(None, "epoch cap of the centre and distance heads (none: --epochs)",
+                                             low=1, high=MAX_HEAD_EPOCHS)
     min_steps: int = setting(0, "optimizer steps each head takes at least: where the training rows are few, "
-                             "the epoch caps rise to reach them (0: the caps as they are, published)")
-    batch_size: int = setting(0, "rows per step; 0 = the whole training set in one step (published)")
+                             "the epoch caps rise to reach them (0: the caps as they are, published)", low=0,
+                             high=MAX_HEAD_EPOCHS)
+    batch_size: int = setting(0, "rows per step; 0 = the whole training set in one step (published)", low=0,
+                              high=10**7)
     rotation_hidden: str = setting("128,64,32,16", "hidden widths of the rotation head (published 128,64,32,16)",
-                                   metavar="W,W,...")
+                                   metavar="W,W,...", check=widths_problem)
     translation_hidden: str = setting("128,64,32,16,8,4", "hidden widths of the centre and distance heads "
-                                      "(published 128,64,32,16,8,4)", metavar="W,W,...")
+                                      "(published 128,64,32,16,8,4)", metavar="W,W,...", check=widths_problem)
     coding: str = setting("paper", "box/target coding: paper (raw pixels and mm, published) or normalized",
                           choices=("paper", "normalized"))
     rotation_loss: str = setting("l1", "l1: plain L1 between matrices (published); symmetric: L1 to the closest "
@@ -135,25 +149,29 @@ class HeadsTrainSettings:
     rotation_head: str = setting("regress", "regress: L1 6D regression (published); grid: classification over a "
                                  "grid of rotations (soft labels, arg-max refined); hypotheses: K 6D hypotheses "
                                  "with confidences (relaxed winner-takes-all)", choices=ROTATION_HEADS)
-    rotation_cells: int = setting(4096, "cells of the rotation grid (--rotation-head grid; super-Fibonacci spiral)")
-    grid_sigma: float = setting(20.0, "width in degrees of the grid head's soft labels (--rotation-head grid; "
-                                "on val: 6 and 10 worse, 15 to 25 best)", metavar="DEG")
-    rotation_hypotheses: int = setting(6, "K of --rotation-head hypotheses", metavar="K")
+    rotation_cells: int = setting(4096, "cells of the rotation grid (super-Fibonacci spiral; the grid's neighbour "
+                                  "table takes n^2 work at start: 16,384 cells ~20 s on 2 cores)", low=2,
+                                  high=MAX_ROTATION_CELLS, only_with=("rotation_head", ("grid",)))
+    grid_sigma: float = setting(20.0, "width in degrees of the grid head's soft labels (on val: 6 and 10 worse, 15 "
+                                "to 25 best)", metavar="DEG", low=0, low_open=True, high=180,
+                                only_with=("rotation_head", ("grid",)))
+    rotation_hypotheses: int = setting(6, "K of --rotation-head hypotheses", metavar="K", low=1,
+                                       high=MAX_ROTATION_HYPOTHESES, only_with=("rotation_head", ("hypotheses",)))
     rotation_decoder: str = setting("head", "head: the rotation head's own pose (published); rerank: the LUT's "
                                     "3 nearest training poses re-ranked by the grid head; auto: whichever of the "
                                     "two scores higher on val (--rotation-head grid)", choices=ROTATION_DECODERS)
-    lr: float = setting(3e-3, "learning rate (AdamW)")
+    lr: float = setting(3e-3, "learning rate (AdamW)", low=0, low_open=True, high=1)
     lr_schedule: str = setting("plateau", "plateau: ReduceLROnPlateau on the val loss (published); cosine: "
                                "half-cosine decay to --min-lr at each head's epoch cap", choices=LR_SCHEDULES)
     patience: int | None = setting(None, "ReduceLROnPlateau patience in epochs (none: 500 full batch, "
-                                   "20 with minibatches)")
+                                   "20 with minibatches)", low=0, high=MAX_HEAD_EPOCHS)
     early_stop: int | None = setting(None, "early-stop window once lr is minimal (none: 1000 full batch, "
-                                     "40 with minibatches)")
-    min_lr: float = setting(1e-6, "minimum learning rate")
+                                     "40 with minibatches)", low=1, high=MAX_HEAD_EPOCHS)
+    min_lr: float = setting(1e-6, "minimum learning rate", low=0, high=1)
     bf16: bool | None = setting(False, "bfloat16 autocast of the heads' forward passes while training (none: where "
                                 "the device has it natively, as train cvae's --bf16); the losses and the "
                                 "predictions stay fp32")
-    seed: int = setting(0, "random seed")
+    seed: int = setting(0, "random seed", low=0, high=MAX_SEED)
 
     def resolved_bf16(self, device_type: str | None = None) -> bool:
         """``bf16``, or for none whether ``device_type`` runs bf16 natively (:func:`resolve_bf16`)."""
@@ -179,26 +197,14 @@ class HeadsTrainSettings:
                                    bf16=self.resolved_bf16())
 
     def validate(self) -> None:
-        """Refuse, before anything is written, a setting outside its range (CvamInputError naming the flag)."""
-        from cvampose import checks  # local: numpy, not on the path of `--help` (recipes read this module)
-
-        checks.integer(self.epochs, "--epochs", low=1)
-        checks.integer(self.translation_epochs, "--translation-epochs", low=1, allow_none=True)
-        checks.integer(self.batch_size, "--batch-size", low=0)
-        checks.integer(self.min_steps, "--min-steps", low=0)
-        checks.integer(self.seed, "--seed", low=0)
-        for name, low in (("patience", 0), ("early_stop", 1)):
-            checks.integer(getattr(self, name), _flag(name), low=low, allow_none=True)
-        checks.finite_number(self.lr, "--lr", low=0, low_open=True)
-        checks.finite_number(self.min_lr, "--min-lr", low=0)
+        """Refuse, before anything is written, a setting outside its range (CvamInputError naming the flag),
+        a choice that is none of the setting's, or settings that do not go together."""
+        check_ranges(self)
         _choice(self.coding, "--coding", ("normalized", "paper"))
         _choice(self.rotation_loss, "--rotation-loss", ("symmetric", "l1"))
         _choice(self.rotation_frame, "--rotation-frame", ("allocentric", "camera"))
         _choice(self.latent_sampling, "--latent-sampling", ("posterior", "mean"))
         _choice(self.rotation_head, "--rotation-head", ROTATION_HEADS)
-        checks.integer(self.rotation_cells, "--rotation-cells", low=2)
-        checks.integer(self.rotation_hypotheses, "--rotation-hypotheses", low=1)
-        checks.finite_number(self.grid_sigma, "--grid-sigma", low=0, low_open=True)
         _choice(self.rotation_decoder, "--rotation-decoder", ROTATION_DECODERS)
         if self.rotation_decoder == "rerank" and self.rotation_head != "grid":
             raise CvamInputError(None, "--rotation-decoder", "rerank re-ranks by the grid head's probabilities: it "
