@@ -181,3 +181,13 @@ def test_the_procedural_demo_stages_are_unchanged(tmp_path):
     assert str(tmp_path / "run" / "results" / "cvam_synlmo-test.csv") in stages["predict-cvam"]
     assert DemoSettings().size_name() == "1x" and DemoSettings.quick().size_name() == "quick"
     assert DemoSettings(models="/m").size_name() == "1x" and DemoSettings(models="/m").dataset_name() == "objects"
+
+
+def test_a_models_demo_without_its_size_record_is_read_from_its_stages(tmp_path):
+    out = tmp_path / "old"
+    out.mkdir()
+    argv = ["synth", str(out / "objects"), "--preset", "demo", "--seed", "0", "--train-images", "2500",
+            "--models", "/meshes"]
+    (out / "stages.json").write_text(json.dumps({"stages": {"synth": {"argv": argv, "seconds": 90.0}}}))
+    record = demo.read_size_record(out)
+    assert record["size"] == "1x" and record["models"] == "/meshes"

@@ -239,8 +239,11 @@ def read_size_record(out: str | Path) -> dict | None:
     if opt("--preset") != "tiny" and (size is None or opt("--preset") != "demo"):
         raise CvamInputError(stages, "synth", f"this folder holds a demo of {images or 'the preset'} training images "
                              "on no size of the ladder; use another --out")
-    return {"size": QUICK if opt("--preset") == "tiny" else size.name, "chosen_by": f"read from {stages}",
-            "calibration": None, "predicted_minutes": None, "ladder_predicted_minutes": None}
+    record = {"size": QUICK if opt("--preset") == "tiny" else size.name, "chosen_by": f"read from {stages}",
+              "calibration": None, "predicted_minutes": None, "ladder_predicted_minutes": None}
+    if opt("--models"):  # a demo of the user's meshes whose size record is gone
+        record["models"] = opt("--models")
+    return record
 
 
 def _minutes(prediction: Mapping[str, Any]) -> dict[str, Any]:
