@@ -694,3 +694,187 @@ def test_loader_workers_train_the_same_network_as_the_main_process(tiny, tmp_pat
     assert models[0].keys() == models[1].keys()
     for key in models[0]:
         assert np.array_equal(models[0][key], models[1][key]), key
+
+
+# ---------------------------------------------------------------- issue 29, class 6: Ctrl-C always means stop
+
+CVAMPOSE = Path(sys.executable).with_name("cvampose")  # the console script, as a user types the command
+_BACKGROUND = 'trap "" INT; "$@" >/dev/null 2>"$ERR" & echo $!; wait $!; echo "rc=$?"'  # `cmd &` of a script
+
+
+def _sigint_ignored(pid: int) -> bool:
+    """Whether the process ignores SIGINT (/proc/PID/status SigIgn, bit 2 - 1)."""
+    with contextlib.suppress(OSError):
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("SigIgn:"):
+                return bool(int(line.split()[1], 16) & 2)
+    return False
+
+
+def interrupted_at(argv: list, offset: float, background: bool, tmp_path: Path, cwd: Path | None = None) -> tuple:
+    """Ctrl-C (SIGINT to the process group) ``offset`` seconds into `cvampose ARGV`: started in the foreground
+    (SIGINT as a terminal leaves it), or as a background job of a shell script (SIGINT ignored at start; the
+    offset counts from when the command has taken its handler, before which the kernel discards the signal).
+    Returns (exit code, stderr, whether a process of the group outlived it)."""
+    cmd = [str(CVAMPOSE) if CVAMPOSE.is_file() else sys.executable, *([] if CVAMPOSE.is_file() else ["-m", "cvampose"]),
+           *map(str, argv)]
+    err = tmp_path / f"stderr-{time.monotonic_ns()}.txt"
+    env = dict(os.environ, OMP_NUM_THREADS="1", ERR=str(err))
+    with open(err, "w") as err_out:
+        if background:
+            proc = subprocess.Popen(["sh", "-c", _BACKGROUND, "sh", *cmd], stdout=subprocess.PIPE, text=True,
+                                    env=env, cwd=cwd, start_new_session=True)
+            pid = int(proc.stdout.readline())
+            start = time.monotonic()
+            while _sigint_ignored(pid) and time.monotonic() - start < 60:  # until the command's guard is in
+                time.sleep(0.005)
+        else:  # the start-up of Python itself (~40 ms, before cvampose's first line) is no moment of ours
+            proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err_out, env=env, cwd=cwd,
+                                    start_new_session=True)
+            offset = max(offset, 0.3)
+        time.sleep(offset)
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C does: every process of the group gets it
+        try:
+            out, _ = proc.communicate(timeout=90)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            raise AssertionError(f"{argv} did not stop within 90 s of Ctrl-C at {offset} s") from None
+    rc = int(out.strip().rsplit("rc=", 1)[1]) if background else proc.returncode
+    left = True
+    for _ in range(100):
+        try:
+            os.killpg(proc.pid, 0)
+            time.sleep(0.05)
+        except ProcessLookupError:
+            left = False
+            break
+    return rc, err.read_text(), left
+
+
+def check_interrupted(argv: list, offset: float, background: bool, tmp_path: Path, done: Path,
+                      cwd: Path | None = None) -> int:
+    """Ctrl-C into `cvampose ARGV` at ``offset``: exit 130 with one line saying so, the last (progress bars
+    and stage lines before it), no traceback, no process left; or, for a command that had finished, exit 0
+    with ``done`` (what a finished command writes) there."""
+    rc, err, left = interrupted_at(argv, offset, background, tmp_path, cwd)
+    where = f"{argv[:2]} at {offset} s ({'background' if background else 'foreground'}): rc {rc}\n{err[-2000:]}"
+    lines = [ln for ln in err.replace("\r", "\n").splitlines() if ln.strip()]
+    assert not left and "Traceback" not in err and "Exception ignored" not in err, where
+    assert not any(": error:" in ln for ln in lines), where
+    if rc == 0:
+        assert done.exists(), where
+        return rc
+    assert rc == 130 and [ln for ln in lines if "interrupted" in ln] == [lines[-1]], where
+    assert lines[-1] in ("cvampose: interrupted", f"cvampose {argv[0]}: interrupted"), where
+    return rc
+
+
+def check_all_interrupted(probes: list, tmp_path: Path) -> list[int]:
+    """:func:`check_interrupted` of every ``(argv, offset, background, done)``, two at a time (each mostly
+    waits for its offset), in order; their exit codes."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(2) as pool:
+        futures = [pool.submit(check_interrupted, argv, offset, background, tmp_path, done)
+                   for argv, offset, background, done in probes]
+        return [f.result() for f in futures]
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_preprocess_and_training_at_any_moment(tiny, tmp_path):
+    """Class 6: SIGINT at many offsets into `preprocess --workers 1` (whose trimesh import used to swallow it:
+    exit 0) and `train cvae --loader-workers 2` (loader workers starting and stopping at every epoch; a
+    forkserver worker used to print a FileNotFoundError), started in the foreground and as a script's
+    background job: always exit 130 and one line."""
+    probes = []
+    for i, offset in enumerate((0.0, 0.3, 0.6, 0.9)):
+        store = tmp_path / f"store{i}"
+        probes.append((["preprocess", tiny["ds"], "--split", "train_pbr", "--out", store, "--size", "16",
+                        "--target-supersample", "1", "--workers", "1", "--quiet"], offset, i % 2 == 0,
+                       store / "val" / "manifest.json"))
+    for i, offset in enumerate((0.0, 1.0, 1.8, 2.4)):
+        run = tmp_path / f"run{i}"
+        probes.append((["train", "cvae", tiny["store"], "--out", run, "--preset", "smoke", "--epochs", "100000",
+                        "--patience", "100000", "--early-stop", "100000", "--loader-workers", "2", "--threads", "1",
+                        "--quiet"], offset, i % 2 == 1, run / "cvae" / "summary.json"))
+    codes = check_all_interrupted(probes, tmp_path)
+    assert codes[4:] == [130] * 4 and codes[:4].count(130) >= 3  # a preprocess that finished first: exit 0
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_the_demo_in_any_stage_and_in_its_calibration(quick_demo, tmp_path):
+    """Class 6: SIGINT into `cvampose demo` at its start, in its synth stage, in its calibration and, on a
+    folder that resumes at the CVAE, in the training stages: exit 130 and the demo's one line (a stage's
+    interrupt is the demo's: it was "stage 'synth' failed (exit 130)", exit 2), in the foreground and in
+    the background."""
+    probes = []
+    for i, offset in enumerate((0.0, 0.8, 2.5)):
+        out = tmp_path / f"fresh{i}"
+        probes.append((["demo", "--out", out, "--quick"], offset, i % 2 == 1, out / "summary.json"))
+    for i, offset in enumerate((0.5, 2.5)):  # no --size: it measures the machine first
+        out = tmp_path / f"calibrate{i}"
+        probes.append((["demo", "--out", out], offset, i % 2 == 0, out / "summary.json"))
+    demo, _ = quick_demo
+    state = json.loads((demo / "stages.json").read_text())
+    kept = {k: v for k, v in state["stages"].items() if k in ("synth", "preprocess-train", "preprocess-test")}
+    for i, offset in enumerate((1.0, 2.5)):  # a folder whose stages resume at the CVAE's training
+        out = tmp_path / f"resume{i}"
+        shutil.copytree(demo, out, ignore=shutil.ignore_patterns("cvae", "latents", "heads", "results", "eval",
+                                                                 "report", "summary.json", "ablations"))
+        (out / "stages.json").write_text(json.dumps({"stages": kept}).replace(str(demo), str(out)))
+        probes.append((["demo", "--out", out, "--quick"], offset, i % 2 == 0, out / "summary.json"))
+    assert check_all_interrupted(probes, tmp_path) == [130] * len(probes)
+
+
+_COMMAND_SCRIPT = (  # a command of the real cli.main whose body is the test's
+    "import argparse, importlib.machinery, os, signal, sys, time, types\n"
+    "import cvampose.cli as cli\n"
+    "parser = argparse.ArgumentParser()\n"
+    "parser.set_defaults(func=lambda args: body(), command='preprocess')\n"
+    "cli._shared_parser = lambda: parser\n"
+    "def busy(seconds):\n"
+    "    end = time.monotonic() + seconds\n"
+    "    while time.monotonic() < end:\n"
+    "        sum(range(1000))\n"
+    "{body}\n"
+    "start = time.monotonic()\n"
+    "rc = cli.main([])\n"
+    "print(rc, round(time.monotonic() - start, 1))\n")
+
+
+def test_a_swallowed_interrupt_is_sent_again_until_the_command_answers(tmp_path):
+    """Class 6: a library that swallows the KeyboardInterrupt (trimesh's `except BaseException` around its
+    optional imports) no longer lets the command run on: the interrupt comes again, exit 130 within a moment."""
+    proc = _run_script(tmp_path, "swallowed.py", _COMMAND_SCRIPT.format(body=(
+        "def body():\n"
+        "    try:\n"
+        "        os.kill(os.getpid(), signal.SIGINT)\n"
+        "        time.sleep(5)\n"
+        "    except BaseException:  # swallowed\n"
+        "        pass\n"
+        "    busy(5)\n"
+        "    print('ran on', file=sys.stderr)\n")), timeout=60)
+    rc, seconds = proc.stdout.split()
+    assert rc == "130" and float(seconds) < 2.0, proc.stdout
+    assert proc.stderr.splitlines() == ["cvampose preprocess: interrupted"], proc.stderr
+
+
+def test_an_interrupt_waits_while_torch_imports(tmp_path):
+    """Class 6: a KeyboardInterrupt raised in Python code that C++ called (torch's import registers its
+    operators so) ends the process with std::terminate, exit 134; while a torch module initialises, the
+    interrupt waits, and comes once it is done."""
+    proc = _run_script(tmp_path, "held.py", _COMMAND_SCRIPT.format(body=(
+        "def body():\n"
+        "    spec = importlib.machinery.ModuleSpec('torch._fake', None)\n"
+        "    spec._initializing = True  # what importlib sets while a module's code runs\n"
+        "    sys.modules['torch._fake'] = types.ModuleType('torch._fake')\n"
+        "    sys.modules['torch._fake'].__spec__ = spec\n"
+        "    os.kill(os.getpid(), signal.SIGINT)\n"
+        "    busy(0.6)\n"
+        "    print('held', file=sys.stderr)\n"
+        "    spec._initializing = False\n"
+        "    busy(5)\n")), timeout=60)
+    rc, seconds = proc.stdout.split()
+    assert rc == "130" and float(seconds) < 2.5, proc.stdout
+    assert proc.stderr.splitlines() == ["held", "cvampose preprocess: interrupted"], proc.stderr

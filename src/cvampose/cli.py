@@ -11,18 +11,21 @@ exactly one line.
 
 from __future__ import annotations
 
-import argparse
-import functools
-import gc
-import importlib
-import logging
-import sys
-import traceback
+from cvampose import interrupts
 
-from cvampose.errors import CvamInputError, TrainingDiverged
-from cvampose.threads import prefer_passive_wait
-from cvampose.version import __version__
-from cvampose.workers import honour_interrupts
+interrupts.guard_start_up()  # first: an interrupt while the command's modules import ends it quietly
+
+import argparse  # noqa: E402  (after the start-up guard)
+import functools  # noqa: E402
+import gc  # noqa: E402
+import importlib  # noqa: E402
+import logging  # noqa: E402
+import sys  # noqa: E402
+import traceback  # noqa: E402
+
+from cvampose.errors import CvamInputError, TrainingDiverged  # noqa: E402
+from cvampose.threads import prefer_passive_wait  # noqa: E402
+from cvampose.version import __version__  # noqa: E402
 
 # Order is the order of the pipeline, as shown by `cvampose --help`.
 COMMANDS = (
@@ -98,46 +101,78 @@ def _show_log_messages() -> None:
         logger.setLevel(logging.INFO)
 
 
+_depth = [0]  # main() inside main(): the demo's and the ablations' stages run as nested commands
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the console script; returns the process exit code."""
-    prefer_passive_wait()  # before anything loads torch's OpenMP runtime
-    honour_interrupts()  # Ctrl-C or kill -INT stops the command even when it was started as `cmd &` by a script
-    args = _shared_parser().parse_args(argv)
-    _show_log_messages()
+    """Entry point of the console script; returns the process exit code.
+
+    Ctrl-C (SIGINT) at any moment is one line and exit 130 (:mod:`cvampose.interrupts`); in a nested call
+    (a stage of the demo) the interrupt goes on to the outer command, which prints that line."""
+    outer = _depth[0] == 0
+    _depth[0] += 1
+    command = "cvampose"
     notes = _NoteCollector()
     logger = logging.getLogger("cvampose")
-    logger.addHandler(notes)
     try:
+        if outer:
+            interrupts.take_interrupts()  # also when SIGINT was ignored at start (`cmd &` from a script)
+        prefer_passive_wait()  # before anything loads torch's OpenMP runtime
+        args = _shared_parser().parse_args(argv)
+        command = f"cvampose {args.command}"
+        _show_log_messages()
+        logger.addHandler(notes)
         rc = int(args.func(args) or 0)
+        if interrupts.pending():  # swallowed on its way (a library's `except BaseException`), not resent yet
+            raise KeyboardInterrupt
         for msg in dict.fromkeys(notes.messages):  # each once (two readers of one file may note the same)
-            print(f"cvampose {args.command}: note: {msg}", file=sys.stderr)
+            print(f"{command}: note: {msg}", file=sys.stderr)
         return rc
-    except CvamInputError as exc:
-        print(f"cvampose {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-    except TrainingDiverged as exc:
-        print(f"cvampose {args.command}: error: {exc}", file=sys.stderr)
-        return 3
-    except OSError as exc:  # a path the checks could not foresee (disk full, permissions changed mid-run)
-        where = f"{exc.filename}: " if exc.filename else ""
-        print(f"cvampose {args.command}: error: {where}{exc.strerror or exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt as exc:
-        print(f"cvampose {args.command}: interrupted", file=sys.stderr)
-        _free_interrupted_frames(exc)
-        return 130
+    except BaseException as exc:  # noqa: BLE001 - every way out of a command is one line and a code
+        return _failed(command, exc, outer)
     finally:
         logger.removeHandler(notes)
+        _depth[0] -= 1
+        if outer:
+            interrupts.give_back(ignore=interrupts.started_as_the_command())
 
 
-def _free_interrupted_frames(exc: KeyboardInterrupt) -> None:
-    """Free what the interrupted frames held, with the reports of failing finalizers silenced: an interrupt
+def _failed(command: str, exc: BaseException, outer: bool) -> int:
+    """The one line and exit code of a command that raised ``exc``: an interrupt (also an error raised while
+    one unwound) 130, bad input 2, a diverged training 3; anything else is re-raised."""
+    if isinstance(exc, KeyboardInterrupt) or interrupts.pending():
+        if not outer:
+            raise KeyboardInterrupt from None  # the outer command answers it, with its one line
+        interrupts.answer()
+        _free_interrupted_frames(exc)  # first: what the frames held (a progress bar) finishes before the line
+        print(f"{command}: interrupted", file=sys.stderr)
+        return 130
+    if isinstance(exc, CvamInputError):
+        print(f"{command}: error: {exc}", file=sys.stderr)
+        return 2
+    if isinstance(exc, TrainingDiverged):
+        print(f"{command}: error: {exc}", file=sys.stderr)
+        return 3
+    if isinstance(exc, OSError):  # a path the checks could not foresee (disk full, permissions changed mid-run)
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"{command}: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
+    raise exc
+
+
+def _free_interrupted_frames(exc: BaseException) -> None:
+    """Free what the interrupted frames held (those of ``exc`` and of the exceptions it was raised from: a
+    stage's interrupt re-raised by the demo), with the reports of failing finalizers silenced: an interrupt
     can land inside a constructor (a DataLoader iterator starting its workers), and the half-built object's
     ``__del__`` would print a traceback of its own after the command's one line."""
     hook = sys.unraisablehook
     sys.unraisablehook = lambda _report: None
     try:
-        traceback.clear_frames(exc.__traceback__)
+        seen: list[BaseException] = []
+        while exc is not None and all(exc is not e for e in seen) and len(seen) < 100:
+            seen.append(exc)
+            traceback.clear_frames(exc.__traceback__)
+            exc = exc.__context__ or exc.__cause__
         gc.collect()
     finally:
         sys.unraisablehook = hook

@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from cvampose import interrupts
 from cvampose.checks import check_output_file, heads_name, run_inputs
 from cvampose.devices import resolve_device
 from cvampose.errors import CvamInputError
@@ -197,9 +198,10 @@ def _description(predictor: Any, cvae_cfg: Any) -> dict[str, Any]:
 def _export_graph(graph: torch.nn.Module, args: tuple, path: Path) -> None:
     """torch.onnx.export with the TorchScript exporter; a missing ``onnx`` package is a one-line error."""
     try:
-        torch.onnx.export(graph, args, str(path), dynamo=False, input_names=list(INPUTS),
-                          output_names=list(OUTPUTS), dynamic_axes={n: {0: "batch"} for n in (*INPUTS, *OUTPUTS)},
-                          opset_version=OPSET, do_constant_folding=True)
+        with interrupts.deferred():  # the exporter runs the module's Python from C++: an interrupt there aborts
+            torch.onnx.export(graph, args, str(path), dynamo=False, input_names=list(INPUTS),
+                              output_names=list(OUTPUTS), dynamic_axes={n: {0: "batch"} for n in (*INPUTS, *OUTPUTS)},
+                              opset_version=OPSET, do_constant_folding=True)
     except ModuleNotFoundError as exc:
         raise CvamInputError(None, "export", f"needs the {exc.name!r} package: pip install 'cvampose[onnx]'") from None
 

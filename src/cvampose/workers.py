@@ -49,14 +49,6 @@ def leave_interrupts_to_parent(_worker_id: int | None = None) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
-def honour_interrupts() -> None:
-    """In the command's own process: SIGINT raises KeyboardInterrupt even where it was ignored at start-up
-    (a shell without job control starts ``cmd &`` with SIGINT ignored, and Python then leaves it so): an
-    interrupt sent to a command stops it, exit 130, wherever it was started from."""
-    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
-        signal.signal(signal.SIGINT, signal.default_int_handler)
-
-
 def _safe_init(initializer: Callable | None, initargs: tuple) -> None:
     """Pool initializer that never raises: the error is kept and raised by the worker's first task."""
     global _INIT_ERROR
