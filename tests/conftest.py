@@ -23,6 +23,28 @@ def pytest_collection_modifyitems(config, items):
     items.sort(key=lambda item: item.module.__name__ not in slow_modules)  # stable: order within a module kept
 
 
+def within(seconds: int):
+    """A context manager that fails (TimeoutError, by SIGALRM in this process) where a command would run on
+    instead of refusing a number it must bound: the test fails rather than working for hours."""
+    import contextlib
+    import signal
+
+    @contextlib.contextmanager
+    def guard():
+        def on_alarm(signum, frame):
+            raise TimeoutError(f"still running after {seconds} s: a number that must be bounded was accepted")
+
+        old = signal.signal(signal.SIGALRM, on_alarm)
+        signal.alarm(seconds)
+        try:
+            yield
+        finally:
+            signal.alarm(0)
+            signal.signal(signal.SIGALRM, old)
+
+    return guard()
+
+
 def load_benchmark(name: str):
     """A script of ``benchmarks/`` (not a package) imported as a module, so tests can call its functions."""
     import importlib.util

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import within
 from cvampose.cli import main
 from cvampose.errors import CvamInputError
 
@@ -677,8 +678,10 @@ def test_hypotheses_are_one_ranking_bounded_by_the_head(tiny, tmp_path, capsys):
         assert (cos - 2 * np.eye(len(R))).max() < 0.9999
         assert all(0 < h["probability"] <= 1 for h in c["hypotheses"])
     out = tmp_path / "over" / "cvam_ds-test.csv"
-    fails(capsys, predict_argv(run, ds, out) + ["--hypotheses", str(top + 1)], "--hypotheses", f"<= {top}", "4,096")
-    fails(capsys, predict_argv(run, ds, out) + ["--hypotheses", "1000000000"], "--hypotheses", f"<= {top}")
+    with within(60):  # an unbounded K would take memory for ever
+        fails(capsys, predict_argv(run, ds, out) + ["--hypotheses", str(top + 1)], "--hypotheses", f"<= {top}",
+              "4,096")
+        fails(capsys, predict_argv(run, ds, out) + ["--hypotheses", "1000000000"], "--hypotheses", f"<= {top}")
     assert not out.parent.exists()
     pred = Predictor.from_run(run, device="cpu")
     rgb = np.zeros((480, 640, 3), np.uint8)
@@ -687,7 +690,7 @@ def test_hypotheses_are_one_ranking_bounded_by_the_head(tiny, tmp_path, capsys):
     one = pred.predict(rgb, det, K, hypotheses=np.int64(1))[0]
     assert np.array_equal(one["hypotheses"][0]["R"], one["R"])
     for bad in (top + 1, 10**9, "3", np.float64(3.0)):
-        with pytest.raises(CvamInputError, match="hypotheses"):
+        with pytest.raises(CvamInputError, match="hypotheses"), within(60):
             pred.predict(rgb, det, K, hypotheses=bad)
 
 

@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+from conftest import within
 from cvampose import cli
 from cvampose.settings import setting
 from cvampose.settings_cli import add_setting_flags, resolve_settings
@@ -264,8 +265,10 @@ def test_every_train_flag_shows_its_fields_default():
 
 
 def _one_line(capsys, argv: list[str], *names: str) -> str:
-    """``cvampose ARGV`` exits 2 with one stderr line naming every one of ``names``, and prints nothing."""
-    rc = cli.main([str(a) for a in argv])
+    """``cvampose ARGV`` exits 2 with one stderr line naming every one of ``names``, and prints nothing (a
+    command still running after 30 s fails the test instead)."""
+    with within(30):
+        rc = cli.main([str(a) for a in argv])
     out, err = capsys.readouterr()
     lines = [ln for ln in err.splitlines() if ln.strip()]
     assert rc == 2 and len(lines) == 1 and "Traceback" not in err and out == "", (argv, err, out)
