@@ -8,6 +8,7 @@ import random
 import numpy as np
 import pytest
 
+from conftest import within
 from cvampose import cli, demo, demo_sizes
 from cvampose.demo_sizes import SIZES, choose_size, predict_ladder, predict_seconds, size_named
 from cvampose.errors import CvamInputError
@@ -294,7 +295,8 @@ def test_a_demo_folder_state_file_of_another_shape_is_one_line(tmp_path, capsys,
         if with_record:
             (out / demo.SIZE_RECORD).write_text(json.dumps({"size": "quick", "chosen_by": "--quick"}))
         (out / "stages.json").write_text(json.dumps(state))
-        assert cli.main(["demo", "--out", str(out)]) == 2
+        with within(30):  # refused, not run: a demo that starts would take minutes
+            assert cli.main(["demo", "--out", str(out)]) == 2
         assert "stages.json" in _one_line_error(capsys, "stages")
         assert sorted(p.name for p in out.iterdir()) == sorted(["stages.json"] + [demo.SIZE_RECORD] * with_record)
     torn = tmp_path / "torn.json"
