@@ -164,37 +164,66 @@ def top_modes(logits: Tensor, quats: Tensor, neighbours: Tensor, k: int, radius_
     their peak cell's probability, which does not depend on ``k``: a smaller ``k`` gives a prefix of a larger
     one. A mode's probability is its mass, which may exceed an earlier mode's (a broad peak below a sharp
     one). Only past :func:`guaranteed_modes` can a row run out of cells; its last mode then repeats at 0.
+    Each mode costs one pass over the (B, n) logits (the balls of cells are computed once per grid and radius).
     """
     logits = logits.float()
+    B, n = logits.shape
+    balls = _balls(quats, radius_rad).to(logits.device)  # (n, m) cells within the radius of each cell, n: none
+    # the pool: logits, -inf once taken (no probability underflows to 0 there), and a column n that is never
+    # anything; a mode's mass from float64 probabilities, as exact as the float32 logits allow
+    pool = torch.cat((logits, logits.new_full((B, 1), -math.inf)), dim=1)
+    prob = torch.cat(((logits.double() - torch.logsumexp(logits.double(), dim=1, keepdim=True)).exp(),
+                      logits.new_zeros((B, 1), dtype=torch.float64)), dim=1)
+    rows = torch.arange(B, device=logits.device)
     quats_f = quats.float()
-    cos_r = math.cos(float(radius_rad) / 2.0)
-    total = torch.logsumexp(logits, dim=1)  # (B,)
-    pool = logits.clone()  # a cell taken by a mode is -inf: logits, not probabilities, so nothing underflows to 0
-    rows = torch.arange(len(logits), device=logits.device)
     out_q, out_p = [], []
     for _ in range(int(k)):
-        best = pool.argmax(dim=1)  # (B,): the first pass is logits.argmax, as refine_argmax's
+        best = pool[:, :n].argmax(dim=1)  # (B,): the first pass is logits.argmax, as refine_argmax's
         alive = torch.isfinite(pool[rows, best])
-        cells = torch.cat((best[:, None], neighbours[best]), dim=1)
-        q = _weighted_mean(logits, quats_f, cells)
-        near = (quats[best] @ quats.T).abs() >= cos_r  # (B, n): the cells within the radius of the peak cell
-        near[rows, best] = True
-        mass = (torch.logsumexp(pool.masked_fill(~near, -math.inf), dim=1) - total).exp()
-        pool = pool.masked_fill(near, -math.inf)
+        q = _weighted_mean(logits, quats_f, torch.cat((best[:, None], neighbours[best]), dim=1))
+        ball = balls[best]  # (B, m)
+        left = torch.isfinite(pool.gather(1, ball))
+        mass = (prob.gather(1, ball) * left).sum(dim=1).float()
+        pool.scatter_(1, ball, -math.inf)
         if out_q:
             q = torch.where(alive[:, None], q, out_q[-1])
         out_q.append(q)
         out_p.append(torch.where(alive, mass, torch.zeros_like(mass)))
     if not out_q:
-        return logits.new_zeros((len(logits), 0, 4)), logits.new_zeros((len(logits), 0))
+        return logits.new_zeros((B, 0, 4)), logits.new_zeros((B, 0))
     return torch.stack(out_q, dim=1), torch.stack(out_p, dim=1)
 
 
-def guaranteed_modes(quats: Tensor, radius_rad: float, chunk: int = 1024) -> int:
+_BALLS: dict[tuple, Tensor] = {}  # (the grid's bytes, radius) -> balls: a few grids per process at most
+
+
+def _balls(quats: Tensor, radius_rad: float, chunk: int = 1024) -> Tensor:
+    """(n, m) int64: per cell the cells within ``radius_rad`` of it (itself included), padded with n; m is the
+    largest such ball. Computed once per grid and radius (n^2 dot products)."""
+    key = (quats.detach().cpu().numpy().tobytes(), float(radius_rad))
+    if key not in _BALLS:
+        if len(_BALLS) >= 4:
+            _BALLS.pop(next(iter(_BALLS)))
+        q = quats.detach().cpu()
+        cos_r = math.cos(float(radius_rad) / 2.0)
+        n = len(q)
+
+        def dots(s: int) -> Tensor:  # (chunk, n) |cos(angle / 2)|, a cell to itself always in its ball
+            d = (q[s:s + chunk] @ q.T).abs()
+            d[torch.arange(d.shape[0]), torch.arange(s, s + d.shape[0])] = 2.0
+            return d
+
+        starts = range(0, n, chunk)  # two passes of chunks: a 16,384-cell grid's n^2 would be a gigabyte
+        m = max((int((dots(s) >= cos_r).sum(dim=1).max()) for s in starts), default=1)
+        table = []
+        for s in starts:
+            vals, idx = dots(s).topk(m, dim=1)
+            table.append(torch.where(vals >= cos_r, idx, torch.full_like(idx, n)))
+        _BALLS[key] = torch.cat(table) if table else torch.zeros((0, m), dtype=torch.int64)
+    return _BALLS[key]
+
+
+def guaranteed_modes(quats: Tensor, radius_rad: float) -> int:
     """How many modes :func:`top_modes` finds in every row, whatever the logits: each mode takes at most
     the largest ball of cells within ``radius_rad`` of a cell, so ceil(n / that ball) modes always exist."""
-    cos_r = math.cos(float(radius_rad) / 2.0)
-    largest = 1
-    for s in range(0, len(quats), chunk):
-        largest = max(largest, int(((quats[s:s + chunk] @ quats.T).abs() >= cos_r).sum(dim=1).max()))
-    return math.ceil(len(quats) / largest)
+    return math.ceil(len(quats) / _balls(quats, radius_rad).shape[1])
