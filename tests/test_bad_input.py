@@ -806,3 +806,10 @@ def test_one_rule_for_numbers_in_the_python_api(tiny):
                            (good, K.astype(str), "K")):
         with pytest.raises(CvamInputError, match=field.replace("[", r"\[").replace("]", r"\]")):
             pred.predict(rgb, [det], KK)
+    from cvampose.bop.dataset import BopDataset
+    from cvampose.bop.detections import read_detections
+
+    ds, dets = BopDataset(tiny["ds"], split="test"), read_detections(tiny["det"])
+    assert len(pred.predict_many(ds, dets, progress=False, score_min=np.float32(0.0))) > 0
+    with pytest.raises(CvamInputError, match="score_min"):
+        pred.predict_many(ds, dets, progress=False, score_min="0.5")

@@ -25,7 +25,7 @@ from tqdm import tqdm
 from cvampose.baselines.lut import LutBaseline
 from cvampose.bop.images import check_image_size, read_rgb
 from cvampose.bop.records import PoseEstimate
-from cvampose.checks import check_intrinsics, heads_name, integer, is_integer, is_number, numbers_problem
+from cvampose.checks import check_intrinsics, finite_number, heads_name, integer, is_integer, is_number, numbers_problem
 from cvampose.data.crop import CropError, crop_and_resize
 from cvampose.devices import resolve_device
 from cvampose.errors import CvamInputError
@@ -342,6 +342,7 @@ class Predictor:
         hypotheses as :meth:`predict` gives them.
         """
         hypotheses = self.check_hypotheses(hypotheses)
+        finite_number(score_min, "score_min", allow_none=True)  # a numpy number yes, a string no
         if hypotheses and hypotheses_out is None:
             raise ValueError("hypotheses: pass a list as hypotheses_out to receive them")
         per_image: dict[tuple[int, int], list] = {}
