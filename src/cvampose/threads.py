@@ -85,13 +85,18 @@ def default_threads() -> int:
     return available_cores()
 
 
-def configure_threads(threads: int | None = None, *, torch_threads: bool = True, opencv: bool = True) -> int:
+def configure_threads(threads: int | None = None, *, torch_threads: bool = True, opencv: bool = True,
+                      recorded: bool = False) -> int:
     """The one place a command's ``--threads`` is applied: ``threads`` (an integer from 1 to
-    :func:`most_per_machine`, else a CvamInputError naming ``--threads``) or :func:`default_threads`, set as torch's intra-op threads (with
-    ``torch_threads``, or whenever torch is loaded already) and OpenCV's (``opencv``); returns the count in
-    force, which a run records so that a rerun can pass it back."""
+    :func:`most_per_machine`, else a CvamInputError naming ``--threads``; ``recorded``: the count a run
+    recorded, which a resume keeps on any machine, so no upper bound) or :func:`default_threads`, set as
+    torch's intra-op threads (with ``torch_threads``, or whenever torch is loaded already) and OpenCV's
+    (``opencv``); returns the count in force, which a run records so that a rerun can pass it back."""
     if threads is not None:
-        threads = check_count(threads, "--threads")
+        if recorded and isinstance(threads, int) and not isinstance(threads, bool) and threads > most_per_machine():
+            threads = int(threads)  # a run's own count, kept for a bit-identical resume on a smaller machine
+        else:
+            threads = check_count(threads, "--threads")
     prefer_passive_wait()
     n = int(threads) if threads is not None else default_threads()
     if torch_threads or "torch" in sys.modules:

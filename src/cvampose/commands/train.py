@@ -167,7 +167,8 @@ def _run_cvae(args: argparse.Namespace, settings) -> int:
     check_output_dir(out, "--out", inputs=(store,))
     resolve_device(args.device)  # refused before any work
     # a resumed run keeps its thread count (another count sums in another order), unless --threads says
-    threads = configure_threads(args.threads if args.threads is not None else recorded.get("threads"))
+    threads = configure_threads(args.threads) if args.threads is not None else \
+        configure_threads(recorded.get("threads"), recorded=True)
     # local: torch loads when the command runs (not when the CLI builds its parser), after the checks
     from cvampose.train.cvae import train_cvae
 
