@@ -10,13 +10,21 @@ how the run runs (STORE, RUN, ``--out``, ``--heads``, ``--resume``, ``--device``
 from __future__ import annotations
 
 import argparse
+import logging
 from pathlib import Path
 
 from cvampose.devices import add_device_argument, resolve_device
 from cvampose.errors import CvamInputError
 from cvampose.recipes import load_recipe
 from cvampose.settings_cli import add_stage_arguments, print_config, stage_settings
-from cvampose.threads import add_threads_argument, check_count, configure_threads, count_range_text
+from cvampose.threads import (
+    PER_CORE,
+    add_threads_argument,
+    check_count,
+    configure_threads,
+    count_range_text,
+    most_per_machine,
+)
 from cvampose.train.config import CvaeTrainSettings, HeadsTrainSettings, check_resume
 
 _CVAE_EXAMPLE = """Example: cvampose train cvae demo_out/store --out demo_out/run --epochs 30
@@ -163,6 +171,11 @@ def _run_cvae(args: argparse.Namespace, settings) -> int:
     if saved is not None:
         check_resume(saved, settings, store, Path(out) / "config.json")
     loader_workers = args.loader_workers if args.loader_workers is not None else recorded.get("loader_workers", 0)
+    if args.loader_workers is None and isinstance(loader_workers, int) and loader_workers > most_per_machine():
+        # the run's own count, from a larger machine: the batches are the same with any count
+        logging.getLogger("cvampose").warning("%d loader workers recorded, %d here (%d per core)", loader_workers,
+                                              most_per_machine(), PER_CORE)
+        loader_workers = most_per_machine()
     check_count(loader_workers, "--loader-workers", low=0)
     check_output_dir(out, "--out", inputs=(store,))
     resolve_device(args.device)  # refused before any work
