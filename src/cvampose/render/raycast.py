@@ -215,6 +215,24 @@ def _pixel_spans(points_cam: np.ndarray, K: np.ndarray, width: int, height: int)
     return v0, ul, ur
 
 
+def span_rays(spans, R: np.ndarray, Kinv: np.ndarray):
+    """The model-frame rays of the pixels in ``spans`` (:func:`_pixel_spans`): (v0, u_lo, rows, cols, dirs),
+    ray i through pixel (u_lo + cols[i], v0 + rows[i]), direction ``R^T K^-1 [u + .5, v + .5, 1]`` (N, 3) float32."""
+    v0, ul, ur = spans
+    lens = np.maximum(ur - ul + 1, 0).astype(np.int32)
+    n_rays = int(lens.sum())
+    u_lo, u_hi = int(ul.min()), int(ur.max())
+    rows = np.repeat(np.arange(len(lens), dtype=np.int32), lens)
+    cols = np.arange(n_rays, dtype=np.int32)  # becomes the column relative to u_lo
+    cols -= np.repeat((np.cumsum(lens) - lens - (ul - u_lo)).astype(np.int32), lens)
+    M = R.T @ Kinv
+    col = ((np.arange(u_lo, u_hi + 1) + 0.5)[:, None] * M[:, 0]).astype(np.float32)
+    row = ((np.arange(v0, v0 + len(lens)) + 0.5)[:, None] * M[:, 1] + M[:, 2]).astype(np.float32)
+    dirs = row[rows]
+    dirs += col[cols]
+    return v0, u_lo, rows, cols, dirs
+
+
 def render(
     instances: Sequence[tuple[RenderModel, np.ndarray, np.ndarray]],
     K: np.ndarray,
@@ -249,19 +267,7 @@ def render(
         mask_i = np.zeros(height * width, dtype=bool) if full_masks else None
         spans = _pixel_spans(model.hull_vertices @ R.T + t, K, width, height)
         if spans is not None:
-            v0, ul, ur = spans
-            lens = np.maximum(ur - ul + 1, 0).astype(np.int32)
-            n_rays = int(lens.sum())
-            u_lo, u_hi = int(ul.min()), int(ur.max())
-            rows = np.repeat(np.arange(len(lens), dtype=np.int32), lens)
-            cols = np.arange(n_rays, dtype=np.int32)  # becomes the column relative to u_lo
-            cols -= np.repeat((np.cumsum(lens) - lens - (ul - u_lo)).astype(np.int32), lens)
-            # model-frame ray directions: R^T K^-1 [u + .5, v + .5, 1]
-            M = R.T @ Kinv
-            col = ((np.arange(u_lo, u_hi + 1) + 0.5)[:, None] * M[:, 0]).astype(np.float32)
-            row = ((np.arange(v0, v0 + len(lens)) + 0.5)[:, None] * M[:, 1] + M[:, 2]).astype(np.float32)
-            dirs = row[rows]
-            dirs += col[cols]
+            v0, u_lo, rows, cols, dirs = span_rays(spans, R, Kinv)
             res = model._cast(-R.T @ t, dirs, full=rgb)
             tfar = res["tfar"] if rgb else res
             hit = np.flatnonzero(tfar < _MISS)
@@ -337,6 +343,74 @@ def _shade(
         vc = model.vertex_colors
         color = b0 * vc[fv[:, 0]] + b1 * vc[fv[:, 1]] + b2 * vc[fv[:, 2]]
     return np.clip(np.rint(color * factor), 0, 255).astype(np.uint8)
+
+
+@dataclass
+class SurfaceSamples:
+    """The surface one model shows a camera, one row per ray hit (what :func:`surface_samples` returns).
+
+    The image is cast at ``supersample`` x its resolution: ``pixel`` (P,) int64 is the index ``v * width + u``
+    of the output pixel each hit falls in, ``uv`` (P, 2) float64 the hit's image point in output pixels
+    (pixel u covers [u, u+1)), ``points`` (P, 3) float64 the hit in the model frame (mm), ``normals`` (P, 3)
+    float64 its face normal in the model frame turned towards the camera, ``colors`` (P, 3) float32 the
+    interpolated vertex colours (the model's default colour where it has none), ``depth`` (P,) float32 mm.
+    """
+
+    pixel: np.ndarray
+    uv: np.ndarray
+    points: np.ndarray
+    normals: np.ndarray
+    colors: np.ndarray
+    depth: np.ndarray
+    width: int
+    height: int
+    supersample: int
+
+    def coverage(self) -> np.ndarray:
+        """(height, width) float32: the fraction of each pixel's rays that hit the model."""
+        n = np.bincount(self.pixel, minlength=self.width * self.height).astype(np.float32)
+        return (n / float(self.supersample ** 2)).reshape(self.height, self.width)
+
+
+def surface_samples(model: RenderModel, R_m2c: np.ndarray, t_m2c: np.ndarray, K: np.ndarray, width: int,
+                    height: int, supersample: int = 1) -> SurfaceSamples:
+    """The hits of ``supersample``² rays per pixel of a ``width`` x ``height`` image of one model at
+    (R_m2c, t_m2c mm) with intrinsics K, as :class:`SurfaceSamples` (the pixel convention of :func:`render`;
+    sample (i, j) of pixel (u, v) looks through (u + (i + .5) / s, v + (j + .5) / s)). For render-and-compare:
+    every hit's model point, normal and colour, without shading or a z-buffer of several instances."""
+    s = int(supersample)
+    if s < 1 or s != supersample:
+        raise CvamInputError(None, "supersample", f"expected an integer >= 1, got {supersample!r}")
+    width, height = int(width), int(height)
+    K_s, Kinv = _check_camera(np.diag([s, s, 1.0]) @ np.asarray(K, np.float64), width * s, height * s)
+    R, t = _check_pose(R_m2c, t_m2c, 0)
+    spans = _pixel_spans(model.hull_vertices @ R.T + t, K_s, width * s, height * s)
+    if spans is None:
+        empty = np.zeros((0, 3))
+        return SurfaceSamples(np.zeros(0, np.int64), np.zeros((0, 2)), empty, empty, np.zeros((0, 3), np.float32),
+                              np.zeros(0, np.float32), width, height, s)
+    v0, u_lo, rows, cols, dirs = span_rays(spans, R, Kinv)
+    origin = -R.T @ t
+    res = model._cast(origin, dirs, full=True)
+    hit = np.flatnonzero(res["tfar"] < _MISS)
+    r, c = rows[hit].astype(np.int64) + v0, cols[hit].astype(np.int64) + u_lo
+    tfar = res["tfar"][hit]
+    points = origin + tfar[:, None].astype(np.float64) * dirs[hit].astype(np.float64)
+    prim = res["primID"][hit]
+    b1, b2 = res["u"][hit][:, None], res["v"][hit][:, None]
+    fv = model.faces[prim]
+    if model._colors_uniform:
+        colors = np.broadcast_to(model.vertex_colors[0], (len(hit), 3)).astype(np.float32)
+    else:
+        vc = model.vertex_colors
+        colors = (np.float32(1.0) - b1 - b2) * vc[fv[:, 0]] + b1 * vc[fv[:, 1]] + b2 * vc[fv[:, 2]]
+    normals = model.face_normals[prim]
+    back = model._n_dot_a[prim] > normals @ origin  # the camera behind the face's plane: it shows its back
+    normals = np.where(back[:, None], -normals, normals)
+    uv = np.stack([(c + 0.5) / s, (r + 0.5) / s], axis=1)
+    return SurfaceSamples(pixel=(r // s) * width + (c // s), uv=uv, points=points, normals=normals,
+                          colors=np.asarray(colors, np.float32), depth=tfar.astype(np.float32), width=width,
+                          height=height, supersample=s)
 
 
 def render_depth(
