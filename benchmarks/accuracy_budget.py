@@ -24,7 +24,7 @@ PRESET_TRAIN_IMAGES = 5000  # `synth --preset demo` without --train-images (what
 
 def run_budget(out: Path, budget: float, demo_dir: Path | None, reuse: dict[float, Path]) -> dict:
     """One budget's demo run (or the existing demo folder for b = 1); returns its budget.json row."""
-    from cvampose.demo import DemoSettings, run_demo
+    from cvampose.demo.demo import DemoSettings, run_demo
 
     base = DemoSettings()
     settings = dataclasses.replace(base, train_images=int(round(base.train_images * budget)))

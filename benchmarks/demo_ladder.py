@@ -32,7 +32,7 @@ def cpu_model() -> str:
 
 def ladder_row(summary: dict, folder: Path) -> dict:
     """One size's row from its summary.json: predicted and actual minutes, the prediction's error, AR."""
-    from cvampose.demo_sizes import size_named
+    from cvampose.demo.sizes import size_named
     from cvampose.recipes import load_recipe
 
     size = size_named(summary["size"])
@@ -63,7 +63,7 @@ def run_size(out: Path, name: str, calibration: dict | None, threads: int | None
     """Run (or resume) one size in ``OUT/<size>``; its row."""
     from dataclasses import replace
 
-    from cvampose.demo import DemoSettings, plan_size, run_demo
+    from cvampose.demo.demo import DemoSettings, plan_size, run_demo
 
     folder = out / name
     record = plan_size(folder, name, calibration=calibration, calibrate=False, threads=threads, device=device,
@@ -84,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default=None, help="as `cvampose demo --device`")
     ap.add_argument("--no-calibrate", action="store_true", help="no calibration: actual minutes and AR only")
     args = ap.parse_args(argv)
-    from cvampose import demo_sizes
+    from cvampose.demo import sizes as demo_sizes
     from cvampose.errors import CvamInputError
     from cvampose.fileio import read_json, write_json, write_text
 

@@ -61,7 +61,7 @@ result = {
 }
 if device == "cuda":  # network time of one image of 8 detections, fp32 and bf16 autocast
     import time, torch
-    from cvampose.train.checkpoint import load_cvae
+    from cvampose.run.checkpoint import load_cvae
     cvae = load_cvae(out / "run", device="cuda").eval()
     S, L = cvae.config.input_size, cvae.config.num_labels
     x = torch.rand(8, 3, S, S, device="cuda")

@@ -62,7 +62,7 @@ def head_rotation_errors(run: Path, mu_val: np.ndarray, lab_val: np.ndarray, R_v
     import torch
 
     from cvampose.models.rotation import rot6d_to_rotmat
-    from cvampose.train.checkpoint import load_heads
+    from cvampose.run.checkpoint import load_heads
 
     heads, _ = load_heads(run, device="cpu")
     y = torch.nn.functional.one_hot(torch.as_tensor(lab_val).long(), heads.config.num_labels).float()

@@ -1,11 +1,11 @@
 """ONNX Runtime vs PyTorch for the Predictor's networks (CVAE encoder + the three heads + decoding), on the CPU.
 
 Builds a run folder with random weights (speed does not depend on them) for a preset, exports it with
-``cvampose.export.export_onnx`` and times, on the same uint8 crops, labels and boxes:
+``cvampose.inference.export.export_onnx`` and times, on the same uint8 crops, labels and boxes:
 
 * ``torch``: what ``Predictor.predict`` runs with the torch backend (``inference_mode``: encoder → mu → heads
   → decoding to R, t);
-* ``onnx``: what it runs with ``--backend onnx`` (:meth:`cvampose.export.OnnxPoseSession.poses`: the graph
+* ``onnx``: what it runs with ``--backend onnx`` (:meth:`cvampose.inference.export.OnnxPoseSession.poses`: the graph
   under ONNX Runtime, then the same decoding).
 
 Both are called in turn (interleaved, after one warm-up each), ``--repeats`` times per batch size; the
@@ -43,7 +43,7 @@ def make_run(run: Path, preset: str, num_labels: int) -> Path:
     from cvampose.models.coding import HeadCoding
     from cvampose.models.cvae import build_cvae
     from cvampose.models.heads import HeadsConfig, PoseHeads
-    from cvampose.train.checkpoint import heads_config_dict, save_module
+    from cvampose.run.checkpoint import heads_config_dict, save_module
 
     torch.manual_seed(0)
     cvae = build_cvae(preset, num_labels).eval()
@@ -75,8 +75,8 @@ def time_interleaved(fns, repeats: int) -> list[list[float]]:
 
 
 def bench(preset: str, num_labels: int, batches: list[int], threads: list[int], repeats: int, workdir: Path) -> dict:
-    from cvampose.export import OnnxPoseSession, export_onnx, parity_check
-    from cvampose.predict import Predictor
+    from cvampose.inference.export import OnnxPoseSession, export_onnx, parity_check
+    from cvampose.inference.predict import Predictor
 
     run = make_run(workdir / preset, preset, num_labels)
     onnx_path = workdir / f"{preset}.onnx"

@@ -54,11 +54,11 @@ def matmul_gflops(n: int = 2048, repeats: int = 3) -> float:
 
 def bench_preset(preset: str, num_labels: int, batches: tuple[int, ...], repeats: int, gflops: float,
                  use_compile: bool) -> dict:
+    from cvampose.inference.predict import Predictor
     from cvampose.models.coding import HeadCoding
     from cvampose.models.cvae import build_cvae
     from cvampose.models.flops import count_flops
     from cvampose.models.heads import HeadsConfig, PoseHeads
-    from cvampose.predict import Predictor
 
     torch.manual_seed(0)
     cvae = build_cvae(preset, num_labels).eval()

@@ -6,8 +6,8 @@ from pathlib import Path
 import pytest
 
 from cvampose import cli
-from cvampose.ablate import plan_ablation
-from cvampose.demo import DemoSettings
+from cvampose.demo.ablate import plan_ablation
+from cvampose.demo.demo import DemoSettings
 
 pytestmark = pytest.mark.slow
 

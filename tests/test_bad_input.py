@@ -415,7 +415,7 @@ def test_non_finite_weights_are_refused_at_load(tiny, tmp_path, capsys, which, m
 
 
 def test_python_api_names_the_detection_and_field(tiny):
-    from cvampose.predict import Predictor
+    from cvampose.inference.predict import Predictor
 
     pred = Predictor.from_run(tiny["run"], device="cpu")
     rgb = np.zeros((480, 640, 3), np.uint8)
@@ -657,7 +657,7 @@ def test_hypotheses_are_one_ranking_bounded_by_the_head(tiny, tmp_path, capsys):
     head's maximum, K = 1 is the CSV's pose to the bit), and a K past the head's maximum is one line naming
     the flag and the maximum, with nothing written; the API the same, numpy integers included."""
     from cvampose.bop.results import read_results_csv
-    from cvampose.predict import Predictor
+    from cvampose.inference.predict import Predictor
 
     run, ds = tiny["run"], tiny["ds"]
     top = Predictor.from_run(run, device="cpu").max_hypotheses()
@@ -786,7 +786,7 @@ def test_no_output_goes_into_a_bop_dataset(tiny, tmp_path, capsys):
 
 def test_one_rule_for_numbers_in_the_python_api(tiny):
     """Class 10: numpy numbers are numbers, strings are not, wherever the API takes numbers."""
-    from cvampose.predict import Predictor
+    from cvampose.inference.predict import Predictor
 
     pred = Predictor.from_run(tiny["run"], device="cpu")
     rgb = np.zeros((480, 640, 3), np.uint8)

@@ -190,7 +190,7 @@ def test_one_device_resolver_left():
 def test_the_python_api_gives_the_clis_device_error(tmp_path):
     import torch
 
-    from cvampose.predict import Predictor
+    from cvampose.inference.predict import Predictor
     from test_predict_cli import make_run
 
     run = make_run(tmp_path / "run", tmp_path / "store")

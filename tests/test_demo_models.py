@@ -8,8 +8,10 @@ import numpy as np
 import pytest
 import trimesh
 
-from cvampose import cli, demo, demo_sizes
-from cvampose.demo import DemoSettings, demo_stages
+from cvampose import cli
+from cvampose.demo import demo
+from cvampose.demo import sizes as demo_sizes
+from cvampose.demo.demo import DemoSettings, demo_stages
 
 pytestmark = pytest.mark.slow
 
@@ -108,7 +110,7 @@ def test_a_demo_folder_of_other_objects_is_one_line(models_demo, meshes, tmp_pat
 
 
 def test_the_ablations_of_a_models_demo_use_its_meshes(models_demo, meshes):
-    from cvampose.ablate import _demo_size_settings, plan_ablation
+    from cvampose.demo.ablate import _demo_size_settings, plan_ablation
 
     out, _ = models_demo
     settings = _demo_size_settings(out)

@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 
 from cvampose import cli
-from cvampose.demo import DemoSettings, _threads_used, demo_stages
+from cvampose.demo.demo import DemoSettings, _threads_used, demo_stages
 
 
 def _argv(stages, name):

@@ -9,8 +9,10 @@ import numpy as np
 import pytest
 
 from conftest import within
-from cvampose import cli, demo, demo_sizes
-from cvampose.demo_sizes import SIZES, choose_size, predict_ladder, predict_seconds, size_named
+from cvampose import cli
+from cvampose.demo import demo
+from cvampose.demo import sizes as demo_sizes
+from cvampose.demo.sizes import SIZES, choose_size, predict_ladder, predict_seconds, size_named
 from cvampose.errors import CvamInputError
 
 
@@ -274,7 +276,7 @@ def test_the_ladder_benchmark_reads_a_summary(tmp_path, capsys):
 
 
 def test_an_ablation_takes_the_size_of_its_demo_folder(tmp_path, no_stages):
-    from cvampose.ablate import _demo_size_settings
+    from cvampose.demo.ablate import _demo_size_settings
 
     assert _demo_size_settings(tmp_path / "new").train_images == 2500
     assert cli.main(["demo", "--out", str(tmp_path / "d"), "--size", "8x"]) == 0
@@ -287,7 +289,7 @@ def test_a_demo_folder_state_file_of_another_shape_is_one_line(tmp_path, capsys,
     """Issue 29, class 7: a stages.json that is JSON of another shape is one line naming the file, whether
     the size is read from it (an older folder) or the stages are (a folder with its size record), and no
     stage runs; a torn one (no JSON) starts afresh with a note."""
-    from cvampose.pipeline import StageRunner
+    from cvampose.demo.pipeline import StageRunner
 
     for with_record in (False, True):
         out = tmp_path / f"d{with_record}"

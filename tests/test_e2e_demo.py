@@ -5,7 +5,7 @@ import json
 import pytest
 
 from cvampose import cli
-from cvampose.demo import METRIC_KEYS
+from cvampose.demo.demo import METRIC_KEYS
 
 pytestmark = pytest.mark.slow
 

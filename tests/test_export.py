@@ -18,7 +18,7 @@ def make_run(run, preset="smoke", rotation="allocentric", rotation_head="regress
     from cvampose.models.coding import HeadCoding
     from cvampose.models.cvae import build_cvae
     from cvampose.models.heads import HeadsConfig, PoseHeads
-    from cvampose.train.checkpoint import heads_config_dict, save_module
+    from cvampose.run.checkpoint import heads_config_dict, save_module
 
     torch.manual_seed(0)
     cvae = build_cvae(preset, len(OBJECTS))
@@ -61,8 +61,8 @@ def _crops(n, size, seed=0):
 
 
 def test_graph_and_description(exported):
-    from cvampose.export import sources_of
-    from cvampose.train.checkpoint import load_heads
+    from cvampose.inference.export import sources_of
+    from cvampose.run.checkpoint import load_heads
 
     tmp, run, out = exported
     onnx.checker.check_model(onnx.load(str(out)))
@@ -79,9 +79,9 @@ def test_graph_and_description(exported):
 @pytest.mark.parametrize("n", [1, 5])
 def test_onnx_runtime_matches_pytorch_on_the_same_crops(exported, n):
     """Same uint8 crops, labels and boxes through the torch Predictor's path and through ONNX Runtime."""
-    from cvampose.export import OnnxPoseSession
+    from cvampose.inference.export import OnnxPoseSession
+    from cvampose.inference.predict import Predictor
     from cvampose.models.heads import heads_poses
-    from cvampose.predict import Predictor
 
     _, run, out = exported
     pred = Predictor.from_run(run, device="cpu")
@@ -108,8 +108,8 @@ def test_onnx_runtime_matches_pytorch_on_the_same_crops(exported, n):
 
 def test_predictor_onnx_backend_exports_once_and_follows_the_weights(tmp_path):
     from cvampose.errors import CvamInputError
-    from cvampose.predict import Predictor
-    from cvampose.train.checkpoint import load_heads, save_module
+    from cvampose.inference.predict import Predictor
+    from cvampose.run.checkpoint import load_heads, save_module
 
     run = make_run(tmp_path / "run", rotation="camera")
     rgb = np.random.default_rng(3).integers(0, 256, (480, 640, 3), dtype=np.uint8)
@@ -148,8 +148,8 @@ def test_heads_that_pick_a_rotation_export_a_graph_that_gives_their_pose(head, t
     ONNX Runtime gives the torch poses on a batch of another size than the trace's, and `predict --backend
     onnx` takes the graph; a graph of other shapes is refused before anything is written."""
     from cvampose.errors import CvamInputError
-    from cvampose.export import check_exported_shapes
-    from cvampose.predict import Predictor
+    from cvampose.inference.export import check_exported_shapes
+    from cvampose.inference.predict import Predictor
 
     run = make_run(tmp_path / "run", rotation_head=head)
     out = tmp_path / "m.onnx"
@@ -163,7 +163,7 @@ def test_heads_that_pick_a_rotation_export_a_graph_that_gives_their_pose(head, t
         np.testing.assert_allclose(a["R"], b["R"], atol=1e-4)
         np.testing.assert_allclose(a["t"], b["t"], rtol=1e-4)
     fixed = tmp_path / "fixed.onnx"  # a graph traced without a dynamic batch: (2, 6)
-    from cvampose.export import INPUTS, OUTPUTS, PoseGraph, load_run_networks
+    from cvampose.inference.export import INPUTS, OUTPUTS, PoseGraph, load_run_networks
 
     nets = load_run_networks(run, "heads", "cpu")
     args = (torch.rand(2, 3, 16, 16), torch.eye(3)[:2], torch.randn(2, 4))
@@ -171,9 +171,9 @@ def test_heads_that_pick_a_rotation_export_a_graph_that_gives_their_pose(head, t
                       input_names=list(INPUTS), output_names=list(OUTPUTS), opset_version=17)
     with pytest.raises(CvamInputError, match=r"fixed.onnx: inputs.crops: .*\[2, 3, 16, 16\], not \[batch, 3, 16, 16\]"):
         check_exported_shapes(fixed, 16, 3)
-    import cvampose.export
+    import cvampose.inference.export
 
-    monkeypatch.setattr(cvampose.export, "_export_graph", lambda graph, args, path: path.write_bytes(fixed.read_bytes()))
+    monkeypatch.setattr(cvampose.inference.export, "_export_graph", lambda graph, args, path: path.write_bytes(fixed.read_bytes()))
     bad = tmp_path / "bad.onnx"
     assert main(["export", str(run), "--out", str(bad)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -189,7 +189,7 @@ def test_bad_input_is_one_line(exported, tmp_path, capsys):
     bad.write_bytes(out.read_bytes())
     bad.with_suffix(".json").write_text("{\"format\": \"other\"}")
     from cvampose.errors import CvamInputError
-    from cvampose.export import OnnxPoseSession
+    from cvampose.inference.export import OnnxPoseSession
 
     with pytest.raises(CvamInputError, match="bad.json.*format"):
         OnnxPoseSession(bad)
@@ -200,8 +200,8 @@ def test_bad_input_is_one_line(exported, tmp_path, capsys):
 def test_the_json_alone_decodes_the_graph(exported):
     """Feed and decode the graph from FILE.json's numbers and formulas only (no HeadCoding): the Predictor's
     poses for the same crops."""
+    from cvampose.inference.predict import Predictor
     from cvampose.models.view_ray import view_ray_rotation
-    from cvampose.predict import Predictor
 
     _, run, out = exported
     meta = json.loads(out.with_suffix(".json").read_text())

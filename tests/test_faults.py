@@ -83,8 +83,8 @@ def one_line(proc: subprocess.CompletedProcess, *names: str) -> str:
 
 def test_errors_cross_a_process_boundary_intact():
     from cvampose.data.crop import CropError
+    from cvampose.demo.pipeline import StageFailed
     from cvampose.errors import TrainingDiverged
-    from cvampose.pipeline import StageFailed
 
     for exc in (CvamInputError("a/b.json", "field", "problem"), CvamInputError(None, None, "only"),
                 TrainingDiverged(3, "heads"), CropError("zero_size", "box of zero size"),
@@ -323,7 +323,7 @@ def _no_tmp_left(folder: Path) -> None:
 
 def test_atomic_writes_on_a_full_disk(tmp_path, monkeypatch):
     from cvampose import fileio
-    from cvampose.train.checkpoint import save_tensors
+    from cvampose.run.checkpoint import save_tensors
 
     target = tmp_path / "out" / "a.json"
     real_open = open
@@ -350,7 +350,7 @@ def test_atomic_writes_on_a_full_disk(tmp_path, monkeypatch):
     def full_save(*args, **kwargs):
         raise SafetensorError("Error while serializing: I/O error: No space left on device (os error 28)")
 
-    monkeypatch.setattr("cvampose.train.checkpoint.save_file", full_save)
+    monkeypatch.setattr("cvampose.run.checkpoint.save_file", full_save)
     with pytest.raises(CvamInputError, match="m.safetensors: cannot write it: no space left"):
         save_tensors(tmp_path / "out" / "m.safetensors", {"w": torch.zeros(2)})
     assert not [p for p in (tmp_path / "out").iterdir() if p.is_file()]
@@ -367,7 +367,7 @@ def test_commands_on_a_full_disk_say_which_file(tiny, tmp_path, capsys, monkeypa
 
         raise SafetensorError("Error while serializing: I/O error: No space left on device (os error 28)")
 
-    monkeypatch.setattr("cvampose.train.checkpoint.save_file", full_save)
+    monkeypatch.setattr("cvampose.run.checkpoint.save_file", full_save)
     fails(capsys, ["train", "heads", run, "--epochs", "1", "--threads", "1", "--quiet"], "model.safetensors",
           "no space left")
     assert heads.read_bytes() == before  # the earlier heads are still the ones there
@@ -455,7 +455,7 @@ def test_hostile_onnx_graphs_are_refused_before_inference(tiny, exported, tmp_pa
 
 def test_the_runs_own_damaged_export_is_made_again(tiny, tmp_path):
     pytest.importorskip("onnxruntime")
-    from cvampose.export import OnnxPoseSession, ensure_export
+    from cvampose.inference.export import OnnxPoseSession, ensure_export
 
     run = copy(tiny, "run", tmp_path)
     graph = ensure_export(run)
@@ -469,7 +469,7 @@ def test_a_graph_of_another_signature_is_refused(tiny, exported, tmp_path):
     onnx = pytest.importorskip("onnx")
     from onnx import TensorProto, helper
 
-    from cvampose.export import OnnxPoseSession
+    from cvampose.inference.export import OnnxPoseSession
 
     meta = json.loads(exported.with_suffix(".json").read_text())
     s = meta["input_size"]

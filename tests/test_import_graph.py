@@ -88,10 +88,10 @@ def circles(graph: dict[str, dict[str, int]]) -> list[list[str]]:
 
 def test_the_walk_sees_the_package():
     graph = import_graph()
-    assert "cvampose.predict" in graph and "cvampose.eval.bop19" in graph
-    assert "cvampose.run" in graph["cvampose.predict"]  # from cvampose.run import ...
+    assert "cvampose.inference.predict" in graph and "cvampose.eval.bop19" in graph
+    assert "cvampose.run.folder" in graph["cvampose.inference.predict"]  # from cvampose.run.folder import ...
     assert "cvampose.eval.context" in graph["cvampose.eval.paper"]
-    assert "cvampose.predict" in graph["cvampose"]  # a function-local import counts too
+    assert "cvampose.inference.predict" in graph["cvampose"]  # a function-local import counts too
 
 
 def test_circles_are_found():

@@ -72,7 +72,7 @@ def make_run(run, store_root):
     from cvampose.models.coding import HeadCoding
     from cvampose.models.cvae import build_cvae
     from cvampose.models.heads import HeadsConfig, PoseHeads
-    from cvampose.train.checkpoint import heads_config_dict, save_module, save_tensors
+    from cvampose.run.checkpoint import heads_config_dict, save_module, save_tensors
 
     torch.manual_seed(0)
     cvae = build_cvae("smoke", len(RUN_OBJECTS))

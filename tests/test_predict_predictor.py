@@ -7,10 +7,10 @@ import pytest
 import torch
 
 from cvampose.errors import CvamInputError
+from cvampose.inference.predict import Predictor, pinhole_translation
 from cvampose.models.coding import HeadCoding
 from cvampose.models.cvae import build_cvae
 from cvampose.models.heads import HeadsConfig, PoseHeads
-from cvampose.predict import Predictor, pinhole_translation
 
 K = np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1]])
 OBJECTS = [1, 5]
@@ -135,7 +135,7 @@ def test_encode_and_reconstruct_shapes():
 def test_an_image_with_many_detections_goes_through_the_networks_a_chunk_at_a_time(monkeypatch):
     """Memory bounded by the chunk (issue 22, class 7): the encoder never sees more than PREDICT_CHUNK crops
     at once, and the poses are the ones a single batch gives, in input order, skipped boxes included."""
-    import cvampose.predict as predict_module
+    import cvampose.inference.predict as predict_module
 
     torch.manual_seed(0)
     heads = PoseHeads(HeadsConfig(latent_dim=8, num_labels=2, rotation_hidden=(16,), translation_hidden=(8,)))

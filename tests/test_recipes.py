@@ -144,7 +144,7 @@ def _stage_settings(stage) -> dict:
 
 @pytest.mark.parametrize("quick", [False, True])
 def test_the_cpu_recipe_is_what_the_demo_ran(quick):
-    from cvampose.demo import DemoSettings, demo_stages
+    from cvampose.demo.demo import DemoSettings, demo_stages
 
     stages = {s.name: s for s in demo_stages(Path("/D"), DemoSettings.quick() if quick else DemoSettings())}
     import torch

@@ -1,4 +1,4 @@
-"""The rotation decoder `rerank` (cvampose.rerank): the LUT's nearest training poses re-ranked by the grid head."""
+"""The rotation decoder `rerank` (cvampose.inference.rerank): the LUT's nearest training poses re-ranked by the grid head."""
 
 from __future__ import annotations
 
@@ -8,10 +8,10 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from cvampose.baselines.lut import LutBaseline, top_same_object
+from cvampose.inference.rerank import rerank_rotations
 from cvampose.models.coding import HeadCoding
 from cvampose.models.rotation_grid import rotmat_to_quaternion, super_fibonacci_quaternions
 from cvampose.models.view_ray import to_allocentric, to_camera
-from cvampose.rerank import rerank_rotations
 
 K = np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1.0]])
 QUATS = super_fibonacci_quaternions(512)

@@ -246,10 +246,10 @@ def test_val_score_is_one_at_the_gt_zero_far_off_and_symmetry_aware():
 @pytest.mark.parametrize("kind", ["regress", "grid", "hypotheses"])
 def test_predictor_gives_ranked_hypotheses_beside_the_one_pose(kind, tmp_path):
     from cvampose.errors import CvamInputError
-    from cvampose.hypotheses import hypotheses_path, read_hypotheses, write_hypotheses
+    from cvampose.inference.hypotheses import hypotheses_path, read_hypotheses, write_hypotheses
+    from cvampose.inference.predict import Predictor
     from cvampose.models.coding import HeadCoding
     from cvampose.models.cvae import build_cvae
-    from cvampose.predict import Predictor
 
     torch.manual_seed(0)
     heads = PoseHeads(HeadsConfig(latent_dim=8, num_labels=2, rotation_head=kind, rotation_cells=512,
@@ -337,12 +337,12 @@ def test_predict_writes_hypotheses_beside_the_csv_and_vis_draws_them(quick_demo,
 def test_train_heads_scores_both_rotation_decoders_on_val_and_predict_uses_the_chosen_one(quick_demo, tmp_path, capsys):
     """The quick demo's grid heads (recipe decoder auto) record the val score of the head's own rotation and of
     the re-ranked LUT candidates and keep the higher; heads trained with --rotation-decoder rerank predict the
-    re-ranked rotations (the same as cvampose.rerank on the same codes), which the ONNX backend refuses."""
+    re-ranked rotations (the same as cvampose.inference.rerank on the same codes), which the ONNX backend refuses."""
     from cvampose import cli
     from cvampose.bop.results import read_results_csv
     from cvampose.fileio import read_json
-    from cvampose.predict import Predictor
-    from cvampose.rerank import rerank_rotations
+    from cvampose.inference.predict import Predictor
+    from cvampose.inference.rerank import rerank_rotations
 
     demo, _ = quick_demo
     data, run = demo / "synlmo", demo / "run"

@@ -13,7 +13,7 @@ from safetensors.torch import load_file
 
 from cvampose import cli
 from cvampose.data.loader import CropDataset
-from cvampose.train.checkpoint import load_cvae
+from cvampose.run.checkpoint import load_cvae
 from test_train_store import make_store
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # conftest.py

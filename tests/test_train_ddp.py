@@ -26,7 +26,7 @@ def _worker(rank: int, world: int, port: int, store: str, out: str, dump: str) -
     os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
                       MASTER_PORT=str(port))
     torch.set_num_threads(1)
-    from cvampose.train.checkpoint import save_module
+    from cvampose.run.checkpoint import save_module
     from cvampose.train.config import CvaeTrainSettings
     from cvampose.train.cvae import train_cvae
 

@@ -15,7 +15,7 @@ from cvampose.data.store import empty_meta, write_split
 from cvampose.fileio import write_json
 from cvampose.models.rotation import rot6d_to_rotmat, rotation_angle_deg
 from cvampose.models.view_ray import to_allocentric
-from cvampose.train.checkpoint import load_heads, save_tensors
+from cvampose.run.checkpoint import load_heads, save_tensors
 from test_train_store import K_TOY
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # conftest.py

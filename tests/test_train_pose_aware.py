@@ -83,7 +83,7 @@ def test_weight_zero_is_the_plain_cvae_training_bit_for_bit(tmp_path):
 
 
 def test_pose_weight_trains_the_heads_moves_the_encoder_and_loads(tmp_path):
-    from cvampose.train.checkpoint import load_cvae
+    from cvampose.run.checkpoint import load_cvae
 
     store = _posed_store(tmp_path / "store")
     train_cvae(_settings(epochs=4), store, tmp_path / "plain", progress=False)
@@ -148,7 +148,7 @@ def test_grid_pose_rotation_trains_records_and_loads(tmp_path):
     the latents and the heads read the run as before; its encoder differs from the regression's."""
     import json
 
-    from cvampose.train.checkpoint import load_cvae
+    from cvampose.run.checkpoint import load_cvae
     from cvampose.train.config import HeadsTrainSettings
     from cvampose.train.heads import train_heads
 

@@ -10,7 +10,7 @@ __all__ = ["__version__", "Predictor"]
 def __getattr__(name: str):
     if name == "Predictor":
         # lazy, so that `import cvampose` (and `cvampose --help`) does not pay for torch
-        from cvampose.predict import Predictor
+        from cvampose.inference.predict import Predictor
 
         return Predictor
     raise AttributeError(name)

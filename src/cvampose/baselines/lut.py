@@ -29,7 +29,7 @@ from cvampose.data.store import load_meta
 from cvampose.devices import resolve_device
 from cvampose.errors import CvamInputError
 from cvampose.models.view_ray import to_allocentric, to_camera
-from cvampose.run import read_run
+from cvampose.run.folder import read_run
 from cvampose.train.latents import load_latents
 
 __all__ = ["LutBaseline", "nearest_same_object", "top_same_object", "lut_translation"]

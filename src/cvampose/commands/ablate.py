@@ -37,9 +37,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     # local: numpy and the demo's stages load when the command runs, not when the CLI builds its parser
-    from cvampose.ablate import ablation_table, run_ablation
     from cvampose.checks import check_output_dir, integer
-    from cvampose.pipeline import StageFailed
+    from cvampose.demo.ablate import ablation_table, run_ablation
+    from cvampose.demo.pipeline import StageFailed
 
     check_output_dir(args.demo_dir, "--demo-dir")
     integer(args.epochs, "--epochs", low=1, high=MAX_EPOCHS, allow_none=True)  # train cvae --epochs' range

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from cvampose.demo_sizes import SIZE_NAMES, size_named, sizes_table
+from cvampose.demo.sizes import SIZE_NAMES, size_named, sizes_table
 from cvampose.devices import add_device_argument, resolve_device
 from cvampose.errors import CvamInputError
 from cvampose.recipes import load_recipe
@@ -64,7 +64,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     # local: numpy and the demo's stages load when the command runs, not when the CLI builds its parser
     from cvampose.checks import check_output_dir, finite_number
-    from cvampose.demo import DEFAULT_MINUTES, main_demo
+    from cvampose.demo.demo import DEFAULT_MINUTES, main_demo
 
     check_output_dir(args.out, "--out", inputs=(args.models,))
     if args.threads is not None:

@@ -81,8 +81,8 @@ def run(args: argparse.Namespace) -> int:
     from cvampose.bop.detections import read_detections, require_detections
     from cvampose.checks import check_output_file, finite_number, run_inputs
     from cvampose.eval.paper import first_confident_detections
-    from cvampose.hypotheses import HYPOTHESES_SUFFIX, hypotheses_path, write_results
-    from cvampose.predict import Predictor
+    from cvampose.inference.hypotheses import HYPOTHESES_SUFFIX, hypotheses_path, write_results
+    from cvampose.inference.predict import Predictor
 
     resolve_device(args.device)  # refused before any work
     configure_threads(args.threads)

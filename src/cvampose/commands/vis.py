@@ -50,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
     from cvampose.bop.results import read_results_csv
     from cvampose.checks import check_output_dir, integer
     from cvampose.eval.vis import write_vis
-    from cvampose.hypotheses import read_hypotheses
+    from cvampose.inference.hypotheses import read_hypotheses
 
     configure_threads(args.threads, torch_threads=False)
     if args.image is not None and args.scene is None:

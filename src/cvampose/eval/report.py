@@ -34,7 +34,7 @@ from cvampose.eval.plots import plot_centre_error_boxes, plot_mspd_recall_boxes,
 from cvampose.eval.vis import ObjectCache, render_image
 from cvampose.fileio import read_json, write_json, write_text
 from cvampose.render.object_view import render_target_view
-from cvampose.run import store_path
+from cvampose.run.folder import store_path
 
 __all__ = ["build_report", "render_store_targets", "METHODS"]
 log = logging.getLogger(__name__)
@@ -390,8 +390,8 @@ def _box_plots(page: _Page, records: dict[str, list[dict]], out: Path, summary: 
 
 def _reconstructions(page: _Page, run: Path, cfg: dict, ds: Any, out: Path, n: int, summary: dict) -> None:
     # local: torch, which only this section of the report needs
-    from cvampose.predict import Predictor
-    from cvampose.train.checkpoint import load_cvae
+    from cvampose.inference.predict import Predictor
+    from cvampose.run.checkpoint import load_cvae
 
     store = cfg.get("store", "")
     store_root = store_path(run, store) if store else Path(store)

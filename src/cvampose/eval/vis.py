@@ -24,7 +24,7 @@ from cvampose.errors import CvamInputError
 from cvampose.eval.overlay import annotate_overlay, draw_pose_overlay
 from cvampose.eval.pose_error import mspd, mssd
 from cvampose.fileio import write_text
-from cvampose.hypotheses import estimate_key
+from cvampose.inference.hypotheses import estimate_key
 from cvampose.render import RenderModel
 
 __all__ = ["ObjectCache", "pose_errors", "pair_estimates", "select_images", "render_image", "write_vis"]
@@ -128,7 +128,7 @@ def _line(p: dict) -> str:
 def render_image(objects: ObjectCache, rgb: np.ndarray, ann: Any, estimates: Sequence[Any],
                  title: str = "", hypotheses: dict | None = None) -> tuple[np.ndarray, list[dict]]:
     """The annotated overlay (uint8, image at the top left, panel below) of one image and its pairs; with
-    ``hypotheses`` (:func:`cvampose.hypotheses.read_hypotheses`) each drawn estimate's other hypotheses too, and their
+    ``hypotheses`` (:func:`cvampose.inference.hypotheses.read_hypotheses`) each drawn estimate's other hypotheses too, and their
     probabilities on its panel line."""
     K = ann.camera.K
     pairs = pair_estimates(objects, ann, estimates)

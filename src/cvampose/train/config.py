@@ -24,7 +24,7 @@ CVAE_PRESETS = ("paper", "compact", "smoke")
 LR_SCHEDULES = ("plateau", "cosine")
 VAL_CRITERIA = ("recon", "elbo")
 ROTATION_HEADS = ("regress", "grid", "hypotheses")  # as cvampose.models.heads.ROTATION_HEADS (no torch here)
-ROTATION_DECODERS = ("head", "rerank", "auto")  # cvampose.rerank
+ROTATION_DECODERS = ("head", "rerank", "auto")  # cvampose.inference.rerank
 POSE_ROTATIONS = ("regress", "grid")  # the auxiliary rotation losses of cvampose.train.pose_aware
 # Upper bounds of the settings' ranges (cvampose.settings.setting): what is sensible, and what a run can hold.
 MAX_EPOCHS = 100_000  # the CVAE: the paper's cap is 1,000 (its stop rule ends training first)

@@ -31,7 +31,7 @@ from tqdm.auto import tqdm
 from cvampose.checks import check_finite_tensors
 from cvampose.errors import CvamInputError, TrainingDiverged
 from cvampose.fileio import write_json, write_text
-from cvampose.train.checkpoint import load_module_weights, load_tensors, save_module, save_tensors
+from cvampose.run.checkpoint import load_module_weights, load_tensors, save_module, save_tensors
 from cvampose.train.distributed import DistContext, all_reduce_sums, barrier, broadcast_buffers
 
 LossFn = Callable[[nn.Module, Any], dict[str, torch.Tensor]]

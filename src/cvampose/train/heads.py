@@ -17,7 +17,7 @@ The rotation target is R_m2c as published (``camera``) or allocentric (relative 
 the crop's box centre), which is what the crop's pixels determine (:mod:`cvampose.models.view_ray`).
 
 Writes ``RUN/<heads>/model.safetensors`` (``--heads NAME``, default ``heads``) (the three best heads), ``config.json`` (HeadsConfig +
-HeadCoding + settings + per-head results + the val score + the rotation decoder chosen on it, :mod:`cvampose.rerank`), ``metrics.csv`` (one row per head and epoch, column ``head``)
+HeadCoding + settings + per-head results + the val score + the rotation decoder chosen on it, :mod:`cvampose.inference.rerank`), ``metrics.csv`` (one row per head and epoch, column ``head``)
 and per-head folders ``rotation/``, ``centre/``, ``distance/`` with their own checkpoints.
 """
 
@@ -40,15 +40,15 @@ from cvampose.devices import resolve_device
 from cvampose.errors import CvamInputError
 from cvampose.eval.val_score import load_geometry, pose_ar
 from cvampose.fileio import holds_run_lock, read_json, write_json
+from cvampose.inference.rerank import RERANK_CANDIDATES, RERANK_SIMILARITY_WEIGHT, rerank_rotations
 from cvampose.models.coding import HeadCoding
 from cvampose.models.heads import HeadsConfig, PoseHeads, heads_poses
 from cvampose.models.losses import symmetric_rotation_deg, symmetric_rotation_l1
 from cvampose.models.rotation import rot6d_to_rotmat
 from cvampose.models.rotation_grid import soft_label_cross_entropy, sparse_soft_labels
-from cvampose.rerank import RERANK_CANDIDATES, RERANK_SIMILARITY_WEIGHT, rerank_rotations
-from cvampose.run import RunConfig, read_run
+from cvampose.run.checkpoint import file_sha1, save_module
+from cvampose.run.folder import RunConfig, read_run
 from cvampose.settings import settings_dict
-from cvampose.train.checkpoint import file_sha1, save_module
 from cvampose.train.common import gt_pose_rows, rotation_symmetries
 from cvampose.train.config import HeadsTrainSettings
 from cvampose.train.fit import FitConfig, fit, seed_everything, write_metrics_csv
@@ -378,7 +378,7 @@ def score_on_val(run: Path, store_root: Path, objects: list[int], heads, coding,
     """AR_MSSD and AR_MSPD (BOP thresholds, :mod:`cvampose.eval.val_score`) on the val crops of CVAM-Pose's
     heads and of the LUT baseline over the same run's training codes, each crop with its own box and K.
 
-    A grid head with ``rotation_decoder`` rerank or auto is also scored with the :mod:`cvampose.rerank`
+    A grid head with ``rotation_decoder`` rerank or auto is also scored with the :mod:`cvampose.inference.rerank`
     rotations (``decoders``: both scores); ``rotation_decoder`` in the result is the one CVAM-Pose uses (auto:
     the higher AR_MSSD_MSPD, the head's own pose on a tie) and ``cvam`` is its score. Empty (with a note) where
     the store's source dataset or its ``models_eval/`` cannot be read."""

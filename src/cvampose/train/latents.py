@@ -18,8 +18,8 @@ from cvampose.data.loader import CropDataset
 from cvampose.data.store import CropStore, is_complete, manifest_fingerprints
 from cvampose.errors import CvamInputError
 from cvampose.fileio import read_json
-from cvampose.run import store_path
-from cvampose.train.checkpoint import check_made_from, file_sha1, load_tensors, save_tensors
+from cvampose.run.checkpoint import check_made_from, file_sha1, load_tensors, save_tensors
+from cvampose.run.folder import store_path
 
 SPLITS = ("train", "val", "test")
 

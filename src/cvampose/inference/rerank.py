@@ -59,7 +59,7 @@ def rerank_rotations(grid_logits: torch.Tensor, grid_quats: torch.Tensor, lut: L
 
 
 def recorded_rotation_decoder(run_dir: str | Path, heads: str) -> str:
-    """The rotation decoder ``train heads`` chose for ``RUN/<heads>/`` (:mod:`cvampose.rerank`): ``head`` or
+    """The rotation decoder ``train heads`` chose for ``RUN/<heads>/`` (:mod:`cvampose.inference.rerank`): ``head`` or
     ``rerank`` (``head`` where the config predates the choice or is missing: loading the heads says so)."""
     cfg_path = Path(run_dir) / heads / "config.json"
     if not cfg_path.is_file():

@@ -3,7 +3,7 @@
 ``NAME_hypotheses.json`` beside the one-pose BOP CSV ``NAME.csv`` (which stays the default output):
 ``{"format": HYPOTHESES_FORMAT, "estimates": [{scene_id, im_id, obj_id, score, hypotheses: [{R (9 numbers,
 row-major), t (3 numbers, mm), probability}]}]}``, one entry per CSV row in the CSV's order, most likely
-hypothesis first (the first K of the rotation head's ranking: :meth:`cvampose.predict.Predictor.predict`),
+hypothesis first (the first K of the rotation head's ranking: :meth:`cvampose.inference.predict.Predictor.predict`),
 every hypothesis at the row's own t. For symmetric and ambiguous objects and for a refiner downstream.
 
 The CSV and this file are one output: ``predict`` writes both or neither, removes the file of an earlier

@@ -6,7 +6,7 @@ distance T_z mm, then ``T_x = (c_x − p_x) T_z / f_x``, ``T_y = (c_y − p_y) T
 The detections of one image go through the networks in batches of up to :data:`PREDICT_CHUNK` under
 ``torch.inference_mode()``, so memory stays bounded however many boxes an image has.
 ``method="lut"`` replaces the heads by the AAE-style lookup table of :mod:`cvampose.baselines.lut`.
-``backend="onnx"`` runs encoder + heads as the ONNX graph of :mod:`cvampose.export` under ONNX Runtime
+``backend="onnx"`` runs encoder + heads as the ONNX graph of :mod:`cvampose.inference.export` under ONNX Runtime
 (CPU) instead of PyTorch, with the same cropping and decoding.
 """
 
@@ -29,11 +29,11 @@ from cvampose.checks import check_intrinsics, finite_number, heads_name, integer
 from cvampose.data.crop import CropError, crop_and_resize
 from cvampose.devices import resolve_device
 from cvampose.errors import CvamInputError
-from cvampose.export import OnnxPoseSession, ensure_export
+from cvampose.inference.export import OnnxPoseSession, ensure_export
+from cvampose.inference.rerank import recorded_rotation_decoder, rerank_rotations
 from cvampose.models.heads import heads_poses
-from cvampose.rerank import recorded_rotation_decoder, rerank_rotations
-from cvampose.run import read_run, run_config_value
-from cvampose.train.checkpoint import load_cvae, load_trained_heads
+from cvampose.run.checkpoint import load_cvae, load_trained_heads
+from cvampose.run.folder import read_run, run_config_value
 
 # Detections of one image that go through the networks together: an image with 100,000 boxes is cropped and
 # encoded a chunk at a time (~3 MB of 64 px crops), not all at once. Real images have far fewer.
@@ -93,13 +93,13 @@ class Predictor:
             raise ValueError(f"the ONNX graph {onnx_session.path} is for objects {onnx_session.objects} at "
                              f"{onnx_session.meta['input_size']} px, not {self.objects} at {self.crop_size} px")
         self.onnx = onnx_session
-        """An :class:`cvampose.export.OnnxPoseSession` that ``predict`` uses instead of torch, or None."""
+        """An :class:`cvampose.inference.export.OnnxPoseSession` that ``predict`` uses instead of torch, or None."""
         self.backend = "torch" if onnx_session is None else "onnx"
         if rerank_lut is not None and (onnx_session is not None or method != "cvam"):
             raise ValueError("rerank_lut re-ranks the torch heads' grid rotations: method 'cvam', torch backend")
         self.rerank_lut = rerank_lut
         """A :class:`cvampose.baselines.lut.LutBaseline` whose candidates the grid head re-ranks
-        (:mod:`cvampose.rerank`, the heads' ``rotation_decoder: rerank``), or None: the head's own rotation."""
+        (:mod:`cvampose.inference.rerank`, the heads' ``rotation_decoder: rerank``), or None: the head's own rotation."""
         # heads / lut may be None for an encoder-only Predictor (encode_crops, reconstruct); predict() checks.
 
     # ------------------------------------------------------------------ construction
@@ -119,7 +119,7 @@ class Predictor:
         (:func:`cvampose.devices.resolve_device`: another value, or CUDA that is not there, is a
         CvamInputError).
 
-        ``backend="onnx"`` (CPU, ``method="cvam"`` only) runs :func:`cvampose.export.ensure_export`'s graph:
+        ``backend="onnx"`` (CPU, ``method="cvam"`` only) runs :func:`cvampose.inference.export.ensure_export`'s graph:
         ``onnx_path`` if given (it must have been exported from this run's current weights), else
         ``RUN/export/<heads>.onnx``, exported there when missing or made from other weights.
         """

@@ -36,11 +36,11 @@ from cvampose.checks import check_output_file, heads_name, run_inputs
 from cvampose.devices import resolve_device
 from cvampose.errors import CvamInputError
 from cvampose.fileio import atomic_path, read_json, write_json
+from cvampose.inference.rerank import recorded_rotation_decoder
 from cvampose.models.coding import HeadCoding
 from cvampose.models.rotation import rot6d_to_rotmat
-from cvampose.rerank import recorded_rotation_decoder
-from cvampose.run import read_run
-from cvampose.train.checkpoint import coding_to_dict, load_cvae, load_trained_heads
+from cvampose.run.checkpoint import coding_to_dict, load_cvae, load_trained_heads
+from cvampose.run.folder import read_run
 from cvampose.version import __version__
 
 __all__ = ["PoseGraph", "export_onnx", "ensure_export", "parity_check", "OnnxPoseSession", "read_description", "sources_of",
@@ -139,7 +139,7 @@ class RunNetworks:
 
 def load_run_networks(run_dir: str | Path, heads: str = "heads",
                       device: str | torch.device | None = "cpu") -> RunNetworks:
-    """``RUN/config.json`` (checked as :meth:`cvampose.predict.Predictor.from_run` checks it), the best CVAE
+    """``RUN/config.json`` (checked as :meth:`cvampose.inference.predict.Predictor.from_run` checks it), the best CVAE
     and ``RUN/<heads>/`` on ``device`` (cpu, cuda, cuda:N), eval mode."""
     dev = resolve_device(device)
     objects, crop_size, border = read_run(run_dir).crop_values()

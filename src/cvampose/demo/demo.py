@@ -2,7 +2,7 @@
 the LUT baseline) → evaluate (BOP19) → report, on the embedded synthetic dataset, or on a synthetic dataset of
 the user's meshes (``--models``: checked first by :mod:`cvampose.bop.model_checks`).
 
-Each stage is a ``cvampose`` command (see :mod:`cvampose.pipeline`), so what the demo does is exactly what a
+Each stage is a ``cvampose`` command (see :mod:`cvampose.demo.pipeline`), so what the demo does is exactly what a
 user would type, and a rerun skips the stages already finished.
 """
 
@@ -15,12 +15,12 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
-from cvampose import demo_sizes
 from cvampose.bop.model_checks import ModelsCheck, check_models
-from cvampose.demo_sizes import QUICK, SIZE_NAMES, SIZES, size_named, size_of_train_images
+from cvampose.demo import sizes as demo_sizes
+from cvampose.demo.pipeline import Stage, StageFailed, StageRunner, read_state
+from cvampose.demo.sizes import QUICK, SIZE_NAMES, SIZES, size_named, size_of_train_images
 from cvampose.errors import CvamInputError
 from cvampose.fileio import read_json, write_json
-from cvampose.pipeline import Stage, StageFailed, StageRunner, read_state
 from cvampose.recipes import load_recipe
 
 DATASET_NAME = "synlmo"  # the folder name, hence the DATASET part of the BOP results file names
@@ -41,7 +41,7 @@ class DemoSettings:
 
     synth_preset: str = "demo"
     # Synthetic training images (None: the preset's 5,000). The default, 2,500, is the ladder's smallest size
-    # (1x, cvampose.demo_sizes): near 20 minutes on a 2-core Skylake Xeon without bf16.
+    # (1x, cvampose.demo.sizes): near 20 minutes on a 2-core Skylake Xeon without bf16.
     train_images: int | None = 2500
     recipe: str = "cpu"
     seed: int = 0
@@ -62,7 +62,7 @@ class DemoSettings:
 
     @classmethod
     def for_size(cls, name: str) -> "DemoSettings":
-        """The demo of a size of the ladder (``1x`` ... ``16x``, :mod:`cvampose.demo_sizes`) or ``quick``."""
+        """The demo of a size of the ladder (``1x`` ... ``16x``, :mod:`cvampose.demo.sizes`) or ``quick``."""
         return cls.quick() if name == QUICK else cls(train_images=size_named(name).train_images)
 
     def size_name(self) -> str | None:
@@ -267,7 +267,7 @@ def format_calibration(cal: Mapping[str, Any]) -> str:
 def format_ladder(ladder_minutes: Mapping[str, float], recipe: str = "cpu", chosen: str | None = None,
                   crop_share: float = 1.0) -> str:
     """One line per size: name, training images, CVAE crop-steps (``crop_share`` of the procedural objects'
-    crops per image, :func:`cvampose.demo_sizes.crop_share`), predicted minutes."""
+    crops per image, :func:`cvampose.demo.sizes.crop_share`), predicted minutes."""
     epochs = load_recipe(recipe).resolved("train_cvae").resolved_epochs()
     lines = []
     for s in SIZES:
@@ -284,9 +284,9 @@ def plan_size(out: str | Path, size: str | None = None, minutes: float = DEFAULT
     """The size the demo in ``out`` runs, recorded in ``OUT/demo_size.json`` before any stage: the recorded
     one where the folder has one (a different ``size`` or ``quick`` is a CvamInputError), else ``quick``,
     else ``size``, else the largest size predicted to fit ``minutes`` with headroom
-    (:func:`cvampose.demo_sizes.choose_size`; the smallest if none does).
+    (:func:`cvampose.demo.sizes.choose_size`; the smallest if none does).
     ``calibrate`` (default: only when choosing by ``minutes``) measures the machine first
-    (:func:`cvampose.demo_sizes.calibrate`), unless a ``calibration`` is given; with one, the predicted
+    (:func:`cvampose.demo.sizes.calibrate`), unless a ``calibration`` is given; with one, the predicted
     minutes of every size are printed (``say``) and recorded. ``models``: the user's meshes (``n_objects`` of
     them), which the calibration renders and the record names (a folder of other objects is a CvamInputError).
     Returns the record."""

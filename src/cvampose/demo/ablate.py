@@ -1,7 +1,7 @@
 """The paper's ablations on the demo data: label embedding, KL weight alpha, latent size n.
 
 Each variant is a run (CVAE + heads) + prediction + BOP19 evaluation, made of ``cvampose`` commands (see
-:mod:`cvampose.pipeline`) so it resumes after a kill; the result is one column of a table in the paper's
+:mod:`cvampose.demo.pipeline`) so it resumes after a kill; the result is one column of a table in the paper's
 format (rows AR_VSD, AR_MSSD, AR_MSPD, AR). The demo's dataset and crop store are reused, and so is the
 demo's run for the variant that equals it (layerwise, alpha 0.1, n 256) when the epochs agree. Stage
 records live in the demo's ``stages.json``, so whatever the demo finished is not redone.
@@ -12,10 +12,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from cvampose.demo import METRIC_KEYS, DemoSettings, demo_stages, read_size_record
-from cvampose.demo_sizes import QUICK
+from cvampose.demo.demo import METRIC_KEYS, DemoSettings, demo_stages, read_size_record
+from cvampose.demo.pipeline import Stage, StageRunner
+from cvampose.demo.sizes import QUICK
 from cvampose.fileio import read_json, write_json, write_text
-from cvampose.pipeline import Stage, StageRunner
 
 
 @dataclass(frozen=True)

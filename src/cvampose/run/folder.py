@@ -4,8 +4,8 @@
 the CVAE config, the training settings). :func:`read_run` reads it once; :class:`RunConfig` checks each value
 where it is used (a missing key or a bad value is a CvamInputError naming the file and the key) and resolves
 the crop store: a relative store path is relative to the run folder, for the heads, the LUT, the latents and
-the report alike. Used by :mod:`cvampose.predict`, :mod:`cvampose.baselines.lut`, :mod:`cvampose.export`,
-:mod:`cvampose.eval.report`, :mod:`cvampose.train.checkpoint` and the trainers. No torch here.
+the report alike. Used by :mod:`cvampose.inference.predict`, :mod:`cvampose.baselines.lut`, :mod:`cvampose.inference.export`,
+:mod:`cvampose.eval.report`, :mod:`cvampose.run.checkpoint` and the trainers. No torch here.
 """
 
 from __future__ import annotations
