@@ -61,8 +61,8 @@ result = {
 }
 if device == "cuda":  # network time of one image of 8 detections, fp32 and bf16 autocast
     import time, torch
-    from cvampose.run.checkpoint import load_cvae
-    cvae = load_cvae(out / "run", device="cuda").eval()
+    from cvampose.run.folder import Run
+    cvae = Run(out / "run").load_cvae(device="cuda").eval()
     S, L = cvae.config.input_size, cvae.config.num_labels
     x = torch.rand(8, 3, S, S, device="cuda")
     y = torch.nn.functional.one_hot(torch.arange(8, device="cuda") % L, L).float()

@@ -62,9 +62,9 @@ def head_rotation_errors(run: Path, mu_val: np.ndarray, lab_val: np.ndarray, R_v
     import torch
 
     from cvampose.models.rotation import rot6d_to_rotmat
-    from cvampose.run.checkpoint import load_heads
+    from cvampose.run.folder import Run
 
-    heads, _ = load_heads(run, device="cpu")
+    heads, _ = Run(run).load_heads(device="cpu")
     y = torch.nn.functional.one_hot(torch.as_tensor(lab_val).long(), heads.config.num_labels).float()
     with torch.no_grad():
         R = rot6d_to_rotmat(heads.rotation(torch.as_tensor(mu_val).float(), y)).double().numpy()

@@ -62,12 +62,12 @@ def _crops(n, size, seed=0):
 
 def test_graph_and_description(exported):
     from cvampose.inference.export import sources_of
-    from cvampose.run.checkpoint import load_heads
+    from cvampose.run.folder import Run
 
     tmp, run, out = exported
     onnx.checker.check_model(onnx.load(str(out)))
     meta = json.loads(out.with_suffix(".json").read_text())
-    _, coding = load_heads(run)
+    _, coding = Run(run).load_heads()
     assert meta["objects"] == OBJECTS and meta["input_size"] == 16 and meta["rotation_frame"] == "allocentric"
     assert meta["coding"] == coding.to_dict() and meta["crop"]["border"] == "pad"
     assert meta["normalisation"]["scale"] == pytest.approx(1 / 255) and meta["sources"] == sources_of(run)
@@ -109,7 +109,8 @@ def test_onnx_runtime_matches_pytorch_on_the_same_crops(exported, n):
 def test_predictor_onnx_backend_exports_once_and_follows_the_weights(tmp_path):
     from cvampose.errors import CvamInputError
     from cvampose.inference.predict import Predictor
-    from cvampose.run.checkpoint import load_heads, save_module
+    from cvampose.run.checkpoint import save_module
+    from cvampose.run.folder import Run
 
     run = make_run(tmp_path / "run", rotation="camera")
     rgb = np.random.default_rng(3).integers(0, 256, (480, 640, 3), dtype=np.uint8)
@@ -127,7 +128,7 @@ def test_predictor_onnx_backend_exports_once_and_follows_the_weights(tmp_path):
     old = tmp_path / "old.onnx"
     old.write_bytes(path.read_bytes())
     old.with_suffix(".json").write_bytes(path.with_suffix(".json").read_bytes())
-    heads, _ = load_heads(run)
+    heads, _ = Run(run).load_heads()
     with torch.no_grad():
         heads.distance.out.bias += 1.0
     save_module(run / "heads" / "model.safetensors", heads)

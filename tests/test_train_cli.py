@@ -13,7 +13,7 @@ from safetensors.torch import load_file
 
 from cvampose import cli
 from cvampose.data.loader import CropDataset
-from cvampose.run.checkpoint import load_cvae
+from cvampose.run.folder import Run
 from test_train_store import make_store
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # conftest.py
@@ -37,7 +37,7 @@ def test_config_file_and_explicit_flags(tmp_path, capsys):
     assert saved["recipe"] == {"name": DEFAULT_RECIPE, "version": load_recipe(DEFAULT_RECIPE).version}
 
     # latents of every split: (N, n) mu/logvar in store order, equal to the saved model's encoder in eval mode
-    model = load_cvae(run, device="cpu")
+    model = Run(run).load_cvae(device="cpu")
     for split, n in (("train", 24), ("val", 8), ("test", 5)):
         lat = load_file(str(run / "latents" / f"{split}.safetensors"))
         assert lat["mu"].shape == (n, 4) and lat["logvar"].shape == (n, 4)

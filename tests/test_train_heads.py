@@ -15,7 +15,8 @@ from cvampose.data.store import empty_meta, write_split
 from cvampose.fileio import write_json
 from cvampose.models.rotation import rot6d_to_rotmat, rotation_angle_deg
 from cvampose.models.view_ray import to_allocentric
-from cvampose.run.checkpoint import load_heads, save_tensors
+from cvampose.run.checkpoint import save_tensors
+from cvampose.run.folder import Run
 from test_train_store import K_TOY
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # conftest.py
@@ -70,7 +71,7 @@ def test_heads_learn_rotation_and_save_loadable_heads(tmp_path):
     cfg = json.loads((run / "heads" / "config.json").read_text())
     assert cfg["heads"]["use_labels"] is True and cfg["coding"]["mode"] == "normalized"
     assert cfg["coding"]["distance_mean"] is not None  # fitted statistics are saved
-    heads, coding = load_heads(run, device="cpu")
+    heads, coding = Run(run).load_heads(device="cpu")
     assert coding.is_fitted and heads.config.latent_dim == LATENT
 
     # the loaded heads reproduce the validation rotation error recorded for the best epoch
@@ -91,7 +92,7 @@ def test_no_labels_variant_in_its_own_folder(tmp_path):
     rc = cli.main(["train", "heads", str(run), "--recipe", "cpu", "--no-labels", "--epochs", "3", "--heads",
                    "heads-nolabels", "--coding", "paper", "--quiet"])
     assert rc == 0
-    heads, coding = load_heads(run, device="cpu", name="heads-nolabels")
+    heads, coding = Run(run).load_heads("heads-nolabels", device="cpu")
     assert heads.config.use_labels is False and coding.mode == "paper"
     assert not (run / "heads").exists()
     assert cli.main(["train", "heads", str(run), "--recipe", "cpu", "--heads", "../x", "--quiet"]) == 2
@@ -211,7 +212,7 @@ def test_published_heads_full_batch_and_bad_widths(tmp_path, capsys):
     cfg = json.loads((run / "heads" / "config.json").read_text())
     assert cfg["heads"]["rotation_hidden"] == [128, 64, 32, 16]
     assert cfg["heads"]["translation_hidden"] == [128, 64, 32, 16, 8, 4]
-    heads, _ = load_heads(run, device="cpu")
+    heads, _ = Run(run).load_heads(device="cpu")
     assert heads.rotation.layers[0].out_features == 128 and len(heads.distance.layers) == 6
     capsys.readouterr()
     assert cli.main(["train", "heads", str(run), "--recipe", "cpu", "--rotation-hidden", "512,x", "--quiet"]) == 2

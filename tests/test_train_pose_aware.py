@@ -83,7 +83,7 @@ def test_weight_zero_is_the_plain_cvae_training_bit_for_bit(tmp_path):
 
 
 def test_pose_weight_trains_the_heads_moves_the_encoder_and_loads(tmp_path):
-    from cvampose.run.checkpoint import load_cvae
+    from cvampose.run.folder import Run
 
     store = _posed_store(tmp_path / "store")
     train_cvae(_settings(epochs=4), store, tmp_path / "plain", progress=False)
@@ -96,7 +96,7 @@ def test_pose_weight_trains_the_heads_moves_the_encoder_and_loads(tmp_path):
 
     weights = load_file(str(tmp_path / "posed" / "cvae" / "model.safetensors"))
     assert any(k.startswith("pose.") for k in weights) and any(k.startswith("cvae.") for k in weights)
-    plain, posed = load_cvae(tmp_path / "plain"), load_cvae(tmp_path / "posed")
+    plain, posed = Run(tmp_path / "plain").load_cvae(), Run(tmp_path / "posed").load_cvae()
     # Same seed, same CVAE init and batches: only the pose gradient through mu can make the encoders differ.
     a = dict(plain.named_parameters())
     b = dict(posed.named_parameters())
@@ -148,7 +148,7 @@ def test_grid_pose_rotation_trains_records_and_loads(tmp_path):
     the latents and the heads read the run as before; its encoder differs from the regression's."""
     import json
 
-    from cvampose.run.checkpoint import load_cvae
+    from cvampose.run.folder import Run
     from cvampose.train.config import HeadsTrainSettings
     from cvampose.train.heads import train_heads
 
@@ -161,8 +161,8 @@ def test_grid_pose_rotation_trains_records_and_loads(tmp_path):
     assert "val_deg" in rows[0]
     record = json.loads((tmp_path / "grid" / "config.json").read_text())["pose_heads"]
     assert record["heads"]["rotation_head"] == "grid" and record["weight"] == 100.0
-    a = dict(load_cvae(tmp_path / "l1").named_parameters())
-    b = dict(load_cvae(tmp_path / "grid").named_parameters())
+    a = dict(Run(tmp_path / "l1").load_cvae().named_parameters())
+    b = dict(Run(tmp_path / "grid").load_cvae().named_parameters())
     assert any(not torch.equal(a[k], b[k]) for k in a if "encoder" in k)
     out = train_heads(HeadsTrainSettings(epochs=2), tmp_path / "grid", progress=False)
     assert set(out["heads"]) == {"rotation", "centre", "distance"}

@@ -6,10 +6,8 @@ prints one line and exits with code 2 before any work is done or anything is wri
 
 from __future__ import annotations
 
-import contextlib
 import math
 import os
-import re
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -179,36 +177,6 @@ def check_output_dir(path: PathLike, flag: str, inputs: Iterable[PathLike | None
     return path
 
 
-RUN_OUTPUT_FOLDERS = ("results", "eval", "report", "vis")
-"""Folders of a run that commands write their outputs into (never inputs of a later command)."""
-
-
-def run_inputs(run_dir: PathLike | None, with_export: bool = True) -> list[Path]:
-    """What a run folder holds as inputs of the commands that read it, for the output guard: its
-    ``config.json``, ``cvae/``, ``latents/``, every heads folder (a folder with a ``config.json`` or
-    ``model.safetensors``), ``export/`` (unless ``with_export`` is False: ``cvampose export`` writes there),
-    the crop store its ``config.json`` names and the dataset folders that store was cut from. Not the output
-    folders (``results/``, ``eval/``, ``report/``, ``vis/``). Unreadable parts are skipped (their reader
-    reports them)."""
-    if run_dir is None:
-        return []
-    run = Path(run_dir)
-    out = [run / "config.json", run / "cvae", run / "latents"]
-    if with_export:
-        out.append(run / "export")
-    with contextlib.suppress(OSError):
-        out += [d for d in run.iterdir() if d.is_dir() and d.name not in RUN_OUTPUT_FOLDERS + ("export",)
-                and ((d / "config.json").is_file() or (d / "model.safetensors").is_file())]
-
-    try:
-        store = read_json(run / "config.json").get("store")
-    except (CvamInputError, OSError):
-        store = None
-    if isinstance(store, str) and store:
-        out += store_inputs(store)
-    return out
-
-
 def store_inputs(store_dir: PathLike | None) -> list[Path]:
     """A crop store folder and the dataset folders its split manifests name (``source.dataset``)."""
     if store_dir is None:
@@ -307,13 +275,3 @@ def integer(value: Any, flag: str, *, low: int | None = None, high: int | None =
     if high is not None and value > high:
         raise CvamInputError(None, flag, f"must be <= {high}{' (' + why_high + ')' if why_high else ''}, got {value}")
     return int(value)
-
-
-def heads_name(value: Any, flag: str = "--heads") -> str:
-    """The name of a heads folder inside a run (``--heads NAME`` of the writer and of every reader): a plain
-    folder name, not one of the run's own folders; else a CvamInputError naming ``flag``."""
-    if not isinstance(value, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", value) \
-            or value in ("cvae", "latents", "export", "results", "eval", "report"):
-        raise CvamInputError(None, flag, "must be a plain folder name other than cvae, latents, export, results, "
-                             f"eval and report, got {value!r}")
-    return value

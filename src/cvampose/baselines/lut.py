@@ -29,8 +29,7 @@ from cvampose.data.store import load_meta
 from cvampose.devices import resolve_device
 from cvampose.errors import CvamInputError
 from cvampose.models.view_ray import to_allocentric, to_camera
-from cvampose.run.folder import read_run
-from cvampose.train.latents import load_latents
+from cvampose.run.folder import Run
 
 __all__ = ["LutBaseline", "nearest_same_object", "top_same_object", "lut_translation"]
 
@@ -137,16 +136,17 @@ class LutBaseline:
         self._obj_t = torch.as_tensor(np.asarray(self.obj_ids, np.int64), device=self.codes.device)
 
     @classmethod
-    def from_run(cls, run_dir: str | Path, device: str | torch.device | None = None) -> "LutBaseline":
-        """Codebook from ``RUN/latents/train.safetensors`` (mu, index) + the run's training store meta."""
-        run_dir = Path(run_dir)
-        lat_path = run_dir / "latents" / "train.safetensors"
+    def from_run(cls, run: Run | str | Path, device: str | torch.device | None = None) -> "LutBaseline":
+        """Codebook from ``RUN/latents/train.safetensors`` (mu, index) + the run's training store meta; ``run``:
+        a :class:`cvampose.run.folder.Run` or its folder."""
+        run = Run.at(run)
+        lat_path = run.latents_path("train")
         if not lat_path.is_file():
             raise CvamInputError(lat_path, None, "missing: the LUT baseline needs the run's training latents")
-        lat = load_latents(run_dir, "train")
+        lat = run.load_latents("train")
         mu = lat["mu"].float()
         index = lat["index"].long().numpy()
-        store = read_run(run_dir).store_root()
+        store = run.store_root()
         store_dir = store / "train" if (store / "train").is_dir() else store
         meta_path = store_dir / "meta.npz"
         if not meta_path.is_file():

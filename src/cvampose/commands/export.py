@@ -38,8 +38,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     # local: torch and numpy load when the command runs, not when the CLI builds its parser
-    from cvampose.checks import heads_name
     from cvampose.inference.export import export_onnx, parity_check
+    from cvampose.run.folder import heads_name
 
     heads_name(args.heads)
     device = resolve_device(args.device if args.device is not None else "cpu")

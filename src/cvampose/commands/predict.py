@@ -79,10 +79,11 @@ def run(args: argparse.Namespace) -> int:
     # local: torch and numpy load when the command runs, not when the CLI builds its parser
     from cvampose.bop.dataset import BopDataset
     from cvampose.bop.detections import read_detections, require_detections
-    from cvampose.checks import check_output_file, finite_number, run_inputs
+    from cvampose.checks import check_output_file, finite_number
     from cvampose.eval.paper import first_confident_detections
     from cvampose.inference.hypotheses import HYPOTHESES_SUFFIX, hypotheses_path, write_results
     from cvampose.inference.predict import Predictor
+    from cvampose.run.folder import Run
 
     resolve_device(args.device)  # refused before any work
     configure_threads(args.threads)
@@ -95,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
                              f"({out.name[:-len(HYPOTHESES_SUFFIX)]}.csv's): name the CSV, e.g. METHOD_DATASET-SPLIT.csv")
     # the CSV and its hypotheses file are one output: both written (--hypotheses), or the CSV and an earlier
     # CSV's hypotheses file removed
-    check_output_file(out, "--out", inputs=(args.dataset, args.detections, *onnx, *run_inputs(args.run)),
+    check_output_file(out, "--out", inputs=(args.dataset, args.detections, *onnx, *Run(args.run).inputs()),
                       companions=(hypotheses_path(out),))
     det_path = Path(args.detections)
     if not det_path.is_file():
@@ -113,7 +114,7 @@ def run(args: argparse.Namespace) -> int:
     if args.hypotheses and predictor.rerank_lut is not None:
         logging.getLogger("cvampose").warning(
             "%s re-ranks the LUT's poses (rotation_decoder: rerank): the CSV's R is the re-ranked pose, the "
-            "first hypothesis the grid head's own rotation", Path(args.run) / args.heads)
+            "first hypothesis the grid head's own rotation", Run(args.run).heads_dir(args.heads))
     n_known = sum(1 for d in detections if d.obj_id in predictor.label_of)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

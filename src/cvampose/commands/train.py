@@ -98,13 +98,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def _saved_run(args: argparse.Namespace) -> dict | None:
     """With ``--resume --out RUN`` and RUN/config.json there: the run's record (store, ``train``, ...)."""
-    if not (args.resume and args.out and (Path(args.out) / "config.json").is_file()):
+    if not (args.resume and args.out):
         return None
-    from cvampose.fileio import read_json  # local: numpy, not when the CLI builds its parser
+    from cvampose.run.folder import Run  # local: numpy, not when the CLI builds its parser
 
-    saved = read_json(Path(args.out) / "config.json")
+    run = Run(args.out)
+    if not run.config_path.is_file():
+        return None
+    saved = run.config.values
     if not isinstance(saved.get("train", {}), dict):
-        raise CvamInputError(Path(args.out) / "config.json", "train", "expected a JSON object")
+        raise CvamInputError(run.config_path, "train", "expected a JSON object")
     return saved
 
 
@@ -145,7 +148,7 @@ def run(args: argparse.Namespace) -> int:
 def _check_run_options(args: argparse.Namespace) -> None:
     """The run-time flags as the command would refuse them, checked before ``--print-config`` prints: the
     thread and loader-worker counts, the device, the heads name, and a ``--resume`` of no run."""
-    from cvampose.checks import heads_name  # local: numpy, not when the CLI builds its parser
+    from cvampose.run.folder import Run, heads_name  # local: numpy, not when the CLI builds its parser
 
     if args.threads is not None:
         check_count(args.threads, "--threads")
@@ -155,13 +158,15 @@ def _check_run_options(args: argparse.Namespace) -> None:
         return
     if args.loader_workers is not None:
         check_count(args.loader_workers, "--loader-workers", low=0)
-    if args.resume and args.out and not (Path(args.out) / "config.json").is_file():
+    if args.resume and args.out and not Run(args.out).config_path.is_file():
         raise CvamInputError(Path(args.out), "--resume", "holds no run to resume (no config.json): drop --resume "
                              "to start a run there")
 
 
 def _run_cvae(args: argparse.Namespace, settings) -> int:
-    from cvampose.checks import check_output_dir  # local: numpy, not when the CLI builds its parser
+    # local: numpy, not when the CLI builds its parser
+    from cvampose.checks import check_output_dir
+    from cvampose.run.folder import Run
 
     out = _required(args.out, "--out", "the run folder to write")
     saved = _saved_run(args)
@@ -169,7 +174,7 @@ def _run_cvae(args: argparse.Namespace, settings) -> int:
     settings.validate()
     recorded = (saved or {}).get("train", {})
     if saved is not None:
-        check_resume(saved, settings, store, Path(out) / "config.json")
+        check_resume(saved, settings, store, Run(out).config_path)
     loader_workers = args.loader_workers if args.loader_workers is not None else recorded.get("loader_workers", 0)
     if args.loader_workers is None and isinstance(loader_workers, int) and loader_workers > most_per_machine():
         # the run's own count, from a larger machine: the batches are the same with any count
@@ -196,12 +201,14 @@ def _run_cvae(args: argparse.Namespace, settings) -> int:
 
 
 def _run_heads(args: argparse.Namespace, settings) -> int:
-    from cvampose.checks import check_output_dir, heads_name  # local: numpy, not when the CLI builds its parser
+    # local: numpy, not when the CLI builds its parser
+    from cvampose.checks import check_output_dir
+    from cvampose.run.folder import Run, heads_name
 
     run_dir = _required(args.run, "RUN", "the run folder written by `cvampose train cvae`")
     settings.validate()
     name = heads_name(args.heads)
-    check_output_dir(Path(run_dir) / name, "--heads")
+    check_output_dir(Run(run_dir).heads_dir(name), "--heads")
     resolve_device(args.device)
     threads = configure_threads(args.threads)
     # local: torch loads when the command runs (not when the CLI builds its parser), after the checks

@@ -16,6 +16,7 @@ from cvampose.demo.demo import METRIC_KEYS, DemoSettings, demo_stages, read_size
 from cvampose.demo.pipeline import Stage, StageRunner
 from cvampose.demo.sizes import QUICK
 from cvampose.fileio import read_json, write_json, write_text
+from cvampose.run.folder import Run
 
 
 @dataclass(frozen=True)
@@ -64,6 +65,7 @@ def plan_ablation(name: str, demo_dir: Path, epochs: int | None, settings: DemoS
     dataset, store = demo_dir / settings.dataset_name(), demo_dir / "store"
     detections = dataset / "detections" / "synth-detector_test.json"
     root = demo_dir / "ablations" / name
+    outputs = Run(root)  # the ablation's folder keeps its results and evaluations as a run folder keeps its own
     torch_opts = ([] if settings.threads is None else ["--threads", str(settings.threads)]) + \
         ([] if settings.device is None else ["--device", settings.device])
     for variant in ABLATIONS[name]:
@@ -73,30 +75,29 @@ def plan_ablation(name: str, demo_dir: Path, epochs: int | None, settings: DemoS
             # exactly the demo's configuration: its own stages (skipped when the demo has run)
             plan.stages += [s for s in base_stages if s.name in ("train-cvae", "train-heads", "predict-cvam",
                                                                   "evaluate-cvam")]
-            plan.evals[variant.label] = demo_dir / "run" / "eval" / "cvam.json"
+            plan.evals[variant.label] = Run(demo_dir / "run").eval_path("cvam")
             continue
         if reuse_demo:
-            run = demo_dir / "run"  # the demo's CVAE, other heads
+            run = Run(demo_dir / "run")  # the demo's CVAE, other heads
             plan.stages += [s for s in base_stages if s.name == "train-cvae"]
         else:
             # variants with the same CVAE flags (e.g. "Ours" and "MLPs without labels") share one CVAE run
             cvae_slug = "cvae-" + ("-".join(f.strip("-") for f in variant.cvae_flags) or "default")
-            run = root / cvae_slug
+            run = Run(root / cvae_slug)
             plan.stages.append(Stage(f"{name}/{cvae_slug}/train-cvae",
-                                     ["train", "cvae", str(store), "--out", str(run), "--recipe",
+                                     ["train", "cvae", str(store), "--out", str(run.folder), "--recipe",
                                       settings.recipe, "--epochs", str(epochs), *variant.cvae_flags, *torch_opts],
-                                     (run / "cvae" / "model.safetensors", run / "latents" / "train.safetensors")))
-        heads_dir = run / variant.heads_name
+                                     (run.cvae_weights_path, run.latents_path("train"))))
         plan.stages.append(Stage(f"{name}/{slug}/train-heads",
-                                 ["train", "heads", str(run), "--recipe", settings.recipe,
-                                  *variant.heads_flags, *torch_opts], (heads_dir / "model.safetensors",)))
-        csv = root / "results" / f"{slug}_{settings.dataset_name()}-test.csv"
+                                 ["train", "heads", str(run.folder), "--recipe", settings.recipe,
+                                  *variant.heads_flags, *torch_opts], (run.heads_weights_path(variant.heads_name),)))
+        csv = outputs.results_path(f"{slug}_{settings.dataset_name()}-test.csv")
         plan.stages.append(Stage(f"{name}/{slug}/predict",
-                                 ["predict", str(run), str(dataset), "--split", "test",
+                                 ["predict", str(run.folder), str(dataset), "--split", "test",
                                   "--detections", str(detections), "--out", str(csv), "--heads", variant.heads_name,
                                   *torch_opts],
                                  (csv,)))
-        plan.evals[variant.label] = root / "eval" / f"{slug}.json"
+        plan.evals[variant.label] = outputs.eval_path(slug)
         plan.stages.append(Stage(f"{name}/{slug}/evaluate",
                                  ["evaluate", str(dataset), str(csv), "--split", "test", "--out",
                                   str(plan.evals[variant.label])], (plan.evals[variant.label],)))

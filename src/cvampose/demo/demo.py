@@ -22,6 +22,7 @@ from cvampose.demo.sizes import QUICK, SIZE_NAMES, SIZES, size_named, size_of_tr
 from cvampose.errors import CvamInputError
 from cvampose.fileio import read_json, write_json
 from cvampose.recipes import load_recipe
+from cvampose.run.folder import Run
 
 DATASET_NAME = "synlmo"  # the folder name, hence the DATASET part of the BOP results file names
 MODELS_DATASET_NAME = "objects"  # the same for a demo of the user's meshes (--models)
@@ -97,10 +98,10 @@ def demo_stages(out: Path, settings: DemoSettings) -> list[Stage]:
     name = settings.dataset_name()
     dataset = out / name
     store = out / "store"
-    run = out / "run"
+    run = Run(out / "run")
     detections = dataset / "detections" / "synth-detector_test.json"
-    csv = {m: run / "results" / f"{m}_{name}-test.csv" for m in ("cvam", "lut")}
-    evals = {m: run / "eval" / f"{m}.json" for m in ("cvam", "lut")}
+    csv = {m: run.results_path(f"{m}_{name}-test.csv") for m in ("cvam", "lut")}
+    evals = {m: run.eval_path(m) for m in ("cvam", "lut")}
     stages = [
         Stage("synth", ["synth", str(dataset), "--preset", settings.synth_preset, "--seed", str(settings.seed),
                         *([] if settings.train_images is None else ["--train-images", str(settings.train_images)]),
@@ -111,13 +112,13 @@ def demo_stages(out: Path, settings: DemoSettings) -> list[Stage]:
         Stage("preprocess-test", ["preprocess", str(dataset), "--split", "test", "--detections", str(detections),
                                   "--out", str(store), *recipe],
               (store / "test" / "manifest.json",)),
-        Stage("train-cvae", ["train", "cvae", str(store), "--out", str(run), *recipe, *torch_opts],
-              (run / "cvae" / "model.safetensors", run / "latents" / "train.safetensors")),
-        Stage("train-heads", ["train", "heads", str(run), *recipe, *torch_opts],
-              (run / "heads" / "model.safetensors",)),
+        Stage("train-cvae", ["train", "cvae", str(store), "--out", str(run.folder), *recipe, *torch_opts],
+              (run.cvae_weights_path, run.latents_path("train"))),
+        Stage("train-heads", ["train", "heads", str(run.folder), *recipe, *torch_opts],
+              (run.heads_weights_path("heads"),)),
     ]
     for method in ("cvam", "lut"):
-        stages.append(Stage(f"predict-{method}", ["predict", str(run), str(dataset),
+        stages.append(Stage(f"predict-{method}", ["predict", str(run.folder), str(dataset),
                                                   "--split", "test", "--detections", str(detections),
                                                   "--out", str(csv[method]), "--method", method, *torch_opts],
                             (csv[method],)))
@@ -125,8 +126,8 @@ def demo_stages(out: Path, settings: DemoSettings) -> list[Stage]:
         stages.append(Stage(f"evaluate-{method}", ["evaluate", str(dataset), str(csv[method]), "--split", "test",
                                                    "--out", str(evals[method])],
                             (evals[method],)))
-    stages.append(Stage("report", ["report", str(run), str(dataset)],
-                        (run / "report" / "report.md",)))
+    stages.append(Stage("report", ["report", str(run.folder), str(dataset)],
+                        (run.report_path,)))
     return stages
 
 
@@ -139,9 +140,9 @@ def run_demo(out: str | Path, settings: DemoSettings, sizing: Mapping[str, Any] 
     start = time.perf_counter()
     runner = StageRunner(out / "stages.json")
     stage_seconds = runner.run_all(demo_stages(out, settings))
-    run = out / "run"
+    run = Run(out / "run")
     summary = {
-        m: {k: read_json(run / "eval" / f"{m}.json")[k] for k in METRIC_KEYS} for m in ("cvam", "lut")
+        m: {k: read_json(run.eval_path(m))[k] for k in METRIC_KEYS} for m in ("cvam", "lut")
     }
     total = sum(stage_seconds.values())
     sizing = dict(sizing or {})
@@ -158,8 +159,8 @@ def run_demo(out: str | Path, settings: DemoSettings, sizing: Mapping[str, Any] 
         settings=asdict(settings),
         threads_used=_threads_used(run),
         dataset=str(out / settings.dataset_name()),
-        run=str(run),
-        report=str(run / "report" / "report.md"),
+        run=str(run.folder),
+        report=str(run.report_path),
     )
     if settings.models is not None:
         summary["models"] = _models_summary(out, settings.models)
@@ -170,22 +171,23 @@ def run_demo(out: str | Path, settings: DemoSettings, sizing: Mapping[str, Any] 
 def _models_summary(out: Path, models: str) -> dict[str, Any]:
     """The summary's part of a demo of the user's meshes: the meshes, the check's warnings, the val score
     (AR_MSSD / AR_MSPD of the heads and the LUT) and the objects whose val score the report calls low."""
+    run = Run(out / "run")
     checks = read_json(out / MODEL_CHECKS) if (out / MODEL_CHECKS).is_file() else {}
-    heads = read_json(out / "run" / "heads" / "config.json").get("val_score", {})
-    report = out / "run" / "report" / "summary.json"
+    heads = run.heads_config("heads").get("val_score", {})
+    report = run.report_summary_path
     low = read_json(report).get("val_low_objects", []) if report.is_file() else []
     return {"path": models, "checks": str(out / MODEL_CHECKS), "warnings": checks.get("warnings", []),
             "val_score": {m: {k: heads[m][k] for k in ("AR_MSSD", "AR_MSPD")} for m in ("cvam", "lut") if m in heads},
             "val_low_objects": low}
 
 
-def _threads_used(run: Path) -> dict[str, int | None]:
+def _threads_used(run: Run | Path) -> dict[str, int | None]:
     """The torch thread count each training stage ran with (recorded in its config; every available core
     when the demo does not pin it): what a rerun passes as ``--threads`` to reproduce the figures."""
-    found: dict[str, int | None] = {}
-    for stage, path in (("train-cvae", run / "config.json"), ("train-heads", run / "heads" / "config.json")):
-        found[stage] = read_json(path).get("train", {}).get("threads") if path.is_file() else None
-    return found
+    run = Run.at(run)
+    records = {"train-cvae": run.config.values if run.config_path.is_file() else None,
+               "train-heads": run.heads_config("heads") if run.heads_config_path("heads").is_file() else None}
+    return {stage: None if record is None else record.get("train", {}).get("threads") for stage, record in records.items()}
 
 
 def format_summary(summary: dict) -> str:

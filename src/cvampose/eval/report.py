@@ -34,7 +34,7 @@ from cvampose.eval.plots import plot_centre_error_boxes, plot_mspd_recall_boxes,
 from cvampose.eval.vis import ObjectCache, render_image
 from cvampose.fileio import read_json, write_json, write_text
 from cvampose.render.object_view import render_target_view
-from cvampose.run.folder import store_path
+from cvampose.run.folder import Run
 
 __all__ = ["build_report", "render_store_targets", "METHODS"]
 log = logging.getLogger(__name__)
@@ -109,8 +109,8 @@ def _ar_table(evals: dict[str, dict]) -> list[str]:
     return rows
 
 
-def _find_csv(run: Path, method: str, dataset_name: str | None) -> Path | None:
-    res = run / "results"
+def _find_csv(run: Run, method: str, dataset_name: str | None) -> Path | None:
+    res = run.results_dir
     if not res.is_dir():
         return None
     cands = sorted(res.glob(f"{method}_*.csv"))
@@ -120,13 +120,13 @@ def _find_csv(run: Path, method: str, dataset_name: str | None) -> Path | None:
     return cands[0] if cands else None
 
 
-def _dataset_root(run: Path, cfg: dict | None, dataset: str | Path | None) -> Path | None:
+def _dataset_root(run: Run, cfg: dict | None, dataset: str | Path | None) -> Path | None:
     if dataset is not None:
         return Path(dataset)
     store = (cfg or {}).get("store")
     for split in ("test", "train"):
         if store:
-            man, _ = _read_json(store_path(run, store) / split / "manifest.json")
+            man, _ = _read_json(run.resolve_store(store) / split / "manifest.json")
             src = ((man or {}).get("source") or {}).get("dataset")
             if src and Path(src).is_dir():
                 return Path(src)
@@ -144,10 +144,10 @@ def build_report(
     progress: bool = True,
 ) -> Path:
     """Write ``OUT/report.md`` (default OUT = ``RUN/report``), its PNGs and ``OUT/summary.json``; returns the page."""
-    run = Path(run_dir)
-    if not run.is_dir():
-        raise CvamInputError(run, None, "run folder not found")
-    out = Path(out_dir) if out_dir is not None else run / "report"
+    run = Run.at(run_dir)
+    if not run.folder.is_dir():
+        raise CvamInputError(run.folder, None, "run folder not found")
+    out = Path(out_dir) if out_dir is not None else run.report_dir
     if dataset is not None and not Path(dataset).is_dir():
         raise CvamInputError(dataset, "DATASET", "no such dataset folder")
 
@@ -155,13 +155,13 @@ def build_report(
     out.mkdir(parents=True, exist_ok=True)
     (out / "report.md").unlink(missing_ok=True)  # an older page must not pass for this one if we stop early
     page = _Page()
-    summary: dict[str, Any] = {"run": str(run.resolve()), "figures": []}
-    page.add(f"# CVAM-Pose report: `{run.resolve()}`", "")
+    summary: dict[str, Any] = {"run": str(run.folder.resolve()), "figures": []}
+    page.add(f"# CVAM-Pose report: `{run.folder.resolve()}`", "")
 
-    cfg, err = _read_json(run / "config.json")
+    cfg, err = run.config_or_problem()
     if cfg is None:
         page.add("## Run")
-        page.miss(f"`{run / 'config.json'}` ({err})")
+        page.miss(f"`{run.config_path}` ({err})")
     ds_root = _dataset_root(run, cfg, dataset)
     ds = None
     if ds_root is not None:
@@ -196,13 +196,13 @@ def build_report(
     return md
 
 
-def _val_section(page: _Page, run: Path, summary: dict, heads: str = "heads") -> None:
+def _val_section(page: _Page, run: Run, summary: dict, heads: str = "heads") -> None:
     """The heads' validation score of the test's kind (AR_MSSD, AR_MSPD on the val crops, heads vs LUT,
     written by ``train heads``) beside the mean errors the heads were selected on."""
-    cfg, err = _read_json(run / heads / "config.json")
+    cfg, err = run.heads_config_or_problem(heads)
     page.add("## Validation (val crops, before any test figure)", "")
     if cfg is None:
-        page.miss(f"heads config `{run / heads / 'config.json'}` ({err})")
+        page.miss(f"heads config `{run.heads_config_path(heads)}` ({err})")
         return
     score, results = cfg.get("val_score", {}), cfg.get("results", {})
     kind = cfg.get("heads", {}).get("rotation_head", "regress")
@@ -280,17 +280,17 @@ def _val_objects(page: _Page, score: dict, ds: Any, summary: dict) -> None:
              "or texture help; a LUT as low points to the views themselves rather than the heads.", "")
 
 
-def _accuracy_section(page: _Page, run: Path, summary: dict) -> dict[str, dict]:
+def _accuracy_section(page: _Page, run: Run, summary: dict) -> dict[str, dict]:
     """The AR table and the protocol notes; returns the readable evaluations per method."""
     evals: dict[str, dict] = {}
     page.add("## Accuracy (BOP19 average recall)", "")
     for m in METHODS:
-        ev, err = _read_json(run / "eval" / f"{m}.json")
+        ev, err = _read_json(run.eval_path(m))
         if ev is None:
-            page.miss(f"{METHODS[m]} evaluation `{run / 'eval' / f'{m}.json'}` ({err}; run `cvampose evaluate "
-                      f"DATASET RESULTS.csv --out {run / 'eval' / f'{m}.json'}`)")
+            page.miss(f"{METHODS[m]} evaluation `{run.eval_path(m)}` ({err}; run `cvampose evaluate "
+                      f"DATASET RESULTS.csv --out {run.eval_path(m)}`)")
         elif not all(k in ev for k in METRICS):
-            page.miss(f"{METHODS[m]} evaluation `{run / 'eval' / f'{m}.json'}` (lacks {', '.join(METRICS)})")
+            page.miss(f"{METHODS[m]} evaluation `{run.eval_path(m)}` (lacks {', '.join(METRICS)})")
         else:
             evals[m] = ev
     if not evals:
@@ -313,7 +313,7 @@ def _accuracy_section(page: _Page, run: Path, summary: dict) -> dict[str, dict]:
     return evals
 
 
-def _read_records(page: _Page, run: Path, ds_root, ds, evals: dict, summary: dict,
+def _read_records(page: _Page, run: Run, ds_root, ds, evals: dict, summary: dict,
                   progress: bool) -> tuple[dict[str, list[dict]], dict[str, list]]:
     """(per-target records, estimates) per method, from the results CSVs and the evaluations (or the dataset)."""
     records: dict[str, list[dict]] = {}
@@ -388,14 +388,13 @@ def _box_plots(page: _Page, records: dict[str, list[dict]], out: Path, summary: 
              "![centre error vs visibility](centre_error_vs_visibility.png)", "")
 
 
-def _reconstructions(page: _Page, run: Path, cfg: dict, ds: Any, out: Path, n: int, summary: dict) -> None:
+def _reconstructions(page: _Page, run: Run, cfg: dict, ds: Any, out: Path, n: int, summary: dict) -> None:
     # local: torch, which only this section of the report needs
     from cvampose.inference.predict import Predictor
-    from cvampose.run.checkpoint import load_cvae
 
     store = cfg.get("store", "")
-    store_root = store_path(run, store) if store else Path(store)
-    pred = Predictor(load_cvae(run, device="cpu"), None, None, cfg["objects"], cfg["crop_size"],
+    store_root = run.resolve_store(store) if store else Path(store)
+    pred = Predictor(run.load_cvae(device="cpu"), None, None, cfg["objects"], cfg["crop_size"],
                      cfg.get("border", "pad"), device="cpu")
     made = _val_grid(page, pred, store_root / "val", out, n, summary)
     if ds is not None:

@@ -32,15 +32,14 @@ import numpy as np
 import torch
 
 from cvampose import interrupts
-from cvampose.checks import check_output_file, heads_name, run_inputs
+from cvampose.checks import check_output_file
 from cvampose.devices import resolve_device
 from cvampose.errors import CvamInputError
 from cvampose.fileio import atomic_path, read_json, write_json
-from cvampose.inference.rerank import recorded_rotation_decoder
 from cvampose.models.coding import HeadCoding
 from cvampose.models.rotation import rot6d_to_rotmat
-from cvampose.run.checkpoint import coding_to_dict, load_cvae, load_trained_heads
-from cvampose.run.folder import read_run
+from cvampose.run.checkpoint import coding_to_dict
+from cvampose.run.folder import Run, heads_name
 from cvampose.version import __version__
 
 __all__ = ["PoseGraph", "export_onnx", "ensure_export", "parity_check", "OnnxPoseSession", "read_description", "sources_of",
@@ -76,12 +75,10 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def sources_of(run_dir: str | Path, heads: str = "heads") -> dict[str, str]:
-    """SHA-256 of the weight and config files an export of ``run_dir`` is made from."""
-    run = Path(run_dir)
-    files = {"config.json": run / "config.json", "cvae/model.safetensors": run / "cvae" / "model.safetensors",
-             f"{heads}/model.safetensors": run / heads / "model.safetensors",
-             f"{heads}/config.json": run / heads / "config.json"}
+def sources_of(run_dir: Run | str | Path, heads: str = "heads") -> dict[str, str]:
+    """SHA-256 of the weight and config files an export of ``run_dir`` is made from
+    (:meth:`cvampose.run.folder.Run.export_sources`), by their path inside the run folder."""
+    files = Run.at(run_dir).export_sources(heads)
     for name, p in files.items():
         if not p.is_file():
             raise CvamInputError(p, None, f"missing: the run has no {name}")
@@ -95,14 +92,15 @@ def _is_own_description(path: Path) -> bool:
         return False
 
 
-def check_export_output(run_dir: str | Path, out: Path, flag: str = "--out") -> None:
+def check_export_output(run_dir: Run | str | Path, out: Path, flag: str = "--out") -> None:
     """Refuse, before any work, an export that would replace an input or a file it did not write: ``out`` or
     its ``.json`` equal to (or inside) the run's own files, its store or the dataset the store was cut from
-    (:func:`cvampose.checks.run_inputs`), and an existing ``.json`` / ``.onnx`` pair that is not an earlier
+    (:meth:`cvampose.run.folder.Run.inputs`), and an existing ``.json`` / ``.onnx`` pair that is not an earlier
     export (``--out DATA/models/models_info.onnx`` would replace the dataset's models_info.json)."""
+    run = Run.at(run_dir)
     companion = out.with_suffix(".json")
-    check_output_file(out, flag, inputs=run_inputs(run_dir, with_export=False), companions=(companion,))
-    if out.parent.resolve() == (Path(run_dir) / "export").resolve():
+    check_output_file(out, flag, inputs=run.inputs(with_export=False), companions=(companion,))
+    if out.parent.resolve() == run.export_dir.resolve():
         return  # the run's own export folder: a damaged earlier export there is replaced (ensure_export)
     if companion.exists() and not _is_own_description(companion):
         raise CvamInputError(out, flag, f"writes {companion.name} beside it, which exists and is not an export "
@@ -137,15 +135,16 @@ class RunNetworks:
     device: torch.device
 
 
-def load_run_networks(run_dir: str | Path, heads: str = "heads",
+def load_run_networks(run_dir: Run | str | Path, heads: str = "heads",
                       device: str | torch.device | None = "cpu") -> RunNetworks:
     """``RUN/config.json`` (checked as :meth:`cvampose.inference.predict.Predictor.from_run` checks it), the best CVAE
     and ``RUN/<heads>/`` on ``device`` (cpu, cuda, cuda:N), eval mode."""
     dev = resolve_device(device)
-    objects, crop_size, border = read_run(run_dir).crop_values()
+    run = Run.open(run_dir)
+    objects, crop_size, border = run.config.crop_values()
     heads_name(heads)
-    cvae = load_cvae(run_dir, device=dev)
-    head_module, coding = load_trained_heads(run_dir, heads, dev)
+    cvae = run.load_cvae(device=dev)
+    head_module, coding = run.load_heads(heads, dev)
     return RunNetworks(cvae.to(dev).eval(), head_module.to(dev).eval(), coding, objects, crop_size, border, dev)
 
 
@@ -206,19 +205,20 @@ def _export_graph(graph: torch.nn.Module, args: tuple, path: Path) -> None:
         raise CvamInputError(None, "export", f"needs the {exc.name!r} package: pip install 'cvampose[onnx]'") from None
 
 
-def export_onnx(run_dir: str | Path, out_path: str | Path, heads: str = "heads",
+def export_onnx(run_dir: Run | str | Path, out_path: str | Path, heads: str = "heads",
                 device: str | torch.device | None = "cpu") -> dict[str, Any]:
     """Export ``RUN`` (best CVAE encoder + ``RUN/<heads>``) to ``out_path`` (.onnx) and ``out_path`` .json,
     traced on ``device`` (``--device``: cpu, cuda, cuda:N; :func:`cvampose.devices.resolve_device`).
 
     Both files are written atomically (graph first, description last). Returns the description.
     """
+    run = Run.at(run_dir)
     out = Path(out_path)
     if out.suffix.lower() != ".onnx":
         raise CvamInputError(out, None, "the output file must end in .onnx")
-    check_export_output(run_dir, out)
-    sources = sources_of(run_dir, heads)
-    pred = load_run_networks(run_dir, heads, device)
+    check_export_output(run, out)
+    sources = sources_of(run, heads)
+    pred = load_run_networks(run, heads, device)
     graph = PoseGraph(pred.cvae, pred.heads).eval()
     s, L = pred.crop_size, len(pred.objects)
     args = tuple(a.to(pred.device) for a in (torch.rand(2, 3, s, s), torch.eye(L)[torch.arange(2) % L], torch.randn(2, 4)))
@@ -227,12 +227,12 @@ def export_onnx(run_dir: str | Path, out_path: str | Path, heads: str = "heads",
         _export_graph(graph, args, tmp)
         check_exported_shapes(tmp, s, L, shown=out)  # before anything is written: a graph of other shapes is no export
     desc = _description(pred, pred.cvae.config)
-    desc.update(sources=sources, run=str(Path(run_dir).resolve()), heads=heads, onnx=out.name,
+    desc.update(sources=sources, run=str(run.folder.resolve()), heads=heads, onnx=out.name,
                 onnx_sha256=_sha256(out), tool_version=f"cvampose {__version__}", torch_version=torch.__version__)
     write_json(out.with_suffix(".json"), desc)
-    if recorded_rotation_decoder(run_dir, heads) == "rerank":
+    if run.rotation_decoder(heads) == "rerank":
         log.warning("%s chose the re-ranked LUT poses on val (rotation_decoder: rerank), which need the run's "
-                    "training codes: the graph gives the rotation head's own pose", Path(run_dir) / heads)
+                    "training codes: the graph gives the rotation head's own pose", run.heads_dir(heads))
     return desc
 
 
@@ -333,15 +333,16 @@ def check_exported_shapes(onnx_path: Path, size: int, labels: int, shown: Path |
                                      f"not [batch, {', '.join(map(str, want[v.name]))}]: these heads do not export")
 
 
-def check_description_matches_run(run_dir: str | Path, json_path: Path, meta: dict[str, Any]) -> None:
+def check_description_matches_run(run_dir: Run | str | Path, json_path: Path, meta: dict[str, Any]) -> None:
     """Refuse a description made for other objects or another crop size than the run's ``config.json``."""
+    run = Run.at(run_dir)
     try:
-        cfg = read_json(Path(run_dir) / "config.json")
+        cfg = run.config.values
     except CvamInputError:
         return  # the run's own reader reports it
     for key, run_key in (("objects", "objects"), ("input_size", "crop_size")):
         if run_key in cfg and meta.get(key) != cfg[run_key]:
-            raise CvamInputError(json_path, key, f"{meta.get(key)!r}, but the run {run_dir} has {run_key} "
+            raise CvamInputError(json_path, key, f"{meta.get(key)!r}, but the run {run.folder} has {run_key} "
                                  f"{cfg[run_key]!r}: a graph of another run; export this run")
 
 
@@ -370,18 +371,19 @@ def read_description(onnx_path: str | Path) -> dict[str, Any]:
     return meta
 
 
-def ensure_export(run_dir: str | Path, heads: str = "heads", onnx_path: str | Path | None = None) -> Path:
+def ensure_export(run_dir: Run | str | Path, heads: str = "heads", onnx_path: str | Path | None = None) -> Path:
     """An ONNX file of the run's current weights: ``onnx_path`` (checked, never overwritten: exported from
     other weights → CvamInputError) or ``RUN/export/<heads>.onnx`` (exported when missing or stale)."""
-    sources = sources_of(run_dir, heads)
+    run = Run.at(run_dir)
+    sources = sources_of(run, heads)
     if onnx_path is not None:
         meta = read_description(onnx_path)
-        check_description_matches_run(run_dir, Path(onnx_path).with_suffix(".json"), meta)
+        check_description_matches_run(run, Path(onnx_path).with_suffix(".json"), meta)
         if meta.get("sources") != sources:
             raise CvamInputError(Path(onnx_path).with_suffix(".json"), "sources",
-                                 f"exported from other weights than {run_dir}/{heads}: export it again")
+                                 f"exported from other weights than {run.heads_dir(heads)}: export it again")
         return Path(onnx_path)
-    path = Path(run_dir) / "export" / f"{heads}.onnx"
+    path = run.export_path(heads)
     try:
         meta = read_description(path)
         check_graph_file(path, meta)  # the run's own export, damaged or replaced: exported again
@@ -389,11 +391,11 @@ def ensure_export(run_dir: str | Path, heads: str = "heads", onnx_path: str | Pa
     except CvamInputError:
         fresh = False
     if not fresh:
-        export_onnx(run_dir, path, heads)
+        export_onnx(run, path, heads)
     return path
 
 
-def parity_check(run_dir: str | Path, onnx_path: str | Path, heads: str = "heads", n: int = 4,
+def parity_check(run_dir: Run | str | Path, onnx_path: str | Path, heads: str = "heads", n: int = 4,
                  seed: int = 0, device: str | torch.device | None = "cpu") -> float | None:
     """Largest absolute difference between the ONNX graph (ONNX Runtime) and PyTorch on ``device`` on ``n``
     random crops, labels and box features, over all three outputs; None when ONNX Runtime is not installed."""

@@ -25,21 +25,20 @@ from tqdm import tqdm
 from cvampose.baselines.lut import LutBaseline
 from cvampose.bop.images import check_image_size, read_rgb
 from cvampose.bop.records import PoseEstimate
-from cvampose.checks import check_intrinsics, finite_number, heads_name, integer, is_integer, is_number, numbers_problem
+from cvampose.checks import check_intrinsics, finite_number, integer, is_integer, is_number, numbers_problem
 from cvampose.data.crop import CropError, crop_and_resize
 from cvampose.devices import resolve_device
 from cvampose.errors import CvamInputError
 from cvampose.inference.export import OnnxPoseSession, ensure_export
-from cvampose.inference.rerank import recorded_rotation_decoder, rerank_rotations
+from cvampose.inference.rerank import rerank_rotations
 from cvampose.models.heads import heads_poses
-from cvampose.run.checkpoint import load_cvae, load_trained_heads
-from cvampose.run.folder import read_run, run_config_value
+from cvampose.run.folder import Run, heads_name
 
 # Detections of one image that go through the networks together: an image with 100,000 boxes is cropped and
 # encoded a chunk at a time (~3 MB of 64 px crops), not all at once. Real images have far fewer.
 PREDICT_CHUNK = 256
 
-__all__ = ["Predictor", "run_config_value", "pinhole_translation"]
+__all__ = ["Predictor", "pinhole_translation"]
 
 
 def pinhole_translation(centre: np.ndarray, tz: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -106,14 +105,15 @@ class Predictor:
     @classmethod
     def from_run(
         cls,
-        run_dir: str | Path,
+        run_dir: Run | str | Path,
         device: str | torch.device | None = None,
         heads: str = "heads",
         method: str = "cvam",
         backend: str = "torch",
         onnx_path: str | Path | None = None,
     ) -> "Predictor":
-        """Load ``RUN/config.json``, the best CVAE and ``RUN/<heads>/`` (or, for ``method="lut"``, the LUT).
+        """Load ``RUN/config.json``, the best CVAE and ``RUN/<heads>/`` (or, for ``method="lut"``, the LUT) of the
+        run folder ``run_dir`` (or a :class:`cvampose.run.folder.Run`).
 
         ``device``: ``cpu``, ``cuda``, ``cuda:N`` or None (cuda if available), as the CLI's ``--device``
         (:func:`cvampose.devices.resolve_device`: another value, or CUDA that is not there, is a
@@ -124,30 +124,29 @@ class Predictor:
         ``RUN/export/<heads>.onnx``, exported there when missing or made from other weights.
         """
         dev = resolve_device(device)  # cpu, cuda, cuda:N or None; anything else: one CvamInputError line
-        run = read_run(run_dir)
-        run_dir = run.folder
-        objects, crop_size, border = run.crop_values()
+        run = Run.open(run_dir)
+        objects, crop_size, border = run.config.crop_values()
         decoder = "head"
         if method == "cvam":
             heads_name(heads)
-            decoder = recorded_rotation_decoder(run_dir, heads)
+            decoder = run.rotation_decoder(heads)
             if decoder == "rerank" and backend == "onnx":
-                raise CvamInputError(run_dir / heads / "config.json", "rotation_decoder",
+                raise CvamInputError(run.heads_config_path(heads), "rotation_decoder",
                                      "'rerank' (the LUT's training poses re-ranked by the grid head) needs the "
                                      "torch backend, the ONNX graph ends at the head's own rotation: use "
                                      "--backend torch, or train heads with --rotation-decoder head (--heads NAME)")
-        session = _onnx_session(run_dir, heads, method, dev, backend, onnx_path)
-        cvae = load_cvae(run_dir, device=dev)
+        session = _onnx_session(run, heads, method, dev, backend, onnx_path)
+        cvae = run.load_cvae(device=dev)
         head_module, coding, lut, rerank_lut = None, None, None, None
         if method == "cvam":
-            head_module, coding = load_trained_heads(run_dir, heads, dev)
+            head_module, coding = run.load_heads(heads, dev)
             if decoder == "rerank":
                 if head_module.rotation.kind != "grid":
-                    raise CvamInputError(run_dir / heads / "config.json", "rotation_decoder", "'rerank' needs a grid "
+                    raise CvamInputError(run.heads_config_path(heads), "rotation_decoder", "'rerank' needs a grid "
                                          f"rotation head, this one is {head_module.rotation.kind!r}")
-                rerank_lut = LutBaseline.from_run(run_dir, device=dev)
+                rerank_lut = LutBaseline.from_run(run, device=dev)
         elif method == "lut":
-            lut = LutBaseline.from_run(run_dir, device=dev)
+            lut = LutBaseline.from_run(run, device=dev)
         else:
             raise CvamInputError(None, "method", f"must be 'cvam' or 'lut', not {method!r}")
         return cls(cvae, head_module, coding, objects, crop_size, border, dev, lut=lut, method=method,
@@ -400,7 +399,7 @@ def _parse_detection(i: int, det: Any) -> tuple[int, np.ndarray, float]:
     return int(obj), box, float(score)
 
 
-def _onnx_session(run_dir: Path, heads: str, method: str, device: torch.device, backend: str,
+def _onnx_session(run: Run, heads: str, method: str, device: torch.device, backend: str,
                   onnx_path: str | Path | None):
     """The OnnxPoseSession of ``backend="onnx"`` (None for torch); wrong combinations are CvamInputErrors."""
     if backend == "torch":
@@ -413,4 +412,4 @@ def _onnx_session(run_dir: Path, heads: str, method: str, device: torch.device, 
         raise CvamInputError(None, "--backend", "onnx runs the regression heads: use it with --method cvam")
     if device.type != "cpu":
         raise CvamInputError(None, "--backend", f"onnx runs on the CPU (ONNX Runtime), not on {device}")
-    return OnnxPoseSession(ensure_export(run_dir, heads, onnx_path))
+    return OnnxPoseSession(ensure_export(run, heads, onnx_path))

@@ -7,22 +7,19 @@ than the nearest neighbour, yet it still knows which of a few look-alike neighbo
 takes the ``k`` most cosine-similar training codes of the same object and returns the rotation of the one
 that maximises ``log p_grid(cell of its rotation) + weight * cosine similarity``, carried from its viewing ray
 to the test box's as the LUT does. ``train heads --rotation-decoder auto`` keeps it where the val split
-scores it higher than the head's own pose (docs/experiments/2026-12-17-rerank.md).
+scores it higher than the head's own pose (docs/experiments/2026-12-17-rerank.md); the choice is the heads
+config's ``rotation_decoder`` (:meth:`cvampose.run.folder.Run.rotation_decoder`).
 """
 
 from __future__ import annotations
-
-from pathlib import Path
 
 import numpy as np
 import torch
 
 from cvampose.baselines.lut import LutBaseline, top_same_object
-from cvampose.errors import CvamInputError
-from cvampose.fileio import read_json
 from cvampose.models.rotation_grid import rotmat_to_quaternion
 
-__all__ = ["recorded_rotation_decoder", "RERANK_CANDIDATES", "RERANK_SIMILARITY_WEIGHT", "rerank_rotations"]
+__all__ = ["RERANK_CANDIDATES", "RERANK_SIMILARITY_WEIGHT", "rerank_rotations"]
 
 RERANK_CANDIDATES = 3  # unseen-mesh val AR_MSSD/MSPD 0.185 (k 3) vs 0.181 (k 10), head 0.170, LUT rotation 0.178
 RERANK_SIMILARITY_WEIGHT = 10.0  # per unit of cosine similarity, against the grid's log-probability
@@ -56,15 +53,3 @@ def rerank_rotations(grid_logits: torch.Tensor, grid_quats: torch.Tensor, lut: L
     chosen = R_frame.reshape(len(cand), -1, 3, 3)[np.arange(len(cand)), best.numpy()]
     out[valid] = coding.decode_rotation(chosen, bbox[valid], K[valid])
     return out
-
-
-def recorded_rotation_decoder(run_dir: str | Path, heads: str) -> str:
-    """The rotation decoder ``train heads`` chose for ``RUN/<heads>/`` (:mod:`cvampose.inference.rerank`): ``head`` or
-    ``rerank`` (``head`` where the config predates the choice or is missing: loading the heads says so)."""
-    cfg_path = Path(run_dir) / heads / "config.json"
-    if not cfg_path.is_file():
-        return "head"
-    decoder = read_json(cfg_path).get("rotation_decoder", "head")
-    if decoder not in ("head", "rerank"):
-        raise CvamInputError(cfg_path, "rotation_decoder", f"must be 'head' or 'rerank', got {decoder!r}")
-    return decoder

@@ -1,15 +1,12 @@
-"""Checkpoints as safetensors + JSON only (loading never executes code; no pickle anywhere).
-
-Run folder: ``RUN/config.json``, ``RUN/cvae/model.safetensors`` (best by validation loss),
-``RUN/cvae/last.safetensors``, ``RUN/cvae/state.safetensors`` (+ ``state.json`` mirror) for ``--resume``,
-``RUN/<heads name>/model.safetensors`` and ``RUN/<heads name>/config.json``.
+"""Checkpoints as safetensors + JSON only (loading never executes code; no pickle anywhere): tensors and
+modules written atomically and read with their checks, a dataclass rebuilt from its JSON, the heads' coding as
+JSON. Where a run keeps them, and loading a run's CVAE and heads: :class:`cvampose.run.folder.Run`.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import errno
-import hashlib
 import math
 import os
 import re
@@ -22,13 +19,9 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from cvampose.checks import check_finite_tensors
-from cvampose.devices import resolve_device
 from cvampose.errors import CvamInputError
-from cvampose.fileio import atomic_path, read_json
+from cvampose.fileio import atomic_path
 from cvampose.models.coding import HeadCoding
-from cvampose.models.cvae import Cvae
-from cvampose.models.heads import HeadsConfig, PoseHeads
-from cvampose.models.presets import CvaeConfig
 
 
 def _cpu_tensors(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -104,7 +97,7 @@ def _json_type_problem(value: Any, default: Any) -> str | None:
     return None
 
 
-def _dataclass_from_dict(cls: type, d: Any, path: Path, field: str):
+def dataclass_from_dict(cls: type, d: Any, path: Path, field: str):
     """``cls(**d)`` from a JSON object, every value type-checked against the field's default; any problem
     (unknown key, wrong type, a value the class refuses) is a CvamInputError naming ``field.key``."""
     if not isinstance(d, dict):
@@ -133,41 +126,6 @@ def _dataclass_from_dict(cls: type, d: Any, path: Path, field: str):
         raise CvamInputError(path, where, problem if problem and name.isidentifier() else str(exc)) from None
 
 
-def file_sha1(path: str | os.PathLike) -> str | None:
-    """SHA-1 of a file's bytes (None if it does not exist): what a later artifact records it was made from."""
-    path = Path(path)
-    if not path.is_file():
-        return None
-    h = hashlib.sha1()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def check_made_from(recorded: Any, source: str | os.PathLike, path: Path, field: str, remedy: str) -> None:
-    """Refuse an artifact whose recorded SHA-1 of ``source`` differs from the file now there (stale)."""
-    if not recorded:
-        return  # made before fingerprints were recorded
-    now = file_sha1(source)
-    if now is not None and now != recorded:
-        raise CvamInputError(path, field, f"made from another {Path(source).name} than the one now in the run "
-                             f"(it was retrained since); {remedy}")
-
-
-def load_cvae(run_dir: str | os.PathLike, device: str | torch.device | None = None):
-    """The best CVAE of a run (``RUN/cvae/model.safetensors``), rebuilt from ``RUN/config.json``; eval mode."""
-    run_dir = Path(run_dir)
-    cfg_path = run_dir / "config.json"
-    cfg = read_json(cfg_path)
-    if "cvae" not in cfg:
-        raise CvamInputError(cfg_path, "cvae", "missing: not a cvampose run folder")
-    model = Cvae(_dataclass_from_dict(CvaeConfig, cfg["cvae"], cfg_path, "cvae"))
-    model.to(resolve_device(device))
-    load_module_weights(run_dir / "cvae" / "model.safetensors", model, prefix="cvae." if "pose_heads" in cfg else "")
-    return model.eval()
-
-
 def heads_config_dict(heads_config: Any, coding: Any) -> dict[str, Any]:
     """What ``RUN/<name>/config.json`` holds: the HeadsConfig and the HeadCoding (mode + statistics)."""
     return {"heads": dataclasses.asdict(heads_config), "coding": coding_to_dict(coding)}
@@ -183,31 +141,3 @@ def coding_to_dict(coding: Any) -> dict[str, Any]:
 def coding_from_dict(d: dict[str, Any]):
     """Rebuild a HeadCoding saved by :func:`coding_to_dict`."""
     return HeadCoding.from_dict(d)
-
-
-def load_heads(run_dir: str | os.PathLike, device: str | torch.device | None = None, name: str = "heads"):
-    """``(PoseHeads, HeadCoding)`` of ``RUN/<name>/``, eval mode, rebuilt from JSON + safetensors."""
-    run_dir = Path(run_dir)
-    cfg_path = run_dir / name / "config.json"
-    cfg = read_json(cfg_path)
-    for key in ("heads", "coding"):
-        if key not in cfg:
-            raise CvamInputError(cfg_path, key, "missing: not a heads config written by `cvampose train heads`")
-    check_made_from(cfg.get("cvae_sha1"), run_dir / "cvae" / "model.safetensors", cfg_path, "cvae_sha1",
-                    f"rerun `cvampose train heads {run_dir} --heads {name}`")
-    heads = PoseHeads(_dataclass_from_dict(HeadsConfig, cfg["heads"], cfg_path, "heads"))
-    heads.to(resolve_device(device))
-    load_module_weights(run_dir / name / "model.safetensors", heads)
-    try:
-        coding = coding_from_dict(cfg["coding"])
-    except (TypeError, ValueError, KeyError, AttributeError) as exc:
-        raise CvamInputError(cfg_path, "coding", f"cannot rebuild the head coding ({exc})") from None
-    return heads.eval(), coding
-
-
-def load_trained_heads(run_dir: str | os.PathLike, heads: str = "heads", device: str | torch.device | None = None):
-    """(PoseHeads, coding) of ``RUN/<heads>/`` (:func:`load_heads`); no trained heads there is a CvamInputError."""
-    heads_dir = Path(run_dir) / heads
-    if not (heads_dir / "model.safetensors").is_file():
-        raise CvamInputError(heads_dir / "model.safetensors", None, "missing: train the heads first")
-    return load_heads(run_dir, device=device, name=heads)

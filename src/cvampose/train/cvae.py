@@ -23,10 +23,11 @@ from cvampose.data.loader import CropDataset, collate_batch
 from cvampose.data.store import CropStore, manifest_fingerprints
 from cvampose.devices import resolve_device
 from cvampose.errors import CvamInputError
-from cvampose.fileio import holds_run_lock, read_json, write_json
+from cvampose.fileio import holds_run_lock, write_json
 from cvampose.models import elbo_loss
 from cvampose.models.cvae import Cvae
 from cvampose.models.presets import CvaeConfig, preset_config
+from cvampose.run.folder import Run
 from cvampose.settings import settings_dict
 from cvampose.threads import configure_threads
 from cvampose.train.common import rotation_symmetries
@@ -156,22 +157,22 @@ def _check_crop_size(settings: CvaeTrainSettings, store: Path, train_store, cfg)
             f"rerun `cvampose preprocess --size {cfg.input_size}` or choose another --preset")
 
 
-def _prepare_run_folder(resume: bool, run: Path, cfg, is_main: bool) -> None:
+def _prepare_run_folder(resume: bool, run: Run, cfg, is_main: bool) -> None:
     """On --resume, check the saved network is the requested one; else clear an earlier training."""
-    if resume and (run / "config.json").is_file():
-        saved = read_json(run / "config.json")
+    if resume and run.config_path.is_file():
+        saved = run.config.values
         try:
             saved_cfg = CvaeConfig.from_dict(saved["cvae"])
         except (KeyError, TypeError, ValueError) as exc:
-            raise CvamInputError(run / "config.json", "cvae", f"not a readable CVAE config ({exc})") from None
+            raise CvamInputError(run.config_path, "cvae", f"not a readable CVAE config ({exc})") from None
         if saved_cfg != cfg:
-            raise CvamInputError(run / "config.json", "cvae",
+            raise CvamInputError(run.config_path, "cvae",
                                  "the saved network differs from the requested one; resume with the same preset/flags")
-    elif is_main and (run / "cvae" / "state.safetensors").is_file() and not resume:
+    elif is_main and run.cvae_files.state.is_file() and not resume:
         log.warning("%s holds an earlier training; starting afresh (use --resume to continue)",
-                    run)
-        for name in ("state.safetensors", "state.json", "last.safetensors", "model.safetensors", "metrics.csv"):
-            (run / "cvae" / name).unlink(missing_ok=True)
+                    run.folder)
+        for path in run.cvae_files.restart_order():
+            path.unlink(missing_ok=True)
 
 
 def _run_config(settings: CvaeTrainSettings, store: Path, train_store, cfg, recipe: dict | None,
@@ -183,7 +184,7 @@ def _run_config(settings: CvaeTrainSettings, store: Path, train_store, cfg, reci
         "objects": list(train_store.objects),
         "crop_size": int(train_store.size),
         "border": train_store.manifest.get("border", "pad"),
-        "store_manifests": manifest_fingerprints(store),  # a store rebuilt since is refused by load_latents
+        "store_manifests": manifest_fingerprints(store),  # a store rebuilt since is refused by Run.load_latents
         "cvae": cfg.to_dict(),
         "recipe": recipe,
         "train": settings_dict(settings) | {"epochs": settings.resolved_epochs(),
@@ -245,7 +246,7 @@ def train_cvae(settings: CvaeTrainSettings, store: str | Path, out: str | Path, 
     ctx = init_distributed(device_type)
     try:
         device = _training_device(requested, ctx)
-        run, store = Path(out), Path(store)
+        run, store = Run(out), Path(store)
         train_store, val_store = open_store(store)
         cfg = cvae_config_for(settings, len(train_store.objects))
         _check_crop_size(settings, store, train_store, cfg)
@@ -264,7 +265,7 @@ def train_cvae(settings: CvaeTrainSettings, store: str | Path, out: str | Path, 
             model = pose["model"].to(device)
             run_config["pose_heads"] = pose["record"]
         if ctx.is_main:
-            write_json(run / "config.json", run_config)
+            run.write_config(run_config)
         net = wrap_ddp(model, ctx)
         train_batches, val_batches = _batch_fns(settings, train_store, val_store, augment, pose, ctx,
                                                 pin=device.type == "cuda", loader_workers=int(loader_workers))
@@ -274,7 +275,7 @@ def train_cvae(settings: CvaeTrainSettings, store: str | Path, out: str | Path, 
         val_loss = cvae_loss(val_alpha, None, pose, settings.pose_weight)
         fit_cfg = _fit_config(settings, device_type)
         show = progress
-        result = fit(model, train_batches, val_batches, train_loss, val_loss, fit_cfg, run / "cvae",
+        result = fit(model, train_batches, val_batches, train_loss, val_loss, fit_cfg, run.cvae_dir,
                      device=device, net=net, dist=ctx, resume=resume, progress=show, desc="cvae",
                      train_size=len(train_store) // ctx.world_size)
         counts: dict[str, int] = {}
@@ -288,7 +289,7 @@ def train_cvae(settings: CvaeTrainSettings, store: str | Path, out: str | Path, 
             "last": result.history[-1] if result.history else None,
         }
         if ctx.is_main:
-            write_json(run / "cvae" / "summary.json", summary)
+            write_json(run.cvae_summary_path, summary)
         summary["model"] = model.cvae if pose is not None else model
         summary["fit_config"] = asdict(fit_cfg)
         return summary

@@ -8,7 +8,8 @@ imports. ``OUT/state.safetensors`` holds everything ``resume=True`` needs (weigh
 RNG, epoch, best, history; the JSON part in its metadata), written atomically as one file after each
 epoch, so a kill loses at most the epoch in progress. Every epoch reseeds torch/numpy/random from
 ``(seed, epoch, rank)`` and data order comes from per-epoch generators, so a resumed run repeats the
-uninterrupted one bit for bit (on the same device and thread count).
+uninterrupted one bit for bit (on the same device and thread count). The files' names:
+:class:`cvampose.run.folder.FitFiles`.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from cvampose.checks import check_finite_tensors
 from cvampose.errors import CvamInputError, TrainingDiverged
 from cvampose.fileio import write_json, write_text
 from cvampose.run.checkpoint import load_module_weights, load_tensors, save_module, save_tensors
+from cvampose.run.folder import FitFiles
 from cvampose.train.distributed import DistContext, all_reduce_sums, barrier, broadcast_buffers
 
 LossFn = Callable[[nn.Module, Any], dict[str, torch.Tensor]]
@@ -194,8 +196,8 @@ def write_metrics_csv(path: Path, rows: list[dict[str, Any]]) -> None:
 class _Logger:
     """Metrics CSV (rewritten atomically each epoch) and optional TensorBoard events; rank 0 only."""
 
-    def __init__(self, out_dir: Path, enabled: bool, tensorboard: bool):
-        self.out_dir = out_dir
+    def __init__(self, files: FitFiles, enabled: bool, tensorboard: bool):
+        self.files = files
         self.enabled = enabled
         self.tb = None
         self.tb_rows = 0
@@ -204,14 +206,14 @@ class _Logger:
                 # local: TensorBoard is slow to import and optional; it loads only for a run that logs to it
                 from torch.utils.tensorboard import SummaryWriter
 
-                self.tb = SummaryWriter(log_dir=str(out_dir / "tb"))
+                self.tb = SummaryWriter(log_dir=str(files.tensorboard))
             except Exception:  # tensorboard not installed: skip silently
                 self.tb = None
 
     def write(self, history: list[dict[str, float]]) -> None:
         if not self.enabled or not history:
             return
-        write_metrics_csv(self.out_dir / "metrics.csv", history)
+        write_metrics_csv(self.files.metrics, history)
         if self.tb is not None:
             for row in history[self.tb_rows:]:
                 for k, v in row.items():
@@ -429,19 +431,18 @@ def fit(
     a bar per epoch plus a line per epoch.
     """
     dist = dist or DistContext()
-    out_dir, main = Path(out_dir), dist.is_main
+    files, main = FitFiles(Path(out_dir)), dist.is_main
     optimizer, scheduler = _optimizer_and_scheduler(model, parameters, config)
     loop = _Loop(model, net if net is not None else model, train_batches, val_batches, train_loss, val_loss,
                  optimizer, scheduler, config, torch.device(device), dist, progress and main and not epoch_bar,
                  desc, train_size)
-    state_path = out_dir / "state.safetensors"
-    if resume and state_path.is_file():
-        st = _resume_from(state_path, model, optimizer, scheduler, config)
+    if resume and files.state.is_file():
+        st = _resume_from(files.state, model, optimizer, scheduler, config)
     else:
         st = _Progress()
         if main:
-            out_dir.mkdir(parents=True, exist_ok=True)
-    logger = _Logger(out_dir, main, tensorboard)
+            files.folder.mkdir(parents=True, exist_ok=True)
+    logger = _Logger(files, main, tensorboard)
     logger.tb_rows = len(st.history)
     epochs = range(st.start_epoch, config.max_epochs + 1) if not st.stop_reason else range(0)
     best_sd: dict[str, torch.Tensor] | None = None  # best weights not yet written
@@ -458,10 +459,10 @@ def fit(
             st.stop_reason = _stop_rule(row, st, config)
             if main and (st.stop_reason or epoch % max(1, save_every) == 0):
                 if best_sd is not None:
-                    save_tensors(out_dir / "model.safetensors", best_sd,
+                    save_tensors(files.best, best_sd,
                                  {"epoch": str(st.best_epoch), "val_loss": repr(st.best_val)})
                     best_sd = None
-                _save_state(out_dir, model, optimizer, scheduler, st.history, epoch, st.best_val, st.best_epoch,
+                _save_state(files, model, optimizer, scheduler, st.history, epoch, st.best_val, st.best_epoch,
                             st.stop_reason, config)
                 logger.write(st.history)
             _say_epoch(row, st, ebar, progress and main, desc)
@@ -471,23 +472,22 @@ def fit(
         logger.close()
         if ebar is not None:
             ebar.close()
-    return _finish(model, out_dir, dist, st)
+    return _finish(model, files, dist, st)
 
 
-def _finish(model: nn.Module, out_dir: Path, dist: DistContext, st: _Progress) -> FitResult:
+def _finish(model: nn.Module, files: FitFiles, dist: DistContext, st: _Progress) -> FitResult:
     """Load the best weights into ``model`` (every rank reads the file rank 0 wrote) and sum up."""
     if dist.enabled:
         barrier(dist)
-    best_file = out_dir / "model.safetensors"
-    if best_file.is_file():
-        load_module_weights(best_file, model)
+    if files.best.is_file():
+        load_module_weights(files.best, model)
     return FitResult(epochs=len(st.history), best_epoch=st.best_epoch, best_val=st.best_val,
                      stop_reason=st.stop_reason or "max_epochs", history=st.history)
 
 
-def _save_state(out_dir, model, optimizer, scheduler, history, epoch, best_val, best_epoch, stop_reason, config) -> None:
+def _save_state(files: FitFiles, model, optimizer, scheduler, history, epoch, best_val, best_epoch, stop_reason, config) -> None:
     """``last.safetensors`` (weights), then ``state.safetensors`` (the resume commit point), ``state.json``."""
-    save_module(out_dir / "last.safetensors", model, {"epoch": str(epoch)})
+    save_module(files.last, model, {"epoch": str(epoch)})
     opt_t, opt_meta = _optimizer_tensors_and_json(optimizer)
     rng_t, rng_meta = _rng_tensors()
     tensors = {f"model.{k}": v for k, v in getattr(model, "module", model).state_dict().items()}
@@ -505,6 +505,6 @@ def _save_state(out_dir, model, optimizer, scheduler, history, epoch, best_val, 
         "rng": rng_meta,
         "history": history,
     }
-    save_tensors(out_dir / "state.safetensors", tensors, {"state": json.dumps(state)})
+    save_tensors(files.state, tensors, {"state": json.dumps(state)})
     mirror = {k: v for k, v in state.items() if k not in ("optimizer", "rng")}
-    write_json(out_dir / "state.json", mirror)
+    write_json(files.state_json, mirror)

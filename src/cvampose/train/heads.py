@@ -34,38 +34,36 @@ import numpy as np
 import torch
 
 from cvampose.baselines.lut import LutBaseline
-from cvampose.checks import heads_name
 from cvampose.data.store import CropStore
 from cvampose.devices import resolve_device
 from cvampose.errors import CvamInputError
 from cvampose.eval.val_score import load_geometry, pose_ar
-from cvampose.fileio import holds_run_lock, read_json, write_json
+from cvampose.fileio import holds_run_lock, read_json
 from cvampose.inference.rerank import RERANK_CANDIDATES, RERANK_SIMILARITY_WEIGHT, rerank_rotations
 from cvampose.models.coding import HeadCoding
 from cvampose.models.heads import HeadsConfig, PoseHeads, heads_poses
 from cvampose.models.losses import symmetric_rotation_deg, symmetric_rotation_l1
 from cvampose.models.rotation import rot6d_to_rotmat
 from cvampose.models.rotation_grid import soft_label_cross_entropy, sparse_soft_labels
-from cvampose.run.checkpoint import file_sha1, save_module
-from cvampose.run.folder import RunConfig, read_run
+from cvampose.run.checkpoint import save_module
+from cvampose.run.folder import Run, RunConfig, heads_name
 from cvampose.settings import settings_dict
 from cvampose.train.common import gt_pose_rows, rotation_symmetries
 from cvampose.train.config import HeadsTrainSettings
 from cvampose.train.fit import FitConfig, fit, seed_everything, write_metrics_csv
-from cvampose.train.latents import load_latents
 
 HEAD_NAMES = ("rotation", "centre", "distance")
 log = logging.getLogger(__name__)
 
 
-def _split_rows(run: Path, store_root: Path, split: str) -> tuple[dict[str, torch.Tensor], tuple]:
+def _split_rows(run: Run, store_root: Path, split: str) -> tuple[dict[str, torch.Tensor], tuple]:
     """One split's codes (``mu``, ``logvar``) of the rows with a full GT, and those rows' raw
     (bbox, K, centre, t, R_m2c, label) arrays from the store, each read once."""
-    lat = load_latents(run, split)
+    lat = run.load_latents(split)
     meta = CropStore(store_root / split).meta
     idx = lat["index"].long().numpy()
     if idx.size and (idx.min() < 0 or idx.max() >= len(meta["label"])):
-        raise CvamInputError(run / "latents" / f"{split}.safetensors", "index",
+        raise CvamInputError(run.latents_path(split), "index",
                              f"points outside the store split ({len(meta['label'])} rows)")
     bbox, K = meta["bbox"][idx].astype(np.float64), meta["K"][idx].astype(np.float64)
     R, t, centre = meta["R"][idx].astype(np.float64), meta["t"][idx].astype(np.float64), meta["centre"][idx].astype(np.float64)
@@ -249,16 +247,16 @@ def rotation_recall_loss(rotation, m, b) -> dict[str, torch.Tensor]:
     return {"loss": 1.0 - out["recall"], "deg": out["deg"], "train_loss": out["loss"].detach()}
 
 
-def _read_run(run: Path) -> tuple[RunConfig, list[int], int]:
+def _read_run(run: Run) -> tuple[RunConfig, list[int], int]:
     """(run config, objects, latent size) of a CVAE run folder."""
-    cfg = read_run(run)
+    cfg = run.config
     for key in ("objects", "cvae"):
         cfg.value(key)
     cfg.check_recorded()
     return cfg, cfg.objects, cfg.latent_dim
 
 
-def _coded_splits(run: Path, store_root: Path, settings: HeadsTrainSettings, num_labels: int, latent_dim: int,
+def _coded_splits(run: Run, store_root: Path, settings: HeadsTrainSettings, num_labels: int, latent_dim: int,
                   device) -> tuple[Any, dict[str, torch.Tensor], dict[str, torch.Tensor], tuple]:
     """(coding fitted on the training rows, train batch, val batch, both coded with it, and the val rows' raw
     (bbox, K, centre, t, R_m2c, label) arrays for the val score)."""
@@ -269,14 +267,14 @@ def _coded_splits(run: Path, store_root: Path, settings: HeadsTrainSettings, num
     train_b = _coded_batch(train_codes, train_raw, coding, num_labels, device)
     val_b = _coded_batch(val_codes, val_raw, coding, num_labels, device)
     if train_b["mu"].shape[1] != latent_dim:
-        raise CvamInputError(run / "latents" / "train.safetensors", "mu",
+        raise CvamInputError(run.latents_path("train"), "mu",
                              f"latent size {train_b['mu'].shape[1]} differs from the CVAE's {latent_dim}")
     return coding, train_b, val_b, val_raw
 
 
-def _fit_heads(heads, settings: HeadsTrainSettings, train_b, val_b, losses, out: Path, device,
+def _fit_heads(heads, settings: HeadsTrainSettings, train_b, val_b, losses, run: Run, name: str, device,
                show: bool, threads: int | None = None) -> tuple[dict[str, dict[str, Any]], list[dict[str, Any]]]:
-    """Fit each head in turn; (per-head results, metrics rows)."""
+    """Fit each head in turn, each into its folder of the heads ``name``; (per-head results, metrics rows)."""
     fit_cfg = FitConfig(lr=settings.lr, max_epochs=settings.epochs, patience=settings.resolved_patience(),
                         early_stop=settings.resolved_early_stop(), min_lr=settings.min_lr, seed=settings.seed,
                         schedule=settings.lr_schedule, bf16=settings.resolved_bf16(device.type))
@@ -295,19 +293,19 @@ def _fit_heads(heads, settings: HeadsTrainSettings, train_b, val_b, losses, out:
 
     train_rows = int(train_b["mu"].shape[0])
     try:
-        for name in HEAD_NAMES:
+        for head in HEAD_NAMES:
             t0 = time.perf_counter()
-            cap = settings.epoch_cap(name, train_rows)
-            val_loss = losses.get(f"{name}_val", losses[name])
-            res = fit(getattr(heads, name), train_batches, lambda e: [val_b], losses[name], val_loss,
+            cap = settings.epoch_cap(head, train_rows)
+            val_loss = losses.get(f"{head}_val", losses[head])
+            res = fit(getattr(heads, head), train_batches, lambda e: [val_b], losses[head], val_loss,
                       dataclasses.replace(fit_cfg, max_epochs=cap),
-                      out / name, device=device, progress=show, desc=f"heads {name}",
+                      run.head_dir(name, head), device=device, progress=show, desc=f"heads {head}",
                       save_every=250 if settings.batch_size == 0 else 10, epoch_bar=True, tensorboard=False)
             best_row = next(r for r in res.history if r["epoch"] == res.best_epoch)
-            results[name] = {"epoch_cap": cap, "epochs": res.epochs, "best_epoch": res.best_epoch,
+            results[head] = {"epoch_cap": cap, "epochs": res.epochs, "best_epoch": res.best_epoch,
                              "best_val": res.best_val, "stop_reason": res.stop_reason, "seconds": time.perf_counter() - t0,
                              **{k: v for k, v in best_row.items() if k.startswith("val_") and k != "val_loss"}}
-            rows.extend({"head": name, **r} for r in res.history)
+            rows.extend({"head": head, **r} for r in res.history)
     finally:
         torch.set_num_threads(before)
         if denormal:
@@ -327,7 +325,7 @@ def train_heads(settings: HeadsTrainSettings, run: str | Path, name: str = "head
     heads_name(name)
     rotation_hidden = parse_widths(settings.rotation_hidden, "rotation-hidden")
     translation_hidden = parse_widths(settings.translation_hidden, "translation-hidden")
-    run = Path(run)
+    run = Run(run)
     cfg, objects, latent_dim = _read_run(run)
     store_root = cfg.store_root()
     device = resolve_device(device)
@@ -339,7 +337,6 @@ def train_heads(settings: HeadsTrainSettings, run: str | Path, name: str = "head
                        rotation_head=settings.rotation_head, rotation_cells=settings.rotation_cells,
                        rotation_hypotheses=settings.rotation_hypotheses)
     heads = PoseHeads(hcfg).to(device)
-    out = run / name
     show = progress
     syms, sym_note = rotation_symmetries(store_root, objects)
     symmetric = settings.rotation_loss == "symmetric"
@@ -351,17 +348,17 @@ def train_heads(settings: HeadsTrainSettings, run: str | Path, name: str = "head
         for batch in (train_b, val_b):
             add_grid_targets(batch, heads.rotation, syms, settings.grid_sigma)
     losses = _losses(coding, syms, symmetric, heads.rotation, settings.grid_sigma)
-    results, rows = _fit_heads(heads, settings, train_b, val_b, losses, out, device, show, threads)
-    save_module(out / "model.safetensors", heads)
+    results, rows = _fit_heads(heads, settings, train_b, val_b, losses, run, name, device, show, threads)
+    save_module(run.heads_weights_path(name), heads)
     val_score = score_on_val(run, store_root, objects, heads, coding, val_b, val_raw, settings.rotation_decoder)
     decoder = val_score.get("rotation_decoder", "rerank" if settings.rotation_decoder == "rerank" else "head")
     if show:
         log.info("heads: %s", format_val_score(val_score))
-    write_metrics_csv(out / "metrics.csv", rows)
+    write_metrics_csv(run.heads_metrics_path(name), rows)
     seconds = time.perf_counter() - t_start
-    write_json(out / "config.json", {
+    run.write_heads_config(name, {
         "heads": hcfg.to_dict(), "coding": coding.to_dict(), "objects": objects,
-        "cvae_sha1": file_sha1(run / "cvae" / "model.safetensors"),
+        "cvae_sha1": run.cvae_sha1(),
         "train": settings_dict(settings) | {"threads": threads if device.type == "cpu" and threads else
                                             torch.get_num_threads(), "device": device.type,
                                             "bf16": settings.resolved_bf16(device.type)},
@@ -369,11 +366,11 @@ def train_heads(settings: HeadsTrainSettings, run: str | Path, name: str = "head
         "rotation_loss": sym_note, "train_crops": int(train_b["mu"].shape[0]), "val_crops": int(val_b["mu"].shape[0]),
         "val_score": val_score, "rotation_decoder": decoder,
     })
-    return {"heads": results, "seconds": seconds, "out": str(out), "model": heads, "coding": coding,
+    return {"heads": results, "seconds": seconds, "out": str(run.heads_dir(name)), "model": heads, "coding": coding,
             "val_score": val_score, "rotation_decoder": decoder}
 
 
-def score_on_val(run: Path, store_root: Path, objects: list[int], heads, coding, val_b: dict[str, torch.Tensor],
+def score_on_val(run: Run, store_root: Path, objects: list[int], heads, coding, val_b: dict[str, torch.Tensor],
                  val_raw: tuple, rotation_decoder: str = "head") -> dict[str, Any]:
     """AR_MSSD and AR_MSPD (BOP thresholds, :mod:`cvampose.eval.val_score`) on the val crops of CVAM-Pose's
     heads and of the LUT baseline over the same run's training codes, each crop with its own box and K.

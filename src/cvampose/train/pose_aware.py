@@ -15,7 +15,7 @@ the (now pose-aware) code. W = 0 is the published two-stage method: the CVAE is 
 without this module.
 
 The run folder keeps one weights file: ``RUN/cvae/model.safetensors`` holds ``cvae.*`` and ``pose.*``
-tensors when ``RUN/config.json`` has a ``pose_heads`` entry; :func:`cvampose.run.checkpoint.load_cvae`
+tensors when ``RUN/config.json`` has a ``pose_heads`` entry; :meth:`cvampose.run.folder.Run.load_cvae`
 takes the ``cvae.*`` part.
 """
 
