@@ -84,12 +84,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default=None, help="as `cvampose demo --device`")
     ap.add_argument("--no-calibrate", action="store_true", help="no calibration: actual minutes and AR only")
     args = ap.parse_args(argv)
-    from cvampose.demo import sizes as demo_sizes
+    from cvampose.demo.calibration import calibrate
+    from cvampose.demo.sizes import size_named
     from cvampose.errors import CvamInputError
     from cvampose.fileio import read_json, write_json, write_text
 
     try:
-        sizes = [demo_sizes.size_named(s, "--sizes").name for s in args.sizes.split(",") if s.strip()]
+        sizes = [size_named(s, "--sizes").name for s in args.sizes.split(",") if s.strip()]
     except CvamInputError as exc:
         print(f"demo_ladder: error: {exc}", file=sys.stderr)
         return 2
@@ -101,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
         if cal_path.is_file():
             calibration = read_json(cal_path)
         else:
-            calibration = demo_sizes.calibrate(threads=args.threads, device=args.device)
+            calibration = calibrate(threads=args.threads, device=args.device)
             write_json(cal_path, calibration)
     rows = [run_size(out, name, calibration, args.threads, args.device) for name in sizes]
     result = {"machine": cpu_model(), "calibration": calibration, "sizes": rows}

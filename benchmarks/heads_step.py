@@ -23,7 +23,7 @@ def _sync(device: torch.device) -> None:
 
 def step_seconds(head: str, bf16: bool, steps: int, device: torch.device) -> float:
     """The median seconds of one AdamW step of ``head`` (rotation or centre) at the cpu recipe's widths."""
-    from cvampose.demo.sizes import heads_config_for
+    from cvampose.demo.calibration import heads_config_for
     from cvampose.models.heads import PoseHeads
     from cvampose.models.rotation_grid import soft_label_cross_entropy
     from cvampose.recipes import load_recipe

@@ -9,8 +9,7 @@ import pytest
 import trimesh
 
 from cvampose import cli
-from cvampose.demo import demo
-from cvampose.demo import sizes as demo_sizes
+from cvampose.demo import calibration, demo, sizes, time_model
 from cvampose.demo.demo import DemoSettings, demo_stages
 
 pytestmark = pytest.mark.slow
@@ -152,9 +151,9 @@ def test_without_models_info_the_sizes_are_planned_on_the_meshes(tmp_path, monke
 
     def fake_calibrate(*args, **kwargs):
         seen.update(kwargs)
-        return dict(demo_sizes.REFERENCE_RUNS["1x"]["calibration"], seconds=20.0, others_busy_cores=0.0)
+        return dict(time_model.REFERENCE_RUNS["1x"]["calibration"], seconds=20.0, others_busy_cores=0.0)
 
-    monkeypatch.setattr(demo_sizes, "calibrate", fake_calibrate)
+    monkeypatch.setattr(calibration, "calibrate", fake_calibrate)
     monkeypatch.setattr(demo, "run_demo", lambda out, settings, sizing=None: seen.update(settings=settings) or
                         {"cvam": {k: 0.0 for k in demo.METRIC_KEYS}, "lut": {k: 0.0 for k in demo.METRIC_KEYS},
                          "total_seconds": 1.0, "report": "r", "size": sizing["size"],
@@ -168,11 +167,11 @@ def test_without_models_info_the_sizes_are_planned_on_the_meshes(tmp_path, monke
     assert seen["settings"].models == str(folder.resolve()) and seen["settings"].dataset_name() == "objects"
     record = json.loads((out / demo.SIZE_RECORD).read_text())
     cal = record["calibration"]
-    three = demo_sizes.predict_ladder(cal, crop_share=demo_sizes.crop_share(3))
+    three = time_model.predict_ladder(cal, crop_share=sizes.crop_share(3))
     assert record["ladder_predicted_minutes"]["1x"] == pytest.approx(three["1x"]["total"] / 60, abs=0.01)
-    eight = demo_sizes.predict_ladder(cal)
+    eight = time_model.predict_ladder(cal)
     assert three["1x"]["stages"]["train-cvae"] < eight["1x"]["stages"]["train-cvae"]  # 3 of 8 objects' crops
-    assert demo_sizes.crop_share(3) == 3 / 8 and demo_sizes.crop_share(30) == 1.0
+    assert sizes.crop_share(3) == 3 / 8 and sizes.crop_share(30) == 1.0
 
 
 def test_the_procedural_demo_stages_are_unchanged(tmp_path):

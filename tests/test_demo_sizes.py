@@ -4,15 +4,16 @@
 import json
 import math
 import random
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from conftest import within
 from cvampose import cli
-from cvampose.demo import demo
-from cvampose.demo import sizes as demo_sizes
-from cvampose.demo.sizes import SIZES, choose_size, predict_ladder, predict_seconds, size_named
+from cvampose.demo import calibration, demo, sizes, time_model
+from cvampose.demo.sizes import SIZES, choose_size, size_named
+from cvampose.demo.time_model import predict_ladder, predict_seconds
 from cvampose.errors import CvamInputError
 
 
@@ -33,7 +34,7 @@ def test_the_ladder_doubles_the_training_images_at_the_same_epochs():
     for s in SIZES:
         assert demo.DemoSettings.for_size(s.name).train_images == s.train_images
         assert demo.DemoSettings.for_size(s.name).size_name() == s.name
-    assert demo.DemoSettings.quick().size_name() == demo_sizes.QUICK
+    assert demo.DemoSettings.quick().size_name() == sizes.QUICK
     assert demo.DemoSettings(train_images=1250).size_name() is None  # accuracy_budget's 0.5x: no rung
 
 
@@ -74,31 +75,51 @@ def test_choose_size_takes_the_largest_that_fits_else_the_smallest():
     assert size.name == "1x" and "no size" in note and "smallest" in note
 
 
-@pytest.mark.parametrize("name", sorted(demo_sizes.REFERENCE_RUNS))
+@pytest.mark.parametrize("name", sorted(time_model.REFERENCE_RUNS))
 def test_the_time_model_predicts_its_reference_runs(name):
-    run = demo_sizes.REFERENCE_RUNS[name]
+    run = time_model.REFERENCE_RUNS[name]
     predicted = predict_seconds(run["train_images"], run["calibration"], cvae_epochs=run["cvae_epochs"],
                                 head_epochs=run["head_epochs"])  # the recipe's epochs when it ran
-    assert set(predicted["stages"]) == set(run["stage_seconds"]) == set(demo_sizes.STAGES)
+    assert set(predicted["stages"]) == set(run["stage_seconds"]) == set(time_model.STAGES)
     assert predicted["total"] == pytest.approx(sum(run["stage_seconds"].values()), rel=0.05)  # the goal: 15 %
-    for stage in demo_sizes.TAIL:  # the fixed tail of the 1x run, scaled by the machine's speed
+    for stage in time_model.TAIL:  # the fixed tail of the 1x run, scaled by the machine's speed
         if name == "1x":
             assert predicted["stages"][stage] == pytest.approx(run["stage_seconds"][stage], abs=0.1)
 
 
+def test_the_time_model_constants_are_its_data_file():
+    """The fitted constants and the runs they were fitted on are package data beside the module (shipped:
+    pyproject's package-data), each run with its command, recipe and machine; the model on them predicts the
+    ladder it predicted when they were Python literals (the 1x reference's calibration, 3 CVAE and 30 head
+    epochs)."""
+    path = time_model.CONSTANTS_FILE
+    assert path.parent == Path(time_model.__file__).resolve().parent and path.suffix == ".json"
+    data = json.loads(path.read_text(encoding="utf-8"))
+    assert data["reference_runs"] == time_model.REFERENCE_RUNS and time_model.REFERENCE is time_model.REFERENCE_RUNS["1x"]
+    assert (data["stage_factors"], data["stage_fixed_s"]) == (time_model.STAGE_FACTORS, time_model.STAGE_FIXED_S)
+    for run in data["reference_runs"].values():
+        assert {"command", "recipe", "machine", "train_images", "stage_seconds", "calibration"} <= set(run)
+        assert set(run["stage_seconds"]) == set(time_model.STAGES)
+    pyproject = (Path(__file__).resolve().parents[1] / "pyproject.toml").read_text(encoding="utf-8")
+    assert '"cvampose.demo" = ["*.json"]' in pyproject
+    cal = time_model.REFERENCE["calibration"]
+    totals = {s.name: predict_seconds(s.train_images, cal, cvae_epochs=3, head_epochs=30)["total"] for s in SIZES}
+    assert totals == {"1x": 565.5, "2x": 1034.7, "4x": 1973.2, "8x": 3850.3, "16x": 7604.5}
+
+
 def test_the_time_model_grows_with_the_size():
-    cal = demo_sizes.REFERENCE["calibration"]
+    cal = time_model.REFERENCE["calibration"]
     one = predict_seconds(2500, cal)
     ladder = predict_ladder(cal)
     totals = [ladder[s.name]["total"] for s in SIZES]
     assert all(b > a for a, b in zip(totals, totals[1:]))
-    fixed = demo_sizes.fixed_seconds(cal)
+    fixed = time_model.fixed_seconds(cal)
     assert all(0 < f < 60 for f in fixed.values())
     # at fixed head epochs (the recipe's rotation cap rises to its min_steps at 1x only)
     ladder = {s.name: predict_seconds(s.train_images, cal, head_epochs=30) for s in SIZES}
     for a, b in zip(SIZES, SIZES[1:]):
-        for stage in demo_sizes.STAGES:
-            if stage in demo_sizes.TAIL:  # the fixed tail: the same test split at every size
+        for stage in time_model.STAGES:
+            if stage in time_model.TAIL:  # the fixed tail: the same test split at every size
                 assert ladder[b.name]["stages"][stage] == ladder[a.name]["stages"][stage]
             else:  # twice the images: the part beyond the stage's fixed seconds about doubles
                 grown = (ladder[b.name]["stages"][stage] - fixed[stage]) / (ladder[a.name]["stages"][stage] - fixed[stage])
@@ -115,13 +136,13 @@ def test_the_time_model_counts_each_heads_epochs_as_train_heads_caps_them():
 
     heads = load_recipe("cpu").resolved("train_heads")
     for size in SIZES:
-        w = demo_sizes.workload(size.train_images)
+        w = time_model.workload(size.train_images)
         rows = int(round(w.train_crops))
         assert w.rotation_epochs == heads.epoch_cap("rotation", rows)
         assert w.translation_epochs == heads.epoch_cap("distance", rows) == heads.epoch_cap("centre", rows)
-    one, two = demo_sizes.workload(2500), demo_sizes.workload(5000)
+    one, two = time_model.workload(2500), time_model.workload(5000)
     assert one.rotation_epochs == 29 and two.rotation_epochs == 20  # 16 steps an epoch at 1x: min_steps 450 rules
-    cal = demo_sizes.REFERENCE["calibration"]
+    cal = time_model.REFERENCE["calibration"]
     fewer = predict_seconds(5000, cal)["stages"]["train-heads"]
     assert fewer < predict_seconds(5000, cal, head_epochs=30)["stages"]["train-heads"]
 
@@ -134,7 +155,7 @@ def test_the_quick_calibration_is_fast_finite_and_leaves_the_random_state(tmp_pa
 
     before = (torch.random.get_rng_state().clone(), np.random.get_state()[1].copy(), random.getstate(),
               torch.get_num_threads())
-    cal = demo_sizes.calibrate("quick", "tiny", threads=1, quick=True)
+    cal = calibration.calibrate("quick", "tiny", threads=1, quick=True)
     after = (torch.random.get_rng_state(), np.random.get_state()[1], random.getstate(), torch.get_num_threads())
     assert torch.equal(before[0], after[0]) and (before[1] == after[1]).all() and before[2:] == after[2:]
     rates = [k for k in cal if k.endswith(("_per_s", "_s_per_image", "_s_per_crop", "_s_per_row"))]
@@ -155,11 +176,11 @@ def test_the_heads_config_follows_the_recipe():
     from cvampose.recipes import load_recipe
 
     settings = load_recipe("cpu").resolved("train_heads")
-    cfg = demo_sizes.heads_config_for(settings, 256, 8)
+    cfg = calibration.heads_config_for(settings, 256, 8)
     assert cfg.rotation_hidden == tuple(int(w) for w in settings.rotation_hidden.split(","))
     assert cfg.rotation_head == settings.rotation_head
     other = replace(settings, rotation_hidden="64,32", rotation_head="grid", rotation_cells=512)
-    cfg = demo_sizes.heads_config_for(other, 256, 8)
+    cfg = calibration.heads_config_for(other, 256, 8)
     assert (cfg.rotation_hidden, cfg.rotation_head, cfg.rotation_cells) == ((64, 32), "grid", 512)
 
 
@@ -184,7 +205,7 @@ def test_a_different_size_on_the_quick_demo_folder_is_one_line(quick_demo, capsy
     assert (out / "summary.json").stat().st_mtime_ns == stamp
 
 
-FAKE_CAL = dict(demo_sizes.REFERENCE_RUNS["1x"]["calibration"])
+FAKE_CAL = dict(time_model.REFERENCE_RUNS["1x"]["calibration"])
 
 
 @pytest.fixture
@@ -199,12 +220,12 @@ def no_stages(monkeypatch):
     def never(*a, **k):
         raise AssertionError("calibrated")
 
-    monkeypatch.setattr(demo_sizes, "calibrate", never)
+    monkeypatch.setattr(calibration, "calibrate", never)
     return ran
 
 
 def test_no_flags_calibrate_print_every_size_and_run_the_largest_that_fits(tmp_path, monkeypatch, capsys, no_stages):
-    monkeypatch.setattr(demo_sizes, "calibrate", lambda *a, **k: dict(FAKE_CAL, seconds=20.0, others_busy_cores=0.1))
+    monkeypatch.setattr(calibration, "calibrate", lambda *a, **k: dict(FAKE_CAL, seconds=20.0, others_busy_cores=0.1))
     totals = {name: p["total"] / 60 for name, p in predict_ladder(FAKE_CAL).items()}
     limit = (totals["2x"] + totals["4x"]) / 2
     assert cli.main(["demo", "--out", str(tmp_path / "d"), "--minutes", f"{limit:.2f}"]) == 0
@@ -217,7 +238,7 @@ def test_no_flags_calibrate_print_every_size_and_run_the_largest_that_fits(tmp_p
     record = json.loads((tmp_path / "d" / demo.SIZE_RECORD).read_text())
     assert record["size"] == "2x" and record["calibration"]["seconds"] == 20.0
     assert record["predicted_minutes"]["total"] == pytest.approx(totals["2x"], abs=0.01)
-    assert set(record["predicted_minutes"]["stages"]) == set(demo_sizes.STAGES)
+    assert set(record["predicted_minutes"]["stages"]) == set(time_model.STAGES)
     # nothing fits: the smallest, saying so
     assert cli.main(["demo", "--out", str(tmp_path / "e"), "--minutes", "0.5"]) == 0
     assert "no size is predicted to fit" in capsys.readouterr().out

@@ -16,9 +16,19 @@ from pathlib import Path
 from typing import Any, Callable, Mapping
 
 from cvampose.bop.model_checks import ModelsCheck, check_models
-from cvampose.demo import sizes as demo_sizes
+from cvampose.demo import calibration as machine  # as machine: plan_size has arguments calibrate and calibration
 from cvampose.demo.pipeline import Stage, StageFailed, StageRunner, read_state
-from cvampose.demo.sizes import QUICK, SIZE_NAMES, SIZES, size_named, size_of_train_images
+from cvampose.demo.sizes import (
+    PROCEDURAL_OBJECTS,
+    QUICK,
+    SIZE_NAMES,
+    SIZES,
+    choose_size,
+    crop_share,
+    size_named,
+    size_of_train_images,
+)
+from cvampose.demo.time_model import predict_ladder
 from cvampose.errors import CvamInputError
 from cvampose.fileio import read_json, write_json
 from cvampose.recipes import load_recipe
@@ -288,12 +298,12 @@ def plan_size(out: str | Path, size: str | None = None, minutes: float = DEFAULT
     else ``size``, else the largest size predicted to fit ``minutes`` with headroom
     (:func:`cvampose.demo.sizes.choose_size`; the smallest if none does).
     ``calibrate`` (default: only when choosing by ``minutes``) measures the machine first
-    (:func:`cvampose.demo.sizes.calibrate`), unless a ``calibration`` is given; with one, the predicted
+    (:func:`cvampose.demo.calibration.calibrate`), unless a ``calibration`` is given; with one, the predicted
     minutes of every size are printed (``say``) and recorded. ``models``: the user's meshes (``n_objects`` of
     them), which the calibration renders and the record names (a folder of other objects is a CvamInputError).
     Returns the record."""
     out = Path(out)
-    requested = demo_sizes.QUICK if quick else (demo_sizes.size_named(size).name if size is not None else None)
+    requested = QUICK if quick else (size_named(size).name if size is not None else None)
     record = read_size_record(out)
     if record is not None:
         if record.get("models") != models:
@@ -303,7 +313,7 @@ def plan_size(out: str | Path, size: str | None = None, minutes: float = DEFAULT
                                  f"{again} to resume it, or choose another --out")
         if requested is not None and requested != record["size"]:
             flag = "--quick" if quick else "--size"
-            same = "--quick" if record["size"] == demo_sizes.QUICK else f"--size {record['size']}"
+            same = "--quick" if record["size"] == QUICK else f"--size {record['size']}"
             raise CvamInputError(out / SIZE_RECORD, flag, f"this folder holds the {record['size']} demo, not "
                                  f"{requested}: rerun without {flag} (or with {same}) to resume it, or choose "
                                  "another --out")
@@ -316,19 +326,19 @@ def plan_size(out: str | Path, size: str | None = None, minutes: float = DEFAULT
     settings = DemoSettings.quick() if quick else DemoSettings()
     if calibration is None and (calibrate if calibrate is not None else requested is None) and not quick:
         say("calibrating this machine (~30 s: a few images, crops and training steps with the demo's code) ...")
-        calibration = demo_sizes.calibrate(settings.recipe, settings.synth_preset, threads=threads, device=device,
+        calibration = machine.calibrate(settings.recipe, settings.synth_preset, threads=threads, device=device,
                                            models_dir=models)
     record = {"size": requested, "chosen_by": "--quick" if quick else ("--size" if requested else f"--minutes {minutes:g}"),
               "calibration": dict(calibration) if calibration is not None and not quick else None,
               "predicted_minutes": None, "ladder_predicted_minutes": None}
     if models is not None:
         record["models"] = models
-    share = 1.0 if models is None else demo_sizes.crop_share(int(n_objects or demo_sizes.PROCEDURAL_OBJECTS))
+    share = 1.0 if models is None else crop_share(int(n_objects or PROCEDURAL_OBJECTS))
     if record["calibration"] is not None:
-        ladder = demo_sizes.predict_ladder(record["calibration"], settings.recipe, crop_share=share)
+        ladder = predict_ladder(record["calibration"], settings.recipe, crop_share=share)
         totals = {name: _minutes(p)["total"] for name, p in ladder.items()}
         if requested is None:
-            chosen, note = demo_sizes.choose_size(totals, minutes)
+            chosen, note = choose_size(totals, minutes)
             record.update(size=chosen.name, note=note)
         record.update(ladder_predicted_minutes=totals, predicted_minutes=_minutes(ladder[record["size"]]))
         say(format_calibration(record["calibration"]))
@@ -336,7 +346,7 @@ def plan_size(out: str | Path, size: str | None = None, minutes: float = DEFAULT
         say(record.get("note") or f"running size {record['size']} (--size)")
     else:
         if requested is None:  # told not to calibrate, with no size: the smallest
-            record.update(size=demo_sizes.SIZES[0].name, chosen_by="the smallest (no calibration)")
+            record.update(size=SIZES[0].name, chosen_by="the smallest (no calibration)")
         say(f"demo size {record['size']} ({record['chosen_by']})")
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / SIZE_RECORD, record)
