@@ -1,6 +1,11 @@
-"""End to end: `cvampose demo --quick` runs every stage on tiny generated data, and a rerun skips them all."""
+"""End to end: `cvampose demo --quick` runs every stage on tiny generated data, a rerun skips them all, and
+its results are the recorded ones to the last digit where they were recorded."""
 
+import csv
+import hashlib
+import io
 import json
+from pathlib import Path
 
 import pytest
 
@@ -29,3 +34,54 @@ def test_quick_demo_runs_every_stage_and_resumes(quick_demo, capsys):
     assert cli.main(["demo", "--out", str(out), "--quick"]) == 0
     err = capsys.readouterr().err
     assert err.count("skipped") == len(summary["stage_seconds"])
+
+
+# The quick demo's results CSVs (every column but `time`, the measured seconds), as SHA-256 of their text, on
+# the machines they were recorded on: floating-point sums depend on the CPU's kernels (torch's capability,
+# the CPU model) and the thread count, so the digits are the same only there. A change of the code that
+# changes a pose changes them; where a change is meant to change them, record the new ones (the skip or the
+# failure prints them).
+QUICK_DEMO_DIGITS = [
+    {"cpu": "AMD EPYC", "capability": "AVX2", "torch": "2.13.0+cpu", "threads": 1,
+     "csv_sha256": {"cvam_synlmo-test.csv": "a7fa3b2cf6f72d037fc0a7230f989a56700e106fb2024f357a28953b22d311f7",
+                    "lut_synlmo-test.csv": "89d39d8bcbc20e1274ef28016aeaba08857d303a18eec16546b38c57dda51f68"}},
+    {"cpu": "AMD EPYC", "capability": "AVX2", "torch": "2.13.0+cpu", "threads": 2,
+     "csv_sha256": {"cvam_synlmo-test.csv": "95b1dad86c8cac5a6ebfd5d74f58d1bd453c96bba47ea9a5403d97e259b34862",
+                    "lut_synlmo-test.csv": "733002ec3c7bc388868d9d14f679ce0ac4b4167d45be73d01ef8152423e9bad1"}},
+]
+
+
+def _cpu_model() -> str:
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return "unknown"
+    return next((line.split(":", 1)[1].strip() for line in lines if line.startswith("model name")), "unknown")
+
+
+def results_digest(path: Path) -> str:
+    """SHA-256 of a results CSV's text without its `time` column."""
+    rows = list(csv.DictReader(path.open(newline="")))
+    buf = io.StringIO()
+    cols = [c for c in (rows[0] if rows else {}) if c != "time"]
+    writer = csv.DictWriter(buf, fieldnames=cols, extrasaction="ignore", lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    return hashlib.sha256(buf.getvalue().encode()).hexdigest()
+
+
+def test_quick_demo_gives_the_recorded_digits(quick_demo):
+    """The procedural demo unchanged to the last digit at a fixed thread count: its results CSVs (all but the
+    measured `time`) are the recorded ones, on a machine and thread count they were recorded for."""
+    import torch
+
+    out, _ = quick_demo
+    summary = json.loads((out / "summary.json").read_text())
+    threads = summary["threads_used"]["train-cvae"]
+    key = {"cpu": _cpu_model(), "capability": torch.backends.cpu.get_cpu_capability(), "torch": torch.__version__,
+           "threads": threads}
+    got = {p.name: results_digest(p) for p in sorted((out / "run" / "results").glob("*.csv"))}
+    record = next((r for r in QUICK_DEMO_DIGITS if all(r[k] == v for k, v in key.items())), None)
+    if record is None:
+        pytest.skip(f"no recorded digits for {key}: {got}")
+    assert got == record["csv_sha256"], f"the quick demo's results changed on {key}: {got}"

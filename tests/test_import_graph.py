@@ -107,3 +107,17 @@ def test_no_import_circles():
         lines.append("circle: " + " ↔ ".join(group))
         lines += [f"    {a} (line {ln}) imports {b}" for a in group for b, ln in graph[a].items() if b in group]
     assert not groups, "\n".join(lines)
+
+
+# The command line and the shared plumbing; everything else lives in a room (a subpackage: bop, render, synth,
+# data, models, run, train, eval, baselines, inference, demo, refine, commands, recipes).
+ROOT_MODULES = {"__init__", "__main__", "cli", "version", "errors", "fileio", "settings", "settings_cli", "checks",
+                "devices", "threads", "hardware", "workers", "interrupts", "forkserver_preload"}
+
+
+def test_the_package_root_holds_only_the_cli_and_the_plumbing():
+    loose = {p.stem for p in PACKAGE.glob("*.py")} - ROOT_MODULES
+    assert not loose, f"modules at the package root that belong in a room: {sorted(loose)}"
+    rooms = [p for p in PACKAGE.iterdir() if p.is_dir() and p.name != "__pycache__"]
+    assert {"inference", "demo", "run"} <= {p.name for p in rooms}
+    assert all((p / "__init__.py").is_file() for p in rooms), "every room is a package"
