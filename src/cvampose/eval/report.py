@@ -34,7 +34,7 @@ from cvampose.eval.plots import plot_centre_error_boxes, plot_mspd_recall_boxes,
 from cvampose.eval.vis import ObjectCache, render_image
 from cvampose.fileio import read_json, write_json, write_text
 from cvampose.render.object_view import render_target_view
-from cvampose.run.folder import Run
+from cvampose.run.folder import REPORT_PAGE, REPORT_SUMMARY, Run
 
 __all__ = ["build_report", "render_store_targets", "METHODS"]
 log = logging.getLogger(__name__)
@@ -153,7 +153,7 @@ def build_report(
 
     check_output_dir(out, "--out", inputs=(dataset,))
     out.mkdir(parents=True, exist_ok=True)
-    (out / "report.md").unlink(missing_ok=True)  # an older page must not pass for this one if we stop early
+    (out / REPORT_PAGE).unlink(missing_ok=True)  # an older page must not pass for this one if we stop early
     page = _Page()
     summary: dict[str, Any] = {"run": str(run.folder.resolve()), "figures": []}
     page.add(f"# CVAM-Pose report: `{run.folder.resolve()}`", "")
@@ -190,9 +190,9 @@ def build_report(
     if page.missing:
         page.add("## Missing pieces", "", *[f"- {m}" for m in page.missing], "")
     summary["missing"] = page.missing
-    md = out / "report.md"
+    md = out / REPORT_PAGE
     write_text(md, "\n".join(page.lines) + "\n")
-    write_json(out / "summary.json", summary)
+    write_json(out / REPORT_SUMMARY, summary)
     return md
 
 

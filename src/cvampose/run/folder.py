@@ -38,7 +38,7 @@ from cvampose.data.store import manifest_fingerprints
 from cvampose.errors import CvamInputError
 from cvampose.fileio import read_json, write_json
 
-__all__ = ["BORDERS", "OUTPUT_FOLDERS", "FitFiles", "Run", "RunConfig", "check_made_from", "check_run_values",
+__all__ = ["BORDERS", "OUTPUT_FOLDERS", "REPORT_PAGE", "REPORT_SUMMARY", "FitFiles", "Run", "RunConfig", "check_made_from", "check_run_values",
            "file_sha1", "heads_name", "run_config_value", "store_path"]
 
 BORDERS = ("pad", "clip")
@@ -46,6 +46,8 @@ OUTPUT_FOLDERS = ("results", "eval", "report", "vis")
 """Folders of a run that commands write their outputs into (never inputs of a later command)."""
 RESERVED_NAMES = ("cvae", "latents", "export", "results", "eval", "report")
 """Folders of a run that no heads folder may be called."""
+REPORT_PAGE, REPORT_SUMMARY = "report.md", "summary.json"
+"""The files of a report folder (``RUN/report/`` or ``cvampose report --out DIR``)."""
 
 
 def heads_name(value: Any, flag: str = "--heads") -> str:
@@ -400,11 +402,11 @@ class Run:
     @property
     def report_path(self) -> Path:
         """The report's page (``RUN/report/report.md``)."""
-        return self.report_dir / "report.md"
+        return self.report_dir / REPORT_PAGE
 
     @property
     def report_summary_path(self) -> Path:
-        return self.report_dir / "summary.json"
+        return self.report_dir / REPORT_SUMMARY
 
     def inputs(self, with_export: bool = True) -> list[Path]:
         """What the run folder holds as inputs of the commands that read it, for the output guard: its
