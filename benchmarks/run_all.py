@@ -74,6 +74,11 @@ HEADLINES: dict[str, dict[str, Callable[[dict], Any]]] = {
         "eval_s_per_1000_estimates": lambda j: j["seconds_per_1000_estimates"]["workers=2"],
         "eval_s_per_1000_estimates_1_worker": lambda j: j["seconds_per_1000_estimates"]["workers=1"],
     },
+    "refine.py": {
+        "refine_s_per_detection": lambda j: _dig(j, "methods", "cvam", "seconds_per_detection", "refine"),
+        "refine_verify_s_per_detection": lambda j: _dig(j, "methods", "cvam", "seconds_per_detection", "verify"),
+        "refine_lut_s_per_detection": lambda j: _dig(j, "methods", "lut", "seconds_per_detection", "refine"),
+    },
 }
 
 
