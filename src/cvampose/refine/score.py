@@ -27,13 +27,12 @@ import math
 import numpy as np
 
 from cvampose.refine.window import UNIFORM_DENSITY, Window
-from cvampose.render.raycast import RenderModel, surface_samples
+from cvampose.render.raycast import RenderModel
 
 HUBER_GREY = 20.0  # grey levels: residuals beyond this weigh less in the lighting fit (occluders, wrong parts)
 LIGHT_ITERATIONS = 2  # reweighted least-squares passes after the first
 _REMAP_WIDTH = 256
-LIGHT_MODEL = 'linear'
-FIXED_SHADING = True
+_DIAG = np.arange(4)
 AREA_CAP = 3.0  # a grazing hit turned to face the camera grows at most this much
 
 
@@ -65,7 +64,8 @@ def fit_lighting(albedo: np.ndarray, normals_cam: np.ndarray, observed: np.ndarr
     for it in range(LIGHT_ITERATIONS + 1):
         Ft = (F * w).transpose(0, 2, 1)  # (3, 4, P)
         G = (Ft @ F).astype(np.float64)
-        G += (1e-4 * np.trace(G, axis1=1, axis2=2)[:, None, None] / 4.0 + 1e-6) * np.eye(4)  # flat faces
+        diag = G[:, _DIAG, _DIAG]
+        G[:, _DIAG, _DIAG] = diag + (1e-4 * diag.sum(axis=1, keepdims=True) / 4.0 + 1e-6)  # flat faces: one normal
         theta = np.linalg.solve(G, (Ft @ obs).astype(np.float64))[..., 0]
         if it == LIGHT_ITERATIONS:
             break
@@ -74,36 +74,8 @@ def fit_lighting(albedo: np.ndarray, normals_cam: np.ndarray, observed: np.ndarr
     return theta
 
 
-def fit_lambert(albedo: np.ndarray, normals_cam: np.ndarray, observed: np.ndarray) -> np.ndarray:
-    """(3, 5): per channel [ambient, intensity] and (row 0, cols 2:5) one light direction: observed_c ~
-    albedo_c * (a_c + k_c * max(0, n . l))."""
-    theta = fit_lighting(albedo, normals_cam, observed)
-    lvec = (theta[:, 1:] * np.abs(theta[:, :1]).clip(1e-6)).sum(axis=0)
-    norm = float(np.linalg.norm(lvec))
-    ldir = lvec / norm if norm > 1e-12 else np.array([0.0, 0.0, -1.0])
-    lam = np.maximum(normals_cam @ ldir, 0.0).astype(np.float32)
-    w = np.ones(len(albedo), np.float32)
-    out = np.zeros((3, 5))
-    out[:, 2:] = ldir
-    for it in range(LIGHT_ITERATIONS + 1):
-        for c in range(3):
-            F = np.stack([albedo[:, c], albedo[:, c] * lam], axis=1)
-            Fw = F * w[:, None]
-            G = (Fw.T @ F).astype(np.float64) + (1e-4 * float(np.trace(Fw.T @ F)) / 2 + 1e-6) * np.eye(2)
-            out[c, :2] = np.linalg.solve(G, (Fw.T @ observed[:, c]).astype(np.float64))
-        if it == LIGHT_ITERATIONS:
-            break
-        r = np.sqrt(((observed - predict_colors(out, albedo, normals_cam)) ** 2).sum(axis=1))
-        w = np.where(r < HUBER_GREY, 1.0, HUBER_GREY / np.maximum(r, 1e-6)).astype(np.float32)
-    return out
-
-
 def predict_colors(theta: np.ndarray, albedo: np.ndarray, normals_cam: np.ndarray) -> np.ndarray:
-    """(P, 3) colours of hits under the fitted lighting ``theta`` (3, 4) (or (3, 5), :func:`fit_lambert`)."""
-    if theta.shape[1] == 5:
-        lam = np.maximum(normals_cam @ theta[0, 2:], 0.0)
-        shade = theta[:, 0][None, :] + lam[:, None] * theta[:, 1][None, :]
-        return albedo * shade.astype(np.float32)
+    """(P, 3) colours of hits under the fitted lighting ``theta`` (3, 4)."""
     shade = theta[:, 0][None, :] + normals_cam @ theta[:, 1:].T  # (P, 3)
     return albedo * shade.astype(np.float32)
 
@@ -112,59 +84,66 @@ class PoseScore:
     """The score of one pose in one window (:attr:`value`), rendered once, and of poses near it (:meth:`at`)."""
 
     def __init__(self, window: Window, model: RenderModel, R_m2c: np.ndarray, t_m2c: np.ndarray, *,
-                 supersample: int = 2, sigma: float = 12.0, outlier: float = 0.1):
+                 supersample: int = 2, sigma: float = 12.0, outlier: float = 0.1, move_stride: int = 1):
         self.window = window
+        self.move_stride = int(move_stride)
         self.R = np.asarray(R_m2c, np.float64)
         self.t = np.asarray(t_m2c, np.float64)
-        self.sigma, self.outlier = float(sigma), float(outlier)
-        self._log_norm = -1.5 * math.log(2.0 * math.pi * self.sigma ** 2)
-        s = surface_samples(model, self.R, self.t, window.K, window.size, window.size, supersample)
-        self.points = s.points
-        self.normals = s.normals
-        self.albedo = s.colors
-        self.depth = s.depth.astype(np.float64)
-        self.weight = 1.0 / float(s.supersample ** 2)
+        self._c_gauss = math.log(1.0 - outlier) - 1.5 * math.log(2.0 * math.pi * sigma ** 2)
+        self._c_outlier = math.log(outlier * UNIFORM_DENSITY)
+        self._inv_2var = 1.0 / (2.0 * sigma ** 2)
+        s = window.sample_camera(supersample).samples(model, self.R, self.t)
         self.hits = len(s.points)
-        n_cam = self.normals @ self.R.T
-        cam = self.points @ self.R.T + self.t
-        self._inv_facing = 1.0 / np.maximum(-(n_cam * cam).sum(axis=1), 1e-9)
-        self._n_cam = n_cam
+        self.weight = 1.0 / float(s.supersample ** 2)
+        self.points = s.points
+        self.depth = s.depth.astype(np.float64)
+        n_cam = s.normals @ self.R.T
+        self.normals = s.normals
+        self._n_dot_x = (s.normals * s.points).sum(axis=1)  # n . X in the model frame: n_cam . X_cam = n . X + n . R^T t
+        self._inv_facing = 1.0 / np.maximum(-(self._n_dot_x + s.normals @ (self.R.T @ self.t)), 1e-9)
         observed, log_bg, inside = sample_window(window, s.uv)
         self.theta = np.zeros((3, 4))
         if inside.sum() >= 4:
-            fit = fit_lambert if LIGHT_MODEL == "lambert" else fit_lighting
-            self.theta = fit(self.albedo[inside], n_cam[inside], observed[inside])
-        self.value = float(self._terms(observed, log_bg, inside, n_cam, None).sum())
+            self.theta = fit_lighting(s.colors[inside], n_cam[inside], observed[inside])
+        # the colours each hit predicts. A move keeps them: a light of any direction is fitted, and a turned
+        # object is the same object under a turned light, so a refit would follow the turn (turning the normals
+        # under this fit instead would penalise every turn)
+        self.predicted = predict_colors(self.theta, s.colors, n_cam)
+        terms = self._terms(observed, log_bg, inside, None)
+        self.value = float(terms.sum())
+        k = self.move_stride  # the hits that moves are scored on: every k-th (their share of a pixel times k)
+        self._moved = (self.points[::k], self.depth[::k], self.normals[::k], self._n_dot_x[::k],
+                       self._inv_facing[::k], self.predicted[::k])
+        self.moved_value = float(terms[::k].sum()) * k
+        """:attr:`value` as :meth:`at` scores it (on every ``move_stride``-th hit): what moves compare with."""
 
-    def _terms(self, observed: np.ndarray, log_bg: np.ndarray, inside: np.ndarray, n_cam: np.ndarray,
+    def _terms(self, observed: np.ndarray, log_bg: np.ndarray, inside: np.ndarray,
                area: np.ndarray | None) -> np.ndarray:
         """Per hit: its pixel share times (log p_obj - log p_bg) of the window samples; 0 outside the image."""
-        pred = predict_colors(self.theta, self.albedo, n_cam)
-        r2 = ((observed - pred) ** 2).sum(axis=1)
-        log_obj = np.logaddexp(math.log(1.0 - self.outlier) + self._log_norm - r2 / (2.0 * self.sigma ** 2),
-                               math.log(self.outlier * UNIFORM_DENSITY))
+        r2 = ((observed - self.predicted) ** 2).sum(axis=1)
+        log_obj = np.logaddexp(self._c_gauss - r2 * self._inv_2var, self._c_outlier)
         w = self.weight if area is None else self.weight * area
         return np.where(inside, w * (log_obj - log_bg), 0.0)
 
     def at(self, R_m2c: np.ndarray, t_m2c: np.ndarray) -> float:
-        """The score of a pose near the rendered one, from the same hits moved rigidly (module docstring)."""
+        """The score of a pose near the rendered one, from the same hits moved rigidly (module docstring), on
+        every ``move_stride``-th hit (compare it with :attr:`moved_value`)."""
         if self.hits == 0:
             return 0.0
-        cam = self.points @ R_m2c.T + t_m2c
-        z = cam[:, 2]
+        points, depth, normals, n_dot_x, inv_facing, predicted = self._moved
+        KR = self.window.K @ R_m2c
+        p = points @ KR.T + self.window.K @ t_m2c  # (P, 3) projective window coordinates; p_z = depth
+        z = p[:, 2]
         if np.any(z <= 1e-6):
             return -math.inf
-        p = cam @ self.window.K.T
-        observed, log_bg, inside = sample_window(self.window, p[:, :2] / p[:, 2:3])
-        # the lighting was fitted at the rendered pose and a light of any direction is fitted: a turned object
-        # is the same object under a turned light, so the colours stay those predicted at the rendered pose
-        # (turning the normals under the fixed fit would penalise every turn, which a refit does not)
-        n_cam = self.normals @ R_m2c.T
+        observed, log_bg, inside = sample_window(self.window, p[:, :2] / z[:, None])
         # a hit's image area is (pixel share) * |n . X| / Z^3 up to constants: it follows the move, turning
         # to the camera grows it, turning away shrinks it (to nothing once the face turns its back)
-        facing = np.maximum(-(n_cam * cam).sum(axis=1), 0.0)
-        area = np.minimum(facing * self._inv_facing * (self.depth / z) ** 3, AREA_CAP)
-        return float(self._terms(observed, log_bg, inside, self._n_cam if FIXED_SHADING else n_cam, area).sum())
+        facing = np.maximum(-(n_dot_x + normals @ (R_m2c.T @ t_m2c)), 0.0)
+        area = np.minimum(facing * inv_facing * (depth / z) ** 3, AREA_CAP) * self.move_stride
+        r2 = ((observed - predicted) ** 2).sum(axis=1)
+        log_obj = np.logaddexp(self._c_gauss - r2 * self._inv_2var, self._c_outlier)
+        return float(np.where(inside, self.weight * area * (log_obj - log_bg), 0.0).sum())
 
 
 __all__ = ["PoseScore", "fit_lighting", "predict_colors", "sample_window"]

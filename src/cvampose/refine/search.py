@@ -22,28 +22,41 @@ TRANSLATION_DIMS = (0, 1, 2)
 ALL_DIMS = (0, 1, 2, 3, 4, 5)
 
 
-def _axis_angle(w: np.ndarray) -> np.ndarray:
-    """Rotation matrix of the rotation vector ``w`` (3,) radians (Rodrigues)."""
-    th = float(np.linalg.norm(w))
+def _axis_angle(w: tuple[float, float, float]) -> np.ndarray:
+    """Rotation matrix of the rotation vector ``w`` radians (Rodrigues)."""
+    th = math.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
     if th < 1e-15:
         return np.eye(3)
-    k = w / th
-    Kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + math.sin(th) * Kx + (1.0 - math.cos(th)) * (Kx @ Kx)
+    x, y, z = w[0] / th, w[1] / th, w[2] / th
+    c, s = math.cos(th), math.sin(th)
+    v = 1.0 - c
+    return np.array([[c + x * x * v, x * y * v - z * s, x * z * v + y * s],
+                     [y * x * v + z * s, c + y * y * v, y * z * v - x * s],
+                     [z * x * v - y * s, z * y * v + x * s, c + z * z * v]])
 
 
 def move_pose(R_m2c: np.ndarray, t_m2c: np.ndarray, K: np.ndarray, d: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
-    """(R, t mm) after the move ``d = (du, dv, dlogz, wx, wy, wz)`` (module docstring) with intrinsics K."""
+    """(R, t mm) after the move ``d = (du, dv, dlogz, wx, wy, wz)`` (module docstring) with intrinsics K
+    [[fx, s, cx], [0, fy, cy], [0, 0, 1]]. Scalar arithmetic: it runs thousands of times per detection."""
     du, dv, dlogz, wx, wy, wz = (float(x) for x in d)
-    p = K @ t_m2c
-    z = float(t_m2c[2]) * math.exp(dlogz)
-    t2 = z * np.linalg.solve(K, np.array([p[0] / p[2] + du, p[1] / p[2] + dv, 1.0]))
-    ray = t2 / np.linalg.norm(t2)
-    across = np.array([1.0, 0.0, 0.0]) - ray[0] * ray
-    across /= max(float(np.linalg.norm(across)), 1e-12)
-    w = wx * across + wy * np.cross(ray, across) + wz * ray
+    tx, ty, tz = (float(x) for x in t_m2c)
+    fx, sk, cx, fy, cy = float(K[0, 0]), float(K[0, 1]), float(K[0, 2]), float(K[1, 1]), float(K[1, 2])
+    # the origin's projection (u, v), shifted, back-projected at the new depth
+    u = (fx * tx + sk * ty + cx * tz) / tz + du
+    v = (fy * ty + cy * tz) / tz + dv
+    z = tz * math.exp(dlogz)
+    yn = (v - cy) / fy
+    xn = (u - cx - sk * yn) / fx
+    t2 = np.array([xn * z, yn * z, z])
     if not (wx or wy or wz):
         return np.asarray(R_m2c, np.float64), t2
+    n = math.sqrt(xn * xn + yn * yn + 1.0)
+    rx, ry, rz = xn / n, yn / n, 1.0 / n  # the viewing ray
+    ax, ay, az = 1.0 - rx * rx, -rx * ry, -rx * rz  # camera x minus its part along the ray
+    na = math.sqrt(ax * ax + ay * ay + az * az) or 1e-12
+    ax, ay, az = ax / na, ay / na, az / na
+    bx, by, bz = ry * az - rz * ay, rz * ax - rx * az, rx * ay - ry * ax  # ray x across
+    w = (wx * ax + wy * bx + wz * rx, wx * ay + wy * by + wz * ry, wx * az + wy * bz + wz * rz)
     return _axis_angle(w) @ R_m2c, t2
 
 
@@ -74,8 +87,8 @@ def compass_search(start: PoseScore, render: Callable[[np.ndarray, np.ndarray], 
     dims = list(dims)
     rendered_dims = set(rendered_dims)
     while scale >= min_scale and renders < max_renders:
-        f0 = cur.value
-        best_val, best_d, best_rendered = f0, None, None
+        f0, f0_moved = cur.value, cur.moved_value  # rendered moves compare with the first, moved hits the second
+        best_gain, best_d, best_rendered = 0.0, None, None
         newton = np.zeros(6)
         for i in dims:
             h = steps[i] * scale
@@ -87,30 +100,31 @@ def compass_search(start: PoseScore, render: Callable[[np.ndarray, np.ndarray], 
                 if i in rendered_dims:
                     scored = render(*pose)
                     renders += 1
-                    val = scored.value
+                    gain = scored.value - f0
                 else:
-                    scored, val = None, cur.at(*pose)
+                    scored = None
+                    gain = cur.at(*pose) - f0_moved
                     moves += 1
-                f.append(val)
-                if val > best_val:
-                    best_val, best_d, best_rendered = val, d, scored
-            fp, fm = f
-            curv = fp - 2.0 * f0 + fm
-            if curv < 0 and max(fp, fm) <= f0 - 0.5 * curv:  # a peak inside the bracket
-                newton[i] = float(np.clip(0.5 * h * (fm - fp) / -curv, -h, h))
-            elif max(fp, fm) > f0:
-                newton[i] = h if fp >= fm else -h
-        trial, trial_val = None, -math.inf
+                f.append(gain)
+                if gain > best_gain:
+                    best_gain, best_d, best_rendered = gain, d, scored
+            gp, gm = f
+            curv = gp + gm
+            if curv < 0 and max(gp, gm) <= -0.5 * curv:  # a peak inside the bracket
+                newton[i] = float(np.clip(0.5 * h * (gm - gp) / -curv, -h, h))
+            elif max(gp, gm) > 0:
+                newton[i] = h if gp >= gm else -h
+        trial, trial_gain = None, -math.inf
         if np.count_nonzero(newton) > 1:  # the combined move (a single one is among the moves tried)
             pose = move_pose(cur.R, cur.t, K, newton)
             if any(newton[i] for i in rendered_dims):
                 trial = render(*pose)
                 renders += 1
-                trial_val = trial.value
+                trial_gain = trial.value - f0
             else:
-                trial_val = cur.at(*pose)
+                trial_gain = cur.at(*pose) - f0_moved
                 moves += 1
-        if trial_val > best_val:
+        if trial_gain > best_gain:
             d, scored = newton, trial
         elif best_d is not None:
             d, scored = best_d, best_rendered

@@ -13,6 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cvampose.render.raycast import SampleCamera
+
 # A colour outside every histogram bin of the background still has this density (an occluder, a colour the
 # ring does not show): the uniform density over the RGB cube, per grey level cubed.
 UNIFORM_DENSITY = 1.0 / 256.0 ** 3
@@ -30,6 +32,13 @@ class Window:
     K: np.ndarray
     square: tuple[float, float, float]
     log_background: np.ndarray
+
+    def sample_camera(self, supersample: int) -> SampleCamera:
+        """The checked camera that casts ``supersample`` rays a side per window pixel (made once per count)."""
+        cams = self.__dict__.setdefault("_cameras", {})
+        if supersample not in cams:
+            cams[supersample] = SampleCamera.of(self.K, self.size, self.size, supersample)
+        return cams[supersample]
 
     def __post_init__(self) -> None:
         self.stack = np.concatenate([self.image, self.log_background[..., None],

@@ -381,36 +381,61 @@ def surface_samples(model: RenderModel, R_m2c: np.ndarray, t_m2c: np.ndarray, K:
     s = int(supersample)
     if s < 1 or s != supersample:
         raise CvamInputError(None, "supersample", f"expected an integer >= 1, got {supersample!r}")
-    width, height = int(width), int(height)
-    K_s, Kinv = _check_camera(np.diag([s, s, 1.0]) @ np.asarray(K, np.float64), width * s, height * s)
+    K_s, Kinv = _check_camera(np.diag([s, s, 1.0]) @ np.asarray(K, np.float64), int(width) * s, int(height) * s)
     R, t = _check_pose(R_m2c, t_m2c, 0)
-    spans = _pixel_spans(model.hull_vertices @ R.T + t, K_s, width * s, height * s)
-    if spans is None:
-        empty = np.zeros((0, 3))
-        return SurfaceSamples(np.zeros(0, np.int64), np.zeros((0, 2)), empty, empty, np.zeros((0, 3), np.float32),
-                              np.zeros(0, np.float32), width, height, s)
-    v0, u_lo, rows, cols, dirs = span_rays(spans, R, Kinv)
-    origin = -R.T @ t
-    res = model._cast(origin, dirs, full=True)
-    hit = np.flatnonzero(res["tfar"] < _MISS)
-    r, c = rows[hit].astype(np.int64) + v0, cols[hit].astype(np.int64) + u_lo
-    tfar = res["tfar"][hit]
-    points = origin + tfar[:, None].astype(np.float64) * dirs[hit].astype(np.float64)
-    prim = res["primID"][hit]
-    b1, b2 = res["u"][hit][:, None], res["v"][hit][:, None]
-    fv = model.faces[prim]
-    if model._colors_uniform:
-        colors = np.broadcast_to(model.vertex_colors[0], (len(hit), 3)).astype(np.float32)
-    else:
-        vc = model.vertex_colors
-        colors = (np.float32(1.0) - b1 - b2) * vc[fv[:, 0]] + b1 * vc[fv[:, 1]] + b2 * vc[fv[:, 2]]
-    normals = model.face_normals[prim]
-    back = model._n_dot_a[prim] > normals @ origin  # the camera behind the face's plane: it shows its back
-    normals = np.where(back[:, None], -normals, normals)
-    uv = np.stack([(c + 0.5) / s, (r + 0.5) / s], axis=1)
-    return SurfaceSamples(pixel=(r // s) * width + (c // s), uv=uv, points=points, normals=normals,
-                          colors=np.asarray(colors, np.float32), depth=tfar.astype(np.float32), width=width,
-                          height=height, supersample=s)
+    return SampleCamera(K_s, Kinv, int(width), int(height), s).samples(model, R, t)
+
+
+class SampleCamera:
+    """A checked camera for many :func:`surface_samples` calls of one image size (the refinement scores
+    hundreds of poses in one window): ``K_s`` and ``Kinv`` of the supersampled image."""
+
+    def __init__(self, K_s: np.ndarray, Kinv: np.ndarray, width: int, height: int, supersample: int):
+        self.K_s, self.Kinv, self.width, self.height, self.s = K_s, Kinv, width, height, supersample
+
+    @classmethod
+    def of(cls, K: np.ndarray, width: int, height: int, supersample: int = 1) -> "SampleCamera":
+        """The camera of a ``width`` x ``height`` image with intrinsics K, cast at ``supersample`` rays a side."""
+        s = int(supersample)
+        if s < 1 or s != supersample:
+            raise CvamInputError(None, "supersample", f"expected an integer >= 1, got {supersample!r}")
+        K_s, Kinv = _check_camera(np.diag([s, s, 1.0]) @ np.asarray(K, np.float64), int(width) * s, int(height) * s)
+        return cls(K_s, Kinv, int(width), int(height), s)
+
+    def samples(self, model: RenderModel, R: np.ndarray, t: np.ndarray) -> SurfaceSamples:
+        """:func:`surface_samples` of ``model`` at a finite pose (R (3, 3), t (3,) mm float64, not checked)."""
+        s, width, height = self.s, self.width, self.height
+        spans = _pixel_spans(model.hull_vertices @ R.T + t, self.K_s, width * s, height * s)
+        if spans is None:
+            empty = np.zeros((0, 3))
+            return SurfaceSamples(np.zeros(0, np.int64), np.zeros((0, 2)), empty, empty, np.zeros((0, 3), np.float32),
+                                  np.zeros(0, np.float32), width, height, s)
+        v0, u_lo, rows, cols, dirs = span_rays(spans, R, self.Kinv)
+        origin = -R.T @ t
+        res = model._cast(origin, dirs, full=True)
+        hit = np.flatnonzero(res["tfar"] < _MISS)
+        r, c = rows[hit].astype(np.int64) + v0, cols[hit].astype(np.int64) + u_lo
+        tfar = res["tfar"][hit]
+        points = origin + tfar[:, None].astype(np.float64) * dirs[hit].astype(np.float64)
+        prim = res["primID"][hit]
+        fv = model.faces[prim]
+        if model._colors_uniform:
+            colors = np.broadcast_to(model.vertex_colors[0], (len(hit), 3)).astype(np.float32)
+        else:
+            b1, b2 = res["u"][hit][:, None], res["v"][hit][:, None]
+            vc = model.vertex_colors
+            colors = (np.float32(1.0) - b1 - b2) * vc[fv[:, 0]] + b1 * vc[fv[:, 1]] + b2 * vc[fv[:, 2]]
+        normals = model.face_normals[prim]
+        back = model._n_dot_a[prim] > normals @ origin  # the camera behind the face's plane: it shows its back
+        normals = np.where(back[:, None], -normals, normals)
+        uv = np.empty((len(hit), 2))
+        uv[:, 0] = c
+        uv[:, 1] = r
+        uv += 0.5
+        uv /= s
+        return SurfaceSamples(pixel=(r // s) * width + (c // s), uv=uv, points=points, normals=normals,
+                              colors=np.asarray(colors, np.float32), depth=tfar.astype(np.float32), width=width,
+                              height=height, supersample=s)
 
 
 def render_depth(
