@@ -194,3 +194,29 @@ class LutBaseline:
                 R[valid] = to_camera(to_allocentric(self.R[j], self.K[j], self.bbox[j]), K[valid], np.asarray(bbox)[valid])
             t[valid] = lut_translation(self.t[j], self.bbox[j], self.K[j], np.asarray(bbox)[valid], K[valid])
         return R, t, valid
+
+    def neighbours(
+        self, mu: torch.Tensor | np.ndarray, obj_ids: np.ndarray, bbox: np.ndarray, K: np.ndarray, k: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The poses of the ``k`` nearest same-object training codes of N test crops, nearest first, as
+        :meth:`estimate` gives the first: (R (N,k,3,3), t (N,k,3) mm, valid (N,k) bool; False where the
+        codebook has fewer than k codes of that object). The refinement's candidates (:mod:`cvampose.refine`)."""
+        obj_ids = np.asarray(obj_ids, np.int64).reshape(-1)
+        n, k = len(obj_ids), max(1, int(k))
+        K = np.broadcast_to(np.asarray(K, np.float64), (n, 3, 3)) if np.ndim(K) == 2 else np.asarray(K, np.float64)
+        bbox = np.asarray(bbox, np.float64).reshape(n, 4)
+        q = torch.as_tensor(np.asarray(mu) if not isinstance(mu, torch.Tensor) else mu)
+        idx, _ = top_same_object(self.codes, self._obj_t, q, torch.as_tensor(obj_ids), k)
+        idx = idx.cpu().numpy()
+        valid = idx >= 0
+        R = np.full((n, k, 3, 3), np.nan)
+        t = np.full((n, k, 3), np.nan)
+        rows, cols = np.nonzero(valid)
+        if len(rows):
+            j = idx[rows, cols]
+            R_j = self.R[j]
+            if self.allocentric:
+                R_j = to_camera(to_allocentric(R_j, self.K[j], self.bbox[j]), K[rows], bbox[rows])
+            R[rows, cols] = R_j
+            t[rows, cols] = lut_translation(self.t[j], self.bbox[j], self.K[j], bbox[rows], K[rows])
+        return R, t, valid

@@ -7,11 +7,14 @@ The detections of one image go through the networks in batches of up to :data:`P
 ``torch.inference_mode()``, so memory stays bounded however many boxes an image has.
 ``method="lut"`` replaces the heads by the AAE-style lookup table of :mod:`cvampose.baselines.lut`.
 ``backend="onnx"`` runs encoder + heads as the ONNX graph of :mod:`cvampose.inference.export` under ONNX Runtime
-(CPU) instead of PyTorch, with the same cropping and decoding.
+(CPU) instead of PyTorch, with the same cropping and decoding. ``refine=True`` (or the run's recipe) then
+verifies candidate poses against the image with the objects' models and refines the best
+(:mod:`cvampose.refine`, :mod:`cvampose.inference.refining`).
 """
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 import warnings
@@ -30,8 +33,19 @@ from cvampose.data.crop import CropError, crop_and_resize
 from cvampose.devices import resolve_device
 from cvampose.errors import CvamInputError
 from cvampose.inference.export import OnnxPoseSession, ensure_export
+from cvampose.inference.refining import (
+    Refinement,
+    apply_result,
+    dataset_model_paths,
+    folder_model_paths,
+    require_models,
+    run_refine_settings,
+    training_models_folder,
+)
 from cvampose.inference.rerank import rerank_rotations
 from cvampose.models.heads import heads_poses
+from cvampose.refine.config import RefineSettings
+from cvampose.refine.pool import ImageJob, refine_images
 from cvampose.run.folder import Run, heads_name
 
 # Detections of one image that go through the networks together: an image with 100,000 boxes is cropped and
@@ -72,6 +86,7 @@ class Predictor:
         method: str = "cvam",
         onnx_session: Any = None,
         rerank_lut: Any = None,
+        refinement: Refinement | None = None,
     ) -> None:
         if method not in ("cvam", "lut"):
             raise ValueError(f"method must be 'cvam' or 'lut', not {method!r}")
@@ -99,6 +114,11 @@ class Predictor:
         self.rerank_lut = rerank_lut
         """A :class:`cvampose.baselines.lut.LutBaseline` whose candidates the grid head re-ranks
         (:mod:`cvampose.inference.rerank`, the heads' ``rotation_decoder: rerank``), or None: the head's own rotation."""
+        self.refinement = refinement if refinement is not None else Refinement(RefineSettings())
+        """:class:`cvampose.inference.refining.Refinement`: the settings (``refine`` on or off by default), the
+        objects' model files and the codebook the refinement uses; :meth:`attach_models` sets the files."""
+        self.last_refined = False
+        """Whether the last :meth:`predict_many` refined its poses."""
         # heads / lut may be None for an encoder-only Predictor (encode_crops, reconstruct); predict() checks.
 
     # ------------------------------------------------------------------ construction
@@ -111,9 +131,16 @@ class Predictor:
         method: str = "cvam",
         backend: str = "torch",
         onnx_path: str | Path | None = None,
+        models: str | Path | None = None,
+        refine: RefineSettings | None = None,
     ) -> "Predictor":
         """Load ``RUN/config.json``, the best CVAE and ``RUN/<heads>/`` (or, for ``method="lut"``, the LUT) of the
         run folder ``run_dir`` (or a :class:`cvampose.run.folder.Run`).
+
+        Refinement (:meth:`predict`'s ``refine``): ``refine`` settings (default: the ``refine`` section of the
+        recipe the run was trained with: on for ``cpu``, off for ``paper``) and the objects' models from
+        ``models`` (a BOP ``models/`` folder or PLY/OBJ meshes in mm), else from the ``models/`` of the dataset
+        the run was trained on, where it still exists.
 
         ``device``: ``cpu``, ``cuda``, ``cuda:N`` or None (cuda if available), as the CLI's ``--device``
         (:func:`cvampose.devices.resolve_device`: another value, or CUDA that is not there, is a
@@ -149,8 +176,17 @@ class Predictor:
             lut = LutBaseline.from_run(run, device=dev)
         else:
             raise CvamInputError(None, "method", f"must be 'cvam' or 'lut', not {method!r}")
+        settings = refine if refine is not None else run_refine_settings(run)
+        folder = Path(models) if models is not None else training_models_folder(run)
+        paths = folder_model_paths(folder, objects) if folder is not None else {}
+        codebook = (lambda: LutBaseline.from_run(run, device=dev)) if method == "cvam" else None  # noqa: E731
         return cls(cvae, head_module, coding, objects, crop_size, border, dev, lut=lut, method=method,
-                   onnx_session=session, rerank_lut=rerank_lut)
+                   onnx_session=session, rerank_lut=rerank_lut, refinement=Refinement(settings, paths, codebook))
+
+    def attach_models(self, models: str | Path | dict) -> None:
+        """Refine with these models: a folder (a BOP ``models/``, or PLY/OBJ meshes in mm) or {obj_id: mesh file}."""
+        paths = folder_model_paths(models, self.objects) if isinstance(models, (str, Path)) else models
+        self.refinement = self.refinement.with_models(paths)
 
     # ------------------------------------------------------------------ networks
     def _labels_onehot(self, labels: np.ndarray) -> torch.Tensor:
@@ -212,7 +248,8 @@ class Predictor:
         return R, t
 
     # ------------------------------------------------------------------ prediction
-    def predict(self, rgb: np.ndarray, detections: Iterable[dict], K: np.ndarray, hypotheses: int = 0) -> list[dict]:
+    def predict(self, rgb: np.ndarray, detections: Iterable[dict], K: np.ndarray, hypotheses: int = 0,
+                refine: bool | None = None) -> list[dict]:
         """Poses for one image: rgb H×W×3 uint8, detections [{obj_id, bbox [x,y,w,h], score}], K 3×3.
 
         Returns [{obj_id, score, R (3,3), t (3,) mm, bbox (4,)}] in input order; unknown objects and boxes
@@ -229,7 +266,25 @@ class Predictor:
         ranking), a hypotheses head its hypotheses by confidence, a regression head its one rotation at
         probability 1. Heads whose rotation decoder is ``rerank`` give the grid head's modes too, so their
         first hypothesis is the grid head's own rotation, not the re-ranked LUT pose ``R``.
+
+        ``refine`` (default: the refinement settings' ``refine``, see :meth:`from_run`; True needs the objects'
+        models, :meth:`attach_models`) verifies candidate poses (:mod:`cvampose.inference.candidates`)
+        against the image with the object's model and refines the best (:mod:`cvampose.refine`): ``R`` and
+        ``t`` are then the refined pose, ``unrefined`` holds the heads' (or the LUT's) ``{R, t}`` and
+        ``refine`` says what was done (``score``, the candidate ``source`` it started from, ``skipped``: why a
+        pose was left as it came, ``renders``, ``seconds``). Hypotheses stay the rotation head's.
         """
+        refine = self._refine_wanted(refine)
+        poses = self._image_poses(rgb, detections, K, hypotheses, refine)
+        if refine and poses:
+            results = self.refinement.refine_here(rgb, K, [p["bbox"] for p in poses], [p["obj_id"] for p in poses],
+                                                  [p.pop("candidates") for p in poses])
+            poses = [apply_result(p, r) for p, r in zip(poses, results)]
+        return poses
+
+    def _image_poses(self, rgb: np.ndarray, detections: Iterable[dict], K: np.ndarray, hypotheses: int,
+                     candidates: bool) -> list[dict]:
+        """:meth:`predict` without refinement, each pose with its refinement ``candidates`` where asked."""
         hypotheses = self.check_hypotheses(hypotheses)
         rgb = np.asarray(rgb)
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
@@ -240,12 +295,37 @@ class Predictor:
         parsed = [_parse_detection(i, det) for i, det in enumerate(detections)]  # every detection checked first
         out: list[dict] = []
         for c0 in range(0, len(parsed), PREDICT_CHUNK):  # memory bounded by the chunk, not the detections
-            out.extend(self._predict_chunk(rgb, parsed[c0:c0 + PREDICT_CHUNK], c0, K, hypotheses))
+            out.extend(self._predict_chunk(rgb, parsed[c0:c0 + PREDICT_CHUNK], c0, K, hypotheses, candidates))
         return out
 
+    def _refine_wanted(self, refine: Any) -> bool:
+        """Whether :meth:`predict` refines: ``refine`` (a bool), or None for the settings' choice, which is off
+        (with a logged note) where no model is known; True on the ONNX backend or without models is a
+        CvamInputError."""
+        if refine is None:
+            want = bool(self.refinement.settings.refine) and self.onnx is None
+            if want and not self.refinement.model_paths:
+                if not getattr(self, "_noted_no_models", False):
+                    self._noted_no_models = True
+                    logging.getLogger(__name__).warning(
+                        "the refinement settings refine, but no object models are known: poses are not refined "
+                        "(Predictor.from_run(run, models=FOLDER) or predictor.attach_models(FOLDER))")
+                return False
+            return want
+        if not isinstance(refine, (bool, np.bool_)):
+            raise CvamInputError(None, "refine", f"expected True, False or None, got {refine!r:.40}")
+        if refine and self.onnx is not None:
+            raise CvamInputError(None, "refine", "the refinement's candidates come from the torch heads: use the "
+                                 "torch backend, or refine=False")
+        if refine and not self.refinement.model_paths:
+            raise CvamInputError(None, "refine", "needs the objects' models: Predictor.from_run(run, models=FOLDER) "
+                                 "or predictor.attach_models(FOLDER)")
+        return bool(refine)
+
     def _predict_chunk(self, rgb: np.ndarray, parsed: list[tuple[int, np.ndarray, float]], first: int,
-                       K: np.ndarray, hypotheses: int) -> list[dict]:
-        """:meth:`predict` on detections ``first, first + 1, ...`` (parsed): crops, codes and poses."""
+                       K: np.ndarray, hypotheses: int, candidates: bool = False) -> list[dict]:
+        """:meth:`predict` on detections ``first, first + 1, ...`` (parsed): crops, codes and poses (and with
+        ``candidates`` each pose's refinement candidates)."""
         kept: list[dict] = []
         crops, labels = [], []
         for i, (obj, box, score) in enumerate(parsed, start=first):
@@ -265,7 +345,7 @@ class Predictor:
         labels_a = np.asarray(labels, np.int64)
         obj_ids = np.asarray([d["obj_id"] for d in kept], np.int64)
         boxes = np.stack([d["bbox"] for d in kept])
-        hyps = None
+        hyps, cands = None, None
         if self.onnx is not None:
             R, _, t = self.onnx.poses(np.stack(crops), labels_a, boxes, K)
         else:
@@ -274,6 +354,8 @@ class Predictor:
                 mu, _ = self.cvae.encode(x, self._labels_onehot(labels_a))
                 R, t = self._poses_from_codes(mu.float(), labels_a, obj_ids, boxes, K, (rgb.shape[1], rgb.shape[0]))
                 hyps = self._hypotheses_from_codes(mu.float(), labels_a, boxes, K, t, hypotheses) if hypotheses else None
+                cands = (self.refinement.candidates(self, mu.float(), labels_a, obj_ids, boxes, K, R, t)
+                         if candidates else None)
         out = []
         for j, d in enumerate(kept):
             i = d.pop("index")
@@ -284,6 +366,8 @@ class Predictor:
             out.append({**d, "R": np.asarray(R[j], np.float64), "t": np.asarray(t[j], np.float64)})
             if hyps is not None:
                 out[-1]["hypotheses"] = hyps[j]
+            if cands is not None:
+                out[-1]["candidates"] = cands[j]
         return out
 
     def check_hypotheses(self, hypotheses: Any, flag: str = "hypotheses") -> int:
@@ -331,14 +415,20 @@ class Predictor:
         score_min: float | None = None,
         hypotheses: int = 0,
         hypotheses_out: list | None = None,
+        refine: bool | None = None,
+        workers: int = 1,
+        unrefined_out: list | None = None,
     ) -> list:
         """Poses for a whole split: ``dataset`` a BopDataset, ``detections`` a list of Detection records.
 
         Per image: every detection whose obj_id is one of the run's objects (and score ≥ ``score_min``),
-        sorted by decreasing score. Returns PoseEstimate records; ``time`` = wall seconds spent on that
-        image (reading it, cropping, the networks, decoding; not the detector's time), the same for all rows.
-        With ``hypotheses=K``, ``hypotheses_out`` (a list) receives per estimate, in the same order, its K
-        hypotheses as :meth:`predict` gives them.
+        sorted by decreasing score. Returns PoseEstimate records; ``time`` = seconds spent on that image
+        (reading it, cropping, the networks, decoding, and the refinement's seconds of its detections; not the
+        detector's time), the same for all rows. With ``hypotheses=K``, ``hypotheses_out`` (a list) receives
+        per estimate, in the same order, its K hypotheses as :meth:`predict` gives them.
+
+        ``refine`` (as :meth:`predict`'s) refines with the dataset's own ``models/`` over ``workers`` processes;
+        ``unrefined_out`` (a list) then receives the unrefined estimates in the same order.
         """
         hypotheses = self.check_hypotheses(hypotheses)
         finite_number(score_min, "score_min", allow_none=True)  # a numpy number yes, a string no
@@ -351,10 +441,53 @@ class Predictor:
             if score_min is not None and float(det.score) < score_min:
                 continue
             per_image.setdefault((int(det.scene_id), int(det.im_id)), []).append(det)
-        known = set(dataset.images())
+        refinement = self.refinement
+        if refine is None or refine:  # the dataset's models are the ones its images show
+            refinement = refinement.with_models(dataset_model_paths(dataset, self.objects))
+            if refine:
+                require_models(refinement, sorted({int(d.obj_id) for dets in per_image.values() for d in dets}),
+                               str(dataset.root / "models"))
+        saved, self.refinement = self.refinement, refinement
+        try:
+            refine = self._refine_wanted(refine)
+            self.last_refined = refine
+            images = self._split_poses(dataset, per_image, hypotheses, refine, progress)
+        finally:
+            self.refinement = saved
+        if refine:
+            jobs = [ImageJob(str(path), K, [(p["bbox"], p["obj_id"], p.pop("candidates")) for p in poses])
+                    for _, path, K, poses, _ in images]
+            results = refine_images(jobs, refinement.model_paths, refinement.settings, workers)
+            bar = tqdm(total=sum(len(j.detections) for j in jobs), desc=f"refine ({self.method})", unit="det",
+                       disable=not progress)
+            refined = []
+            for (key, path, K, poses, seconds), res in zip(images, results):
+                bar.update(len(res))
+                refined.append((key, path, K, [apply_result(p, r) for p, r in zip(poses, res)],
+                                seconds + sum(r.seconds for r in res)))
+            bar.close()
+            images = refined
         estimates: list = []
-        keys = sorted(per_image)
-        for key in tqdm(keys, desc=f"predict ({self.method})", unit="img", disable=not progress):
+        for key, _, _, poses, seconds in images:
+            for p in poses:
+                estimates.append(PoseEstimate(scene_id=key[0], im_id=key[1], obj_id=p["obj_id"], score=p["score"],
+                                              R_m2c=p["R"], t_m2c=p["t"], time=seconds))
+                if unrefined_out is not None:
+                    plain = p.get("unrefined", p)
+                    unrefined_out.append(PoseEstimate(scene_id=key[0], im_id=key[1], obj_id=p["obj_id"],
+                                                      score=p["score"], R_m2c=plain["R"], t_m2c=plain["t"],
+                                                      time=seconds))
+                if hypotheses:
+                    hypotheses_out.append(p["hypotheses"])
+        return estimates
+
+    def _split_poses(self, dataset: Any, per_image: dict, hypotheses: int, candidates: bool,
+                     progress: bool) -> list[tuple]:
+        """Per image (sorted by key): (key, image path, K, unrefined poses (with candidates where asked),
+        seconds spent on it)."""
+        known = set(dataset.images())
+        out = []
+        for key in tqdm(sorted(per_image), desc=f"predict ({self.method})", unit="img", disable=not progress):
             if key not in known:
                 raise CvamInputError(None, "detections", f"scene {key[0]} image {key[1]} is not in the "
                                      f"{dataset.split} split of {dataset.root}")
@@ -364,17 +497,12 @@ class Predictor:
             rgb = read_rgb(rgb_path)
             check_image_size(rgb, dataset.camera.width, dataset.camera.height, rgb_path)
             K = dataset.annotations(*key).camera.K
-            poses = self.predict(rgb, [{"obj_id": d.obj_id, "bbox": d.bbox_xywh, "score": d.score} for d in dets], K,
-                                 hypotheses=hypotheses)
+            poses = self._image_poses(rgb, [{"obj_id": d.obj_id, "bbox": d.bbox_xywh, "score": d.score} for d in dets],
+                                      K, hypotheses, candidates)
             if self.device.type == "cuda":
                 torch.cuda.synchronize(self.device)
-            elapsed = time.perf_counter() - t0
-            for p in poses:
-                estimates.append(PoseEstimate(scene_id=key[0], im_id=key[1], obj_id=p["obj_id"], score=p["score"],
-                                              R_m2c=p["R"], t_m2c=p["t"], time=elapsed))
-                if hypotheses:
-                    hypotheses_out.append(p["hypotheses"])
-        return estimates
+            out.append((key, rgb_path, K, poses, time.perf_counter() - t0))
+        return out
 
 
 def _parse_detection(i: int, det: Any) -> tuple[int, np.ndarray, float]:

@@ -50,6 +50,14 @@ REPORT_PAGE, REPORT_SUMMARY = "report.md", "summary.json"
 """The files of a report folder (``RUN/report/`` or ``cvampose report --out DIR``)."""
 
 
+UNREFINED_SUFFIX = "-unrefined"  # a method's poses before the refinement (cvam-unrefined, lut-unrefined)
+
+
+def unrefined_method(method: str) -> str:
+    """The name of ``method``'s unrefined poses in the results and eval files (``cvam`` → ``cvam-unrefined``)."""
+    return method + UNREFINED_SUFFIX
+
+
 def heads_name(value: Any, flag: str = "--heads") -> str:
     """The name of a heads folder inside a run (``--heads NAME`` of the writer and of every reader): a plain
     folder name, not one of the run's own folders; else a CvamInputError naming ``flag``."""
