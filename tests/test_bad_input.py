@@ -72,9 +72,11 @@ def copy(tiny: dict, key: str, tmp_path: Path) -> Path:
     return dst
 
 
-def predict_argv(run, ds, out, method="cvam", det=None) -> list:
+def predict_argv(run, ds, out, method="cvam", det=None, refine=False) -> list:
+    """``predict`` of a tiny run (unrefined unless ``refine``: these probes are about the heads' poses)."""
     det = det or Path(ds) / "detections" / "synth-detector_test.json"
-    return ["predict", run, ds, "--detections", det, "--out", out, "--method", method, "--quiet"]
+    return ["predict", run, ds, "--detections", det, "--out", out, "--method", method, "--quiet",
+            *([] if refine else ["--no-refine"])]
 
 
 def _rows(csv: Path) -> list[str]:
@@ -687,7 +689,7 @@ def test_hypotheses_are_one_ranking_bounded_by_the_head(tiny, tmp_path, capsys):
     rgb = np.zeros((480, 640, 3), np.uint8)
     K = np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1.0]])
     det = [{"obj_id": pred.objects[0], "bbox": [100, 100, 50, 60], "score": 0.9}]
-    one = pred.predict(rgb, det, K, hypotheses=np.int64(1))[0]
+    one = pred.predict(rgb, det, K, hypotheses=np.int64(1), refine=False)[0]
     assert np.array_equal(one["hypotheses"][0]["R"], one["R"])
     for bad in (top + 1, 10**9, "3", np.float64(3.0)):
         with pytest.raises(CvamInputError, match="hypotheses"), within(60):

@@ -114,7 +114,7 @@ def test_predict_folder_naming_time_and_objects(setup, method):
     tmp, root, det, run = setup
     out = tmp / f"res_{method}"
     rc = main(["predict", str(run), str(root), "--split", "test", "--detections", str(det),
-               "--out", str(out) + "/", "--method", method, "--quiet"])
+               "--out", str(out) + "/", "--method", method, "--quiet", "--no-refine"])
     assert rc == 0
     csv = out / f"{method}_tinyds-test.csv"
     assert csv.is_file()
@@ -165,7 +165,7 @@ def test_predict_backend_onnx_gives_the_torch_poses(setup, capsys):
 
     tmp, root, det, run = setup
     args = ["predict", str(run), str(root), "--detections", str(det), "--quiet"]
-    assert main(args + ["--out", str(tmp / "torch.csv"), "--device", "cpu"]) == 0
+    assert main(args + ["--out", str(tmp / "torch.csv"), "--device", "cpu", "--no-refine"]) == 0
     assert main(args + ["--out", str(tmp / "onnx.csv"), "--backend", "onnx"]) == 0
     assert "onnx on cpu" in capsys.readouterr().out
     a, b = read_results_csv(tmp / "torch.csv"), read_results_csv(tmp / "onnx.csv")

@@ -1,7 +1,7 @@
 """Recipes: named, versioned settings files for every stage, shipped with the package (one YAML per recipe).
 
 A recipe names the values that differ from the settings dataclasses' defaults, per stage section
-(``preprocess``, ``train_cvae``, ``train_heads``); ``base: OTHER`` starts from another recipe. The default
+(``preprocess``, ``train_cvae``, ``train_heads``, ``refine``: the render-and-compare after the heads); ``base: OTHER`` starts from another recipe. The default
 recipe of the command line is :data:`DEFAULT_RECIPE` (``cpu``: settings chosen for a CPU budget and little
 data, which is what users run); ``paper`` is the published method, which is what the dataclass defaults are,
 so its file overrides nothing. ``--recipe NAME`` selects one on ``preprocess`` and ``train``;
@@ -17,18 +17,20 @@ from typing import Any
 
 from cvampose.data.config import PreprocessConfig
 from cvampose.errors import CvamInputError
+from cvampose.refine.config import RefineSettings
 from cvampose.settings import coerce_values, dump_settings, read_settings_file, settings_dict
 from cvampose.train.config import CvaeTrainSettings, HeadsTrainSettings
 
 RECIPE_DIR = Path(__file__).resolve().parent
 DEFAULT_RECIPE = "cpu"
-SECTIONS = ("preprocess", "train_cvae", "train_heads")
+SECTIONS = ("preprocess", "train_cvae", "train_heads", "refine")
 _HEADER_KEYS = ("name", "version", "description", "base")
 
 
 def stage_classes() -> dict[str, type]:
     """The settings dataclass of every recipe section."""
-    return {"preprocess": PreprocessConfig, "train_cvae": CvaeTrainSettings, "train_heads": HeadsTrainSettings}
+    return {"preprocess": PreprocessConfig, "train_cvae": CvaeTrainSettings, "train_heads": HeadsTrainSettings,
+            "refine": RefineSettings}
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,7 @@
 # (docs/design.md, docs/experiments/), never on test targets.
 # Bump `version` when a value changes: run folders record the recipe's name and version.
 name: cpu
-version: 7
+version: 8
 description: >
   The demo's settings for a CPU budget: 64 px padded crops with pixel-aligned (crop) targets, the compact
   preset for 3 epochs (bf16 where native), lr 1e-3, the plain reconstruction sum, gradient clipping at
@@ -12,7 +12,10 @@ description: >
   minibatches of 1024 for 20 (rotation) and 30 (centre, distance) epochs (more where that is under 450 steps),
   the lr along half a cosine to 1e-6 at each head's cap, the rotation as a
   classification over a 4,096-cell grid about the viewing ray (soft labels up to symmetry, validated on
-  the rotation recall), trained on posterior draws (bf16 where native), normalized coding.
+  the rotation recall), trained on posterior draws (bf16 where native), normalized coding. At test time
+  every pose is verified and refined against the image with the object's mesh (render and compare, RGB
+  only, on the CPU): the heads' pose, 12 modes of the grid head and 12 nearest training poses scored,
+  the best refined in rotation and translation.
 preprocess:
   size: 64                 # the compact preset's input
   border: pad              # keeps the aspect of truncated objects (and is what crop targets align with)
@@ -44,3 +47,9 @@ train_heads:
   rotation_head: grid      # val AR_MSSD 0.114 / AR_MSPD 0.301 (sigma 20) vs L1 regression 0.088 / 0.234, LUT 0.085 / 0.254
   rotation_decoder: auto   # unseen-mesh set: rerank val 0.078/0.293 vs head 0.070/0.269; the demo's 1x: head 0.119/0.315 vs 0.114/0.308
   bf16: null               # where native, as the CVAE; 1x val (bf16 emulated) 0.142/0.364 vs fp32 0.137/0.363
+refine:
+  refine: true             # demo 2x, 300 val crops (AR_MSSD/MSPD): heads 0.281/0.521, verified 0.384/0.625, refined 0.502/0.685
+  candidate_modes: 12      # 16 modes + 16 neighbours: 0.499/0.686 at 95 ms a detection; 8 + 8: 0.493/0.681 at 81 ms
+  candidate_neighbours: 12 # the LUT's rotations at the heads' translation: rotation coverage 0.767 at 16 vs the modes' 0.747
+  coarse_scale: 0.5        # rendered rotations down to half the first step: 0.502/0.685 vs 0.494/0.685 at 0.25 (more renders)
+  move_stride: 3           # warped moves on every 3rd hit: same val AR as every hit at a third of the cost
