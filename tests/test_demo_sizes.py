@@ -79,7 +79,7 @@ def test_choose_size_takes_the_largest_that_fits_else_the_smallest():
 def test_the_time_model_predicts_its_reference_runs(name):
     run = time_model.REFERENCE_RUNS[name]
     predicted = predict_seconds(run["train_images"], run["calibration"], cvae_epochs=run["cvae_epochs"],
-                                head_epochs=run["head_epochs"])  # the recipe's epochs when it ran
+                                head_epochs=run["head_epochs"], refine=False)  # the recipe when it ran
     assert set(predicted["stages"]) == set(run["stage_seconds"]) == set(time_model.STAGES)
     assert predicted["total"] == pytest.approx(sum(run["stage_seconds"].values()), rel=0.05)  # the goal: 15 %
     for stage in time_model.TAIL:  # the fixed tail of the 1x run, scaled by the machine's speed
@@ -103,8 +103,32 @@ def test_the_time_model_constants_are_its_data_file():
     pyproject = (Path(__file__).resolve().parents[1] / "pyproject.toml").read_text(encoding="utf-8")
     assert '"cvampose.demo" = ["*.json"]' in pyproject
     cal = time_model.REFERENCE["calibration"]
-    totals = {s.name: predict_seconds(s.train_images, cal, cvae_epochs=3, head_epochs=30)["total"] for s in SIZES}
+    totals = {s.name: predict_seconds(s.train_images, cal, cvae_epochs=3, head_epochs=30, refine=False)["total"]
+              for s in SIZES}
     assert totals == {"1x": 565.5, "2x": 1034.7, "4x": 1973.2, "8x": 3850.3, "16x": 7604.5}
+
+
+def test_the_time_model_counts_the_refinement():
+    """A refining recipe's demo: each predict stage adds the test detections' refinement over the workers
+    (the same at every size: one test split), and the unrefined predict and evaluate stages are the
+    plain ones' seconds again."""
+    cal = time_model.REFERENCE["calibration"]
+    plain = predict_seconds(2500, cal, refine=False)["stages"]
+    refined = predict_seconds(2500, cal, refine=True)["stages"]
+    assert set(refined) == set(plain) | set(time_model.UNREFINED_STAGES)
+    assert list(refined)[-1] == "report"  # in the order the demo runs them
+    detections = time_model.TEST_CROPS * time_model.DETECTIONS_PER_TEST_CROP
+    for method in ("cvam", "lut"):
+        added = refined[f"predict-{method}"] - plain[f"predict-{method}"]
+        expected = detections * time_model.REFINE["s_per_detection"][method] / cal["crop_workers"] \
+            + time_model.REFINE["fixed_s"]
+        assert added == pytest.approx(expected * time_model.machine_speed(cal), abs=0.2)
+        assert refined[f"predict-{method}-unrefined"] == plain[f"predict-{method}"]
+        assert refined[f"evaluate-{method}-unrefined"] == plain[f"evaluate-{method}"]
+    assert predict_seconds(2500, cal)["stages"] == refined  # the cpu recipe refines
+    assert set(predict_seconds(2500, cal, "paper")["stages"]) == set(time_model.STAGES)  # the paper does not
+    bigger = predict_seconds(20000, cal, refine=True)["stages"]
+    assert bigger["predict-cvam"] == refined["predict-cvam"]
 
 
 def test_the_time_model_grows_with_the_size():
@@ -238,7 +262,7 @@ def test_no_flags_calibrate_print_every_size_and_run_the_largest_that_fits(tmp_p
     record = json.loads((tmp_path / "d" / demo.SIZE_RECORD).read_text())
     assert record["size"] == "2x" and record["calibration"]["seconds"] == 20.0
     assert record["predicted_minutes"]["total"] == pytest.approx(totals["2x"], abs=0.01)
-    assert set(record["predicted_minutes"]["stages"]) == set(time_model.STAGES)
+    assert set(record["predicted_minutes"]["stages"]) == set(time_model.STAGES) | set(time_model.UNREFINED_STAGES)
     # nothing fits: the smallest, saying so
     assert cli.main(["demo", "--out", str(tmp_path / "e"), "--minutes", "0.5"]) == 0
     assert "no size is predicted to fit" in capsys.readouterr().out

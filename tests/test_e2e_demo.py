@@ -28,6 +28,15 @@ def test_quick_demo_runs_every_stage_and_resumes(quick_demo, capsys):
     assert set(summary["stage_seconds"]) >= {"synth", "train-cvae", "train-heads", "predict-cvam", "report"}
     assert (out / "run" / "report" / "report.md").stat().st_size > 0
     assert "CVAM-Pose" in printed and "LUT" in printed
+    # the quick recipe refines: the summary, the report and the printed table hold both, refined and not
+    assert summary["refined"] is True and set(summary["unrefined"]) == {"cvam", "lut"}
+    assert {"predict-cvam-unrefined", "evaluate-lut-unrefined"} <= set(summary["stage_seconds"])
+    assert summary["cvam"] != summary["unrefined"]["cvam"]  # the refinement moved the poses
+    spent = summary["refinement_seconds"]
+    assert spent["refine"]["cvam"] > 0 and 0 < spent["share_refine"] < 1
+    report = (out / "run" / "report" / "report.md").read_text()
+    assert "## Refinement" in report and "CVAM-Pose unrefined" in report and "LUT refined" in report
+    assert "CVAM-Pose refined" in printed and "LUT unrefined" in printed
 
     # a rerun skips every finished stage
     capsys.readouterr()
@@ -40,14 +49,19 @@ def test_quick_demo_runs_every_stage_and_resumes(quick_demo, capsys):
 # the machines they were recorded on: floating-point sums depend on the CPU's kernels (torch's capability,
 # the CPU model) and the thread count, so the digits are the same only there. A change of the code that
 # changes a pose changes them; where a change is meant to change them, record the new ones (the skip or the
-# failure prints them).
+# failure prints them). The unrefined CSVs (`predict --no-refine`) are the digits recorded before the
+# refinement existed: --no-refine reproduces them.
 QUICK_DEMO_DIGITS = [
     {"cpu": "AMD EPYC", "capability": "AVX2", "torch": "2.13.0+cpu", "threads": 1,
-     "csv_sha256": {"cvam_synlmo-test.csv": "a7fa3b2cf6f72d037fc0a7230f989a56700e106fb2024f357a28953b22d311f7",
-                    "lut_synlmo-test.csv": "89d39d8bcbc20e1274ef28016aeaba08857d303a18eec16546b38c57dda51f68"}},
+     "csv_sha256": {"cvam-unrefined_synlmo-test.csv": "a7fa3b2cf6f72d037fc0a7230f989a56700e106fb2024f357a28953b22d311f7",
+                    "lut-unrefined_synlmo-test.csv": "89d39d8bcbc20e1274ef28016aeaba08857d303a18eec16546b38c57dda51f68",
+                    "cvam_synlmo-test.csv": "b5b9efeb0658ced3e1fab946c0e474571e17ea6b8af915e5328e669e72fa7309",
+                    "lut_synlmo-test.csv": "a40fd95c5504c298379b8ae015e3622f09b72f31fde73df1a7c6ea01891523f2"}},
     {"cpu": "AMD EPYC", "capability": "AVX2", "torch": "2.13.0+cpu", "threads": 2,
-     "csv_sha256": {"cvam_synlmo-test.csv": "95b1dad86c8cac5a6ebfd5d74f58d1bd453c96bba47ea9a5403d97e259b34862",
-                    "lut_synlmo-test.csv": "733002ec3c7bc388868d9d14f679ce0ac4b4167d45be73d01ef8152423e9bad1"}},
+     "csv_sha256": {"cvam-unrefined_synlmo-test.csv": "95b1dad86c8cac5a6ebfd5d74f58d1bd453c96bba47ea9a5403d97e259b34862",
+                    "lut-unrefined_synlmo-test.csv": "733002ec3c7bc388868d9d14f679ce0ac4b4167d45be73d01ef8152423e9bad1",
+                    "cvam_synlmo-test.csv": "6957bc41f9781676916903d135ebc3a7082ad019f72e84eb6c742be6423b752e",
+                    "lut_synlmo-test.csv": "eca0c46a183d57a3c8960a344142ff8845c0a524c7cc80971985fa008eb31e7d"}},
 ]
 
 

@@ -28,11 +28,11 @@ from cvampose.demo.sizes import (
     size_named,
     size_of_train_images,
 )
-from cvampose.demo.time_model import predict_ladder
+from cvampose.demo.time_model import predict_ladder, refines
 from cvampose.errors import CvamInputError
 from cvampose.fileio import read_json, write_json
 from cvampose.recipes import load_recipe
-from cvampose.run.folder import Run
+from cvampose.run.folder import Run, unrefined_method
 
 DATASET_NAME = "synlmo"  # the folder name, hence the DATASET part of the BOP results file names
 MODELS_DATASET_NAME = "objects"  # the same for a demo of the user's meshes (--models)
@@ -110,8 +110,9 @@ def demo_stages(out: Path, settings: DemoSettings) -> list[Stage]:
     store = out / "store"
     run = Run(out / "run")
     detections = dataset / "detections" / "synth-detector_test.json"
-    csv = {m: run.results_path(f"{m}_{name}-test.csv") for m in ("cvam", "lut")}
-    evals = {m: run.eval_path(m) for m in ("cvam", "lut")}
+    methods = demo_methods(settings)
+    csv = {m: run.results_path(f"{m}_{name}-test.csv") for m in methods}
+    evals = {m: run.eval_path(m) for m in methods}
     stages = [
         Stage("synth", ["synth", str(dataset), "--preset", settings.synth_preset, "--seed", str(settings.seed),
                         *([] if settings.train_images is None else ["--train-images", str(settings.train_images)]),
@@ -127,18 +128,29 @@ def demo_stages(out: Path, settings: DemoSettings) -> list[Stage]:
         Stage("train-heads", ["train", "heads", str(run.folder), *recipe, *torch_opts],
               (run.heads_weights_path("heads"),)),
     ]
-    for method in ("cvam", "lut"):
+    for method in methods:  # cvam, lut (refined where the recipe refines), then their unrefined poses
+        plain = method.removesuffix("-unrefined")
+        refine = ["--no-refine"] if method != plain else []
         stages.append(Stage(f"predict-{method}", ["predict", str(run.folder), str(dataset),
                                                   "--split", "test", "--detections", str(detections),
-                                                  "--out", str(csv[method]), "--method", method, *torch_opts],
+                                                  "--out", str(csv[method]), "--method", plain, *refine,
+                                                  *torch_opts],
                             (csv[method],)))
-    for method in ("cvam", "lut"):
+    for method in methods:
         stages.append(Stage(f"evaluate-{method}", ["evaluate", str(dataset), str(csv[method]), "--split", "test",
                                                    "--out", str(evals[method])],
                             (evals[method],)))
     stages.append(Stage("report", ["report", str(run.folder), str(dataset)],
                         (run.report_path,)))
     return stages
+
+
+def demo_methods(settings: DemoSettings) -> tuple[str, ...]:
+    """The methods the demo predicts and evaluates: ``cvam`` and ``lut`` (refined where the recipe refines),
+    and then also ``cvam-unrefined`` and ``lut-unrefined`` (the same poses before the refinement)."""
+    if not refines(settings.recipe):
+        return ("cvam", "lut")
+    return ("cvam", "lut", unrefined_method("cvam"), unrefined_method("lut"))
 
 
 def run_demo(out: str | Path, settings: DemoSettings, sizing: Mapping[str, Any] | None = None) -> dict:
@@ -151,9 +163,15 @@ def run_demo(out: str | Path, settings: DemoSettings, sizing: Mapping[str, Any] 
     runner = StageRunner(out / "stages.json")
     stage_seconds = runner.run_all(demo_stages(out, settings))
     run = Run(out / "run")
-    summary = {
+    summary: dict[str, Any] = {
         m: {k: read_json(run.eval_path(m))[k] for k in METRIC_KEYS} for m in ("cvam", "lut")
     }
+    refined = refines(settings.recipe)
+    summary["refined"] = refined
+    if refined:  # the same poses before the refinement, and what the refinement cost
+        summary["unrefined"] = {m: {k: read_json(run.eval_path(unrefined_method(m)))[k] for k in METRIC_KEYS}
+                                for m in ("cvam", "lut")}
+        summary["refinement_seconds"] = _refinement_seconds(stage_seconds)
     total = sum(stage_seconds.values())
     sizing = dict(sizing or {})
     summary.update(
@@ -176,6 +194,18 @@ def run_demo(out: str | Path, settings: DemoSettings, sizing: Mapping[str, Any] 
         summary["models"] = _models_summary(out, settings.models)
     write_json(out / "summary.json", summary)
     return summary
+
+
+def _refinement_seconds(stage_seconds: Mapping[str, float]) -> dict[str, Any]:
+    """What the refinement added to the demo: per method its predict stage's seconds beyond the unrefined
+    one's, the unrefined stages the comparison adds, and both as shares of the whole demo's seconds."""
+    total = sum(stage_seconds.values())
+    added = {m: round(max(0.0, stage_seconds.get(f"predict-{m}", 0.0)
+                          - stage_seconds.get(f"predict-{unrefined_method(m)}", 0.0)), 1) for m in ("cvam", "lut")}
+    comparison = round(sum(v for k, v in stage_seconds.items() if k.endswith("-unrefined")), 1)
+    return {"refine": added, "unrefined_stages": comparison,
+            "share_refine": round(sum(added.values()) / total, 3) if total else None,
+            "share_with_unrefined_stages": round((sum(added.values()) + comparison) / total, 3) if total else None}
 
 
 def _models_summary(out: Path, models: str) -> dict[str, Any]:
@@ -202,14 +232,24 @@ def _threads_used(run: Run | Path) -> dict[str, int | None]:
 
 def format_summary(summary: dict) -> str:
     """The closing AR table of the demo as plain text."""
-    lines = [f"{'method':<10}" + "".join(f"{k:>9}" for k in METRIC_KEYS)]
-    for method, label in (("cvam", "CVAM-Pose"), ("lut", "LUT")):
-        lines.append(f"{label:<10}" + "".join(f"{summary[method][k]:>9.3f}" for k in METRIC_KEYS))
+    refined = bool(summary.get("refined"))
+    width = 20 if refined else 10
+    lines = [f"{'method':<{width}}" + "".join(f"{k:>9}" for k in METRIC_KEYS)]
+    rows = [(summary[m], label + (" refined" if refined else "")) for m, label in (("cvam", "CVAM-Pose"), ("lut", "LUT"))]
+    if refined and summary.get("unrefined"):
+        rows += [(summary["unrefined"][m], f"{label} unrefined") for m, label in (("cvam", "CVAM-Pose"), ("lut", "LUT"))]
+    for scores, label in rows:
+        lines.append(f"{label:<{width}}" + "".join(f"{scores[k]:>9.3f}" for k in METRIC_KEYS))
     predicted = summary.get("predicted_minutes")
     timing = f"total stage time {summary['total_seconds']:.0f} s ({summary['total_seconds'] / 60:.1f} min"
     timing += f"; predicted {predicted['total']:.1f} min)" if predicted else ")"
     size = f"size {summary['size']}; " if summary.get("size") else ""
     lines.append(f"{size}{timing}; report: {summary['report']}")
+    spent = summary.get("refinement_seconds")
+    if spent:
+        lines.append(f"refinement: {spent['refine']['cvam']:.0f} s (CVAM-Pose) + {spent['refine']['lut']:.0f} s (LUT), "
+                     f"{100 * (spent['share_refine'] or 0):.1f} % of the total; the unrefined comparison "
+                     f"{spent['unrefined_stages']:.0f} s more")
     models = summary.get("models")
     if models and models.get("val_score"):
         val = models["val_score"]

@@ -6,7 +6,8 @@ per epoch, val crops scored; :func:`workload`) and by one constant per stage (:d
 each stage's fixed seconds (:data:`STAGE_FIXED_S`: starting the process pool, loading and writing models and
 latents), both fitted on a 1x and an 8x run with their own calibrations (:data:`REFERENCE_RUNS`); the fixed
 tail (test crops, predict, evaluate, report) is the 1x reference's seconds scaled by how fast this machine runs
-the generator and the cropping against the reference. The fitted constants and the runs they were fitted on
+the generator and the cropping against the reference; a refining recipe adds its seconds per test detection
+(:data:`REFINE`, scaled the same way) and the unrefined predict and evaluate stages. The fitted constants and the runs they were fitted on
 (command, recipe, machine, stage seconds, calibration) are the data file ``time_model.json`` beside this
 module. The prediction is as good as the calibration's moment is typical of the run: another process busy
 meanwhile (``others_busy_cores``) or a virtual machine whose speed drifts makes it off by as much.
@@ -26,6 +27,12 @@ STAGES = ("synth", "preprocess-train", "preprocess-test", "train-cvae", "train-h
           "predict-lut", "evaluate-cvam", "evaluate-lut", "report")
 TAIL = ("preprocess-test", "predict-cvam", "predict-lut", "evaluate-cvam", "evaluate-lut", "report")
 HEADS = ("rotation", "centre", "distance")
+UNREFINED_STAGES = ("predict-cvam-unrefined", "predict-lut-unrefined", "evaluate-cvam-unrefined",
+                    "evaluate-lut-unrefined")
+"""The stages a refining recipe adds: the unrefined poses of both methods, predicted and evaluated apart."""
+UNREFINED_AS = {"predict-cvam-unrefined": "predict-cvam", "predict-lut-unrefined": "predict-lut",
+                "evaluate-cvam-unrefined": "evaluate-cvam", "evaluate-lut-unrefined": "evaluate-lut"}
+DETECTIONS_PER_TEST_CROP = 732 / 693  # the demo's detector: 732 detections of the 693 annotated test crops
 
 CONSTANTS_FILE = Path(__file__).resolve().with_name("time_model.json")
 """The fitted constants and the runs they were fitted on (its ``about`` says how they were fitted)."""
@@ -44,6 +51,9 @@ STAGE_FIXED_S: dict[str, float] = _CONSTANTS["stage_fixed_s"]
 HEAD_EPOCH_OVERHEAD_S: float = _CONSTANTS["head_epoch_overhead_s"]
 """Seconds per head and epoch that do not scale with the rows (the fit loop, checkpoints, the metrics file),
 at the reference's speed (scaled by :func:`machine_speed`)."""
+REFINE: dict[str, Any] = _CONSTANTS["refine"]
+"""The refinement's seconds at the reference's speed: ``s_per_detection`` per method (one process) and
+``fixed_s`` per predict stage (the worker processes and their meshes), measured as the data file says."""
 
 
 @dataclass(frozen=True)
@@ -130,12 +140,26 @@ def fixed_seconds(cal: Mapping[str, Any]) -> dict[str, float]:
     return {name: STAGE_FIXED_S[name] * speeds[name] for name in STAGE_FIXED_S}
 
 
+def refines(recipe: str) -> bool:
+    """Whether the recipe refines its poses (the demo then also predicts and evaluates them unrefined)."""
+    return bool(load_recipe(recipe).resolved("refine").refine)
+
+
+def refine_seconds(w: Workload, cal: Mapping[str, Any], method: str) -> float:
+    """The refinement's seconds of one method's predict stage: the test detections over the calibration's
+    worker processes at the reference's seconds per detection, scaled by :func:`machine_speed`."""
+    detections = w.test_crops * DETECTIONS_PER_TEST_CROP
+    workers = max(1, int(cal.get("crop_workers") or 1))
+    return machine_speed(cal) * (detections * REFINE["s_per_detection"][method] / workers + REFINE["fixed_s"])
+
+
 def predict_seconds(train_images: int, cal: Mapping[str, Any], recipe: str = "cpu", *,
                     cvae_epochs: int | None = None, head_epochs: int | None = None,
-                    crop_share: float = 1.0) -> dict[str, Any]:
+                    crop_share: float = 1.0, refine: bool | None = None) -> dict[str, Any]:
     """Predicted seconds of every stage of a demo with ``train_images`` training images on the calibrated
-    machine (epochs: the recipe's, or as given; ``crop_share``: see :func:`workload`):
-    ``{"stages": {stage: s}, "total": s}``."""
+    machine (epochs: the recipe's, or as given; ``crop_share``: see :func:`workload`; ``refine``: whether
+    the predict stages refine, None: as the recipe says, :func:`refines`; refining adds the
+    :data:`UNREFINED_STAGES`): ``{"stages": {stage: s}, "total": s}``."""
     w = workload(train_images, recipe, cvae_epochs, head_epochs, crop_share)
     fixed = fixed_seconds(cal)
     stages = {name: STAGE_FACTORS[name] * s + fixed[name] for name, s in _modelled(w, cal).items()}
@@ -144,10 +168,17 @@ def predict_seconds(train_images: int, cal: Mapping[str, Any], recipe: str = "cp
         stages["train-heads"] += scored * w.val_crops * cal["heads_val_score_s_per_crop"] + (cal.get("heads_geometry_s") or 0.0)
     speed = machine_speed(cal)
     stages.update({name: REFERENCE["stage_seconds"][name] * speed for name in TAIL})
-    stages = {name: round(stages[name], 1) for name in STAGES}
+    names = STAGES
+    if refines(recipe) if refine is None else refine:
+        for method in ("cvam", "lut"):
+            stages[f"predict-{method}"] += refine_seconds(w, cal, method)
+        stages.update({name: REFERENCE["stage_seconds"][UNREFINED_AS[name]] * speed for name in UNREFINED_STAGES})
+        names = STAGES[:-1] + UNREFINED_STAGES + STAGES[-1:]
+    stages = {name: round(stages[name], 1) for name in names}
     return {"stages": stages, "total": round(sum(stages.values()), 1)}
 
 
-def predict_ladder(cal: Mapping[str, Any], recipe: str = "cpu", crop_share: float = 1.0) -> dict[str, dict[str, Any]]:
+def predict_ladder(cal: Mapping[str, Any], recipe: str = "cpu", crop_share: float = 1.0,
+                   refine: bool | None = None) -> dict[str, dict[str, Any]]:
     """:func:`predict_seconds` of every size, by name."""
-    return {s.name: predict_seconds(s.train_images, cal, recipe, crop_share=crop_share) for s in SIZES}
+    return {s.name: predict_seconds(s.train_images, cal, recipe, crop_share=crop_share, refine=refine) for s in SIZES}

@@ -1,7 +1,8 @@
 """``cvampose report RUN``: one Markdown page with the AR and MAE tables (CVAM-Pose vs the LUT baseline), the
 box plots, reconstruction grids, pose overlays and the run settings; plus ``summary.json`` with the numbers.
 
-Inputs: ``RUN/config.json``, ``RUN/eval/{cvam,lut}.json`` (``cvampose evaluate ... --out``), the results CSVs
+Inputs: ``RUN/config.json``, ``RUN/eval/{cvam,lut}.json`` (``cvampose evaluate ... --out``; where refined, also
+``{cvam,lut}-unrefined.json``: the refinement section), the results CSVs
 in ``RUN/results/`` (``cvam_*.csv``, ``lut_*.csv``), the run's crop store and the BOP dataset (``--dataset``,
 else the test store manifest's source). Each missing piece is stated on the page instead of failing.
 """
@@ -34,7 +35,7 @@ from cvampose.eval.plots import plot_centre_error_boxes, plot_mspd_recall_boxes,
 from cvampose.eval.vis import ObjectCache, render_image
 from cvampose.fileio import read_json, write_json, write_text
 from cvampose.render.object_view import render_target_view
-from cvampose.run.folder import REPORT_PAGE, REPORT_SUMMARY, Run
+from cvampose.run.folder import REPORT_PAGE, REPORT_SUMMARY, Run, unrefined_method
 
 __all__ = ["build_report", "render_store_targets", "METHODS"]
 log = logging.getLogger(__name__)
@@ -171,6 +172,7 @@ def build_report(
     _val_section(page, run, summary)
     _section(page, "val score per object", _val_objects, page, summary.get("val_score") or {}, ds, summary)
     evals = _accuracy_section(page, run, summary)
+    _refinement_section(page, run, evals, summary)
     records, estimates = _read_records(page, run, ds_root, ds, evals, summary, progress)
     _mae_section(page, records, evals, out, summary)
     page.add("## Reconstructions (input | CVAE output | clean target)", "")
@@ -311,6 +313,34 @@ def _accuracy_section(page: _Page, run: Run, summary: dict) -> dict[str, dict]:
     page.add("", "AR = mean of AR_VSD (δ 15 mm, τ 0.05–0.5 d), AR_MSSD (0.05–0.5 d) and AR_MSPD "
              "(5–50 px × w/640); symmetries from models_info (step 0.01).", "")
     return evals
+
+
+def _refinement_section(page: _Page, run: Run, evals: dict[str, dict], summary: dict) -> None:
+    """CVAM-Pose and the LUT with and without the refinement, where the unrefined poses were evaluated too
+    (``RUN/eval/cvam-unrefined.json``, ``lut-unrefined.json``: the demo's ``predict --no-refine``)."""
+    plain = {}
+    for m in evals:
+        ev, _ = _read_json(run.eval_path(unrefined_method(m)))
+        if ev is not None and all(k in ev for k in METRICS):
+            plain[m] = ev
+    if not plain:
+        return
+    page.add("## Refinement (render and compare with the object's model)", "",
+             "The poses above are refined: each detection's candidate poses (CVAM-Pose: the heads' pose, the "
+             "rotation head's modes and the codebook's nearest training rotations; the LUT: its nearest training "
+             "poses) are rendered with the mesh and scored against the image, and the best is refined in rotation "
+             "and translation. Unrefined: the same method's poses as the heads (or the LUT) give them "
+             "(`predict --no-refine`).", "",
+             "| method | " + " | ".join(METRICS) + " |", "|---|" + "---:|" * len(METRICS))
+    table = {}
+    for m in evals:
+        for name, ev in (("refined", evals[m]), ("unrefined", plain.get(m))):
+            if ev is None:
+                continue
+            page.add(f"| {METHODS[m]} {name} | " + " | ".join(_fmt(ev.get(k)) for k in METRICS) + " |")
+            table.setdefault(m, {})[name] = {k: ev.get(k) for k in METRICS}
+    page.add("")
+    summary["refinement"] = table
 
 
 def _read_records(page: _Page, run: Run, ds_root, ds, evals: dict, summary: dict,
