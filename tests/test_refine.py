@@ -340,10 +340,6 @@ def test_no_candidates_is_a_value_error():
         Refiner({APE: render_model(APE)}).refine(np.zeros((H, W, 3), np.uint8), K, [10, 10, 50, 50], APE, [])
 
 
-@pytest.mark.xfail(strict=True, raises=(ZeroDivisionError, ValueError),
-                   reason="bug: Refiner.refine cuts a window of side context x max(w, h) without checking the box: "
-                          "w = h = 0 or an infinite side divides by zero in window.resample, a NaN box fails in "
-                          "int(math.floor)")
 @pytest.mark.parametrize("box", [[100.0, 80.0, 0.0, 0.0], [np.nan, 80.0, 40.0, 40.0], [100.0, 80.0, np.inf, 40.0]])
 def test_an_empty_or_non_finite_box_is_skipped(box):
     model = render_model(APE)
@@ -354,9 +350,6 @@ def test_an_empty_or_non_finite_box_is_skipped(box):
     assert out.skipped and out.R is R
 
 
-@pytest.mark.xfail(strict=True, raises=ZeroDivisionError,
-                   reason="bug: a candidate at depth 0 that shows the object (it straddles the camera) reaches "
-                          "search.move_pose, which divides by t_z")
 def test_a_candidate_at_depth_zero_gives_a_pose():
     model = render_model(APE)
     R = Rotation.from_euler("xyz", [20, -30, 40], degrees=True).as_matrix()
@@ -395,9 +388,6 @@ def test_the_defaults_and_edges_of_the_ranges_are_accepted():
 
 
 @pytest.mark.filterwarnings("ignore:invalid value encountered in log:RuntimeWarning")
-@pytest.mark.xfail(strict=True, raises=ValueError,
-                   reason="bug: Refiner (and Predictor.from_run(refine=...)) never call RefineSettings.validate(): "
-                          "outlier 1.5 fails as 'math domain error' in PoseScore instead of naming --outlier")
 def test_a_refiner_refuses_settings_out_of_range():
     model = render_model(APE)
     R = Rotation.from_euler("xyz", [20, -30, 40], degrees=True).as_matrix()

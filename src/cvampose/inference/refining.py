@@ -67,6 +67,7 @@ class Refinement:
 
     def __init__(self, settings: RefineSettings, model_paths: Mapping[int, str | Path] | None = None,
                  codebook: Callable[[], Any] | None = None):
+        settings.validate()  # a library caller's settings are checked as the flags are
         self.settings = settings
         self.model_paths = {int(o): Path(p) for o, p in (model_paths or {}).items()}
         self._codebook_loader, self._codebook = codebook, None

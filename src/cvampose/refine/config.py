@@ -51,7 +51,8 @@ class RefineSettings:
                                low=0.001, high=1.0)
     move_stride: int = setting(3, "moves in the refinement window are scored on every K-th hit of its render "
                                "(rendered poses on all)", low=1, high=16, metavar="K")
-    max_renders: int = setting(200, "renders per search at most", low=1, high=10_000)
+    max_renders: int = setting(200, "renders per search: no round of moves starts past it (a round renders up "
+                               "to 7)", low=1, high=10_000)
 
     def validate(self) -> None:
         """Refuse a setting outside its range and steps that end before they start (CvamInputError)."""

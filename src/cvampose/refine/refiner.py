@@ -25,7 +25,7 @@ import numpy as np
 from cvampose.refine.config import RefineSettings
 from cvampose.refine.score import PoseScore
 from cvampose.refine.search import ALL_DIMS, TRANSLATION_DIMS, compass_search
-from cvampose.refine.window import Window, cut_window, window_fraction_valid
+from cvampose.refine.window import Window, cut_window, window_fraction_valid, window_square
 from cvampose.render.raycast import RenderModel
 
 ROTATION_DIMS = (3, 4, 5)
@@ -76,6 +76,7 @@ class Refiner:
     def __init__(self, models: Mapping[int, RenderModel], settings: RefineSettings | None = None):
         self.models = dict(models)
         self.settings = settings or RefineSettings(refine=True)
+        self.settings.validate()  # a library caller's settings are checked as the command line's are
 
     def _scorer(self, window: Window, model: RenderModel, supersample: int, stride: int = 1):
         s = self.settings
@@ -99,7 +100,21 @@ class Refiner:
         if model is None:
             out.skipped = f"no model of object {obj_id}"
             return out
-        window = cut_window(rgb, K, bbox_xywh, s.verify_size, context=s.context, outlier=s.outlier)
+        box = np.asarray(bbox_xywh, np.float64).reshape(-1)
+        if box.shape != (4,) or not np.all(np.isfinite(box)) or max(box[2], box[3]) <= 0:
+            out.skipped = "the detection's box is empty or not finite"
+            return out
+        x0, y0, side = window_square(box, s.context)
+        height, width = rgb.shape[:2]
+        inside = max(min(x0 + side, width) - max(x0, 0.0), 0.0) * max(min(y0 + side, height) - max(y0, 0.0), 0.0)
+        if inside < MIN_VALID_SHARE * side * side:  # before the window is cut: a huge box blurs for minutes
+            out.skipped = "the detection's window lies mostly outside the image"
+            return out
+        candidates = [c for c in candidates if np.all(np.isfinite(c.R)) and np.all(np.isfinite(c.t)) and c.t[2] > 1e-6]
+        if not candidates:
+            out.skipped = "no candidate lies in front of the camera"
+            return out
+        window = cut_window(rgb, K, box, s.verify_size, context=s.context, outlier=s.outlier)
         if window_fraction_valid(window) < MIN_VALID_SHARE:
             out.skipped = "the detection's window lies mostly outside the image"
             return out
