@@ -6,7 +6,9 @@ crops per object), then exactly what a new user types:
 
     preprocess --size 64 · train cvae --preset compact --epochs 30 · train heads · predict (cvam, lut) · evaluate
 
-Prints JSON: AR, AR_VSD, AR_MSSD, AR_MSPD of CVAM-Pose and of the LUT, the crops per object, stage seconds.
+Prints JSON: AR, AR_VSD, AR_MSSD, AR_MSPD of CVAM-Pose and of the LUT as predict gives them by default (refined
+with the dataset's meshes: the cpu recipe) and with --no-refine (``cvam_unrefined``, ``lut_unrefined``), the
+crops per object, stage seconds.
 Extra ``train cvae`` flags after ``--`` (e.g. ``-- --pose-weight 0``) compare settings on the same data.
 
     python benchmarks/unseen_dataset.py --out /tmp/unseen [--train-images 1000] [--seed 7] [-- FLAGS]
@@ -97,14 +99,15 @@ def run_pipeline(out: Path, train_images: int, seed: int, cvae_flags: list[str],
                          "--epochs", "30", "--quiet", *cvae_flags])
     stage("train-heads", ["train", "heads", str(run), "--quiet"])
     result: dict = {"train_images": train_images, "seed": seed, "cvae_flags": cvae_flags}
-    for method in ("cvam", "lut"):
-        csv = run / "results" / f"{method}_unseen-test.csv"
-        stage(f"predict-{method}", ["predict", str(run), str(data), "--split", "test",
-                                    "--detections", str(det), "--out", str(csv), "--method", method])
-        ev = run / "eval" / f"{method}.json"
-        stage(f"evaluate-{method}", ["evaluate", str(data), str(csv), "--split", "test", "--out", str(ev)])
-        scores = json.loads(ev.read_text())
-        result[method] = {k: scores[k] for k in ("AR", "AR_VSD", "AR_MSSD", "AR_MSPD")}
+    for method in ("cvam", "lut"):  # as predict runs by default (refined: the cpu recipe), then --no-refine
+        for name, extra in ((method, []), (f"{method}-unrefined", ["--no-refine"])):
+            csv = run / "results" / f"{name}_unseen-test.csv"
+            stage(f"predict-{name}", ["predict", str(run), str(data), "--split", "test", "--detections", str(det),
+                                      "--out", str(csv), "--method", method, *extra])
+            ev = run / "eval" / f"{name}.json"
+            stage(f"evaluate-{name}", ["evaluate", str(data), str(csv), "--split", "test", "--out", str(ev)])
+            scores = json.loads(ev.read_text())
+            result[name.replace("-", "_")] = {k: scores[k] for k in ("AR", "AR_VSD", "AR_MSSD", "AR_MSPD")}
     manifest = json.loads((store / "train" / "manifest.json").read_text())
     result["train_crops_per_object"] = manifest["per_object"]
     heads_cfg = json.loads((run / "heads" / "config.json").read_text())
