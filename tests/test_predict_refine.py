@@ -211,3 +211,36 @@ def test_refine_must_be_a_bool_or_none(tiny, bad):
     with pytest.raises(CvamInputError) as caught:
         predictor(tiny).predict(tiny["rgb"], tiny["image_dets"], tiny["K"], refine=bad)
     assert caught.value.field == "refine"
+
+
+def test_predict_cli_refines_as_the_recipe_says(tiny, tmp_path, capsys):
+    """``cvampose predict`` takes the run's recipe (cpu: refined) unless told; ``--recipe paper`` (the published
+    method, no refinement) and ``--no-refine`` write the same CSV, the heads' poses, bit for bit; a refined CSV
+    differs from it; ``--print-config`` shows the resolved refine section."""
+    from cvampose.bop.results import read_results_csv
+    from cvampose.cli import main
+
+    det = tiny["ds"] / "detections" / "synth-detector_test.json"
+    base = ["predict", str(tiny["run"]), str(tiny["ds"]), "--detections", str(det), "--quiet", "--threads", "1",
+            "--candidate-modes", "2", "--candidate-neighbours", "2", "--max-renders", "20", "--workers", "1"]
+    assert main(base + ["--out", str(tmp_path / "cpu.csv")]) == 0
+    assert ", refined," in capsys.readouterr().out
+    assert main(base + ["--out", str(tmp_path / "paper.csv"), "--recipe", "paper"]) == 0
+    assert "not refined" in capsys.readouterr().out
+    assert main(base + ["--out", str(tmp_path / "plain.csv"), "--no-refine"]) == 0
+    refined, paper, plain = (read_results_csv(tmp_path / f"{n}.csv") for n in ("cpu", "paper", "plain"))
+    assert same_estimates(paper, plain)
+    assert same_estimates(plain, many(tiny, "cvam", refine=False))
+    assert not same_estimates(refined, plain)
+    assert main(base + ["--out", str(tmp_path / "x.csv"), "--print-config"]) == 0
+    printed = capsys.readouterr().out
+    assert "refine: true" in printed and "candidate_modes: 2" in printed and not (tmp_path / "x.csv").exists()
+    assert main(base + ["--out", str(tmp_path / "x.csv"), "--outlier", "1.5"]) == 2
+    assert "--outlier" in capsys.readouterr().err
+
+
+def test_the_demo_compares_unrefined_poses_only_where_its_recipe_refines():
+    from cvampose.demo.demo import DemoSettings, demo_methods
+
+    assert demo_methods(DemoSettings()) == ("cvam", "lut", "cvam-unrefined", "lut-unrefined")  # cpu refines
+    assert demo_methods(DemoSettings(recipe="paper")) == ("cvam", "lut")  # the published method: no refinement
