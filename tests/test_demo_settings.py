@@ -13,7 +13,8 @@ def _argv(stages, name):
     return next(s.argv for s in stages if s.name == name)
 
 
-TORCH_STAGES = ("train-cvae", "train-heads", "predict-cvam", "predict-lut")
+TORCH_STAGES = ("train-cvae", "train-heads", "predict-cvam", "predict-lut", "predict-cvam-unrefined",
+                "predict-lut-unrefined")
 
 
 def test_threads_and_device_pin_only_the_torch_stages(tmp_path):

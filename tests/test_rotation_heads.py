@@ -378,7 +378,7 @@ def test_train_heads_scores_both_rotation_decoders_on_val_and_predict_uses_the_c
     assert len(read_results_csv(csv)) > 0
     capsys.readouterr()
     assert cli.main(["predict", str(run), str(data), "--detections", str(dets), "--out", str(tmp_path / "h.csv"),
-                     "--heads", name, "--hypotheses", "2", "--quiet"]) == 0  # the note says why the first differs
+                     "--heads", name, "--hypotheses", "2", "--quiet", "--no-refine"]) == 0  # the note: why the first differs
     notes = [ln for ln in capsys.readouterr().err.splitlines() if "note:" in ln]
     assert len(notes) == 1 and "re-ranked pose" in notes[0] and "first hypothesis" in notes[0], notes
     assert cli.main(["predict", str(run), str(data), "--detections", str(dets), "--out", str(tmp_path / "o.csv"),
