@@ -20,12 +20,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="synthesise, preprocess, train, predict, evaluate and report, end to end",
         description=(
             "Generate the embedded synthetic BOP dataset, crop it, train the compact CVAE and the pose heads,\n"
-            "predict the test split with CVAM-Pose and the LUT baseline, evaluate both with the BOP19 protocol\n"
-            "and write the report. Without --size it first measures this machine (~30 s), prints the predicted\n"
+            "predict the test split with CVAM-Pose and the LUT baseline, refine both with the objects' meshes\n"
+            "(the cpu recipe; also kept unrefined, --no-refine), evaluate all with the BOP19 protocol and write\n"
+            "the report. Without --size it first measures this machine (~30 s), prints the predicted\n"
             "minutes of every size and runs the largest predicted to take at most 90 % of --minutes (the rest\n"
             "is headroom for the prediction). The size is recorded in OUT/demo_size.json before the first\n"
             "stage: a rerun resumes it, skipping the finished stages.\n"
-            "Writes OUT/summary.json (AR, size, calibration, predicted and actual minutes).\n"
+            "Writes OUT/summary.json (AR refined and unrefined, the refinement's seconds, size, calibration,\n"
+            "predicted and actual minutes).\n"
             "With --models MESHES the objects are yours: a BOP models/ folder (models_info.json, obj_NNNNNN.ply)\n"
             "or PLY/OBJ files in millimetres. They are checked first (ids, units, vertex colours, surfaces,\n"
             "symmetries: one line each; metres, duplicate ids or an empty mesh stop with one error line), then\n"
