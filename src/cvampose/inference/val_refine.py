@@ -24,11 +24,10 @@ import numpy as np
 from tqdm import tqdm
 
 from cvampose.bop.dataset import BopDataset
-from cvampose.bop.images import read_rgb
 from cvampose.data.store import CropStore
 from cvampose.errors import CvamInputError
 from cvampose.refine.config import RefineSettings
-from cvampose.refine.pool import ImageJob, load_render_models
+from cvampose.refine.pool import ImageJob, map_images
 from cvampose.refine.refiner import Refiner, RefineResult
 from cvampose.run.folder import Run
 from cvampose.settings import settings_dict
@@ -37,7 +36,6 @@ log = logging.getLogger(__name__)
 
 CHUNK = 256  # rows through the heads and the candidates at a time (as the Predictor's PREDICT_CHUNK)
 
-_REFINER: Refiner | None = None
 
 
 def val_rows(run: Any, rows: int = 300, seed: int = 0) -> dict[str, Any]:
@@ -113,33 +111,18 @@ def image_jobs(rows: dict[str, Any], candidates: Sequence[list], rgb_path: Any) 
     return jobs, members
 
 
-def _init_worker(model_paths: dict[int, str], settings: dict) -> None:
-    global _REFINER
-    _REFINER = Refiner(load_render_models(model_paths), RefineSettings(**settings))
-
-
-def _verify_and_refine(job: ImageJob) -> list[tuple[RefineResult, RefineResult]]:
-    """Per detection of one image: (its verification alone, its full refinement)."""
-    rgb = read_rgb(job.rgb_path)
-    return [(_REFINER.refine(rgb, job.K, bbox, obj_id, cands, verify_only=True),
-             _REFINER.refine(rgb, job.K, bbox, obj_id, cands)) for bbox, obj_id, cands in job.detections]
+def _verify_and_refine(refiner: Refiner, rgb: np.ndarray, K: np.ndarray, bbox: np.ndarray, obj_id: int,
+                       candidates: list) -> tuple[RefineResult, RefineResult]:
+    """One detection's verification alone and its full refinement."""
+    return (refiner.refine(rgb, K, bbox, obj_id, candidates, verify_only=True),
+            refiner.refine(rgb, K, bbox, obj_id, candidates))
 
 
 def verify_and_refine(jobs: Sequence[ImageJob], model_paths: dict, settings: RefineSettings,
                       workers: int = 1) -> Iterator[list[tuple[RefineResult, RefineResult]]]:
     """Per job, in order, (verified, refined) :class:`RefineResult` of each detection, over ``workers``
     processes (one: in this process)."""
-    paths = {int(o): str(p) for o, p in model_paths.items()}
-    values = settings_dict(settings)
-    if workers <= 1:
-        _init_worker(paths, values)
-        for job in jobs:
-            yield _verify_and_refine(job)
-        return
-    from cvampose.workers import WorkerPool  # local: multiprocessing only where workers run
-
-    with WorkerPool(workers, _init_worker, (paths, values)) as pool:
-        yield from pool.imap(_verify_and_refine, jobs)
+    return map_images(jobs, model_paths, settings, _verify_and_refine, workers)
 
 
 def _ar(score: dict) -> dict[str, float]:

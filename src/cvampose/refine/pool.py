@@ -7,9 +7,10 @@ One worker runs in this process, without a pool.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Iterator, Mapping
+from typing import Callable, Iterable, Iterator, Mapping
 
 import numpy as np
 
@@ -42,27 +43,42 @@ def _init_worker(model_paths: dict[int, str], settings: dict) -> None:
     _REFINER = Refiner(load_render_models(model_paths), RefineSettings(**settings))
 
 
-def _refine_job(job: ImageJob) -> list[RefineResult]:
+def refine_one(refiner: Refiner, rgb: np.ndarray, K: np.ndarray, bbox: np.ndarray, obj_id: int,
+               candidates: list[Candidate]) -> RefineResult:
+    """The refinement of one detection: what :func:`refine_images` does per detection."""
+    return refiner.refine(rgb, K, bbox, obj_id, candidates)
+
+
+def _run_job(per_detection: Callable, job: ImageJob) -> list:
     from cvampose.bop.images import read_rgb  # local: OpenCV loads in the worker that reads images
 
     rgb = read_rgb(job.rgb_path)
-    return [_REFINER.refine(rgb, job.K, bbox, obj_id, cands) for bbox, obj_id, cands in job.detections]
+    return [per_detection(_REFINER, rgb, job.K, bbox, obj_id, cands) for bbox, obj_id, cands in job.detections]
+
+
+def map_images(jobs: Iterable[ImageJob], model_paths: Mapping[int, str | Path], settings: RefineSettings,
+               per_detection: Callable = refine_one, workers: int = 1) -> Iterator[list]:
+    """Per job, in order, ``per_detection(refiner, rgb, K, bbox, obj_id, candidates)`` of each of its
+    detections (a module-level function: it travels to the workers by name), over ``workers`` processes, each
+    with one :class:`Refiner` of the meshes; one worker runs in this process."""
+    paths = {int(o): str(p) for o, p in model_paths.items()}
+    values = settings_dict(settings)
+    task = functools.partial(_run_job, per_detection)
+    if workers <= 1:
+        _init_worker(paths, values)
+        for job in jobs:
+            yield task(job)
+        return
+    from cvampose.workers import WorkerPool  # local: multiprocessing only where workers run
+
+    with WorkerPool(workers, _init_worker, (paths, values)) as pool:
+        yield from pool.imap(task, jobs)
 
 
 def refine_images(jobs: Iterable[ImageJob], model_paths: Mapping[int, str | Path], settings: RefineSettings,
                   workers: int = 1) -> Iterator[list[RefineResult]]:
     """Per job, in order, the :class:`RefineResult` of each of its detections, over ``workers`` processes."""
-    paths = {int(o): str(p) for o, p in model_paths.items()}
-    values = settings_dict(settings)
-    if workers <= 1:
-        _init_worker(paths, values)
-        for job in jobs:
-            yield _refine_job(job)
-        return
-    from cvampose.workers import WorkerPool  # local: multiprocessing only where workers run
-
-    with WorkerPool(workers, _init_worker, (paths, values)) as pool:
-        yield from pool.imap(_refine_job, jobs)
+    return map_images(jobs, model_paths, settings, refine_one, workers)
 
 
-__all__ = ["ImageJob", "refine_images", "load_render_models"]
+__all__ = ["ImageJob", "refine_images", "map_images", "refine_one", "load_render_models"]
