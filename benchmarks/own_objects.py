@@ -23,23 +23,11 @@ import contextlib
 import io
 import json
 import os
-import platform
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
-
-
-def _cpu_model() -> str:
-    """The CPU's model name, as ``lscpu`` prints it (from /proc/cpuinfo; the platform's name elsewhere)."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def _painted(mesh, rgb, axis: int) -> None:
@@ -115,6 +103,8 @@ def _cli(argv: list[str], seconds: dict[str, float], name: str) -> str:
 
 def run(out: Path, size: str, quick: bool, test_seed: int = 7) -> dict:
     """Make the meshes, run the demo on them, then predict and evaluate a separate dataset of them."""
+    from cvampose.hardware import cpu_model
+
     models = make_models(out / "meshes")
     demo, test = out / "demo", out / "own"  # "own": the DATASET part of the results file names
     seconds: dict[str, float] = {}
@@ -124,7 +114,7 @@ def run(out: Path, size: str, quick: bool, test_seed: int = 7) -> dict:
                   *(["--preset", "tiny"] if quick else []), "--quiet"]
     _cli(synth_argv, seconds, "synth-test")
     det = test / "detections" / "synth-detector_test.json"
-    result: dict = {"cpu": _cpu_model(), "cores": os.cpu_count(), "commands": [f"cvampose {' '.join(demo_argv)}", f"cvampose {' '.join(synth_argv)}"]}
+    result: dict = {"cpu": cpu_model(), "cores": os.cpu_count(), "commands": [f"cvampose {' '.join(demo_argv)}", f"cvampose {' '.join(synth_argv)}"]}
     for method in ("cvam", "lut"):
         csv = out / "results" / f"{method}_own-test.csv"
         predict = ["predict", str(demo / "run"), str(test), "--split", "test", "--detections", str(det), "--out",

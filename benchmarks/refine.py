@@ -20,24 +20,12 @@ import argparse
 import dataclasses
 import json
 import os
-import platform
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 GENERATED_TRAIN_IMAGES = 6  # the generated dataset's images (8 objects each, half their crops to val)
-
-
-def cpu_model() -> str:
-    """The CPU's model name (from /proc/cpuinfo; the platform's name elsewhere)."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def tiny_inputs(folder: Path, train_images: int = GENERATED_TRAIN_IMAGES, seed: int = 0) -> tuple[Path, Path]:
@@ -110,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("give both RUN and DATASET, or neither (a generated run)")
     rows = 20 if args.quick and args.rows == ap.get_default("rows") else args.rows
 
-    from cvampose.hardware import cpu_ticks, steal_share
+    from cvampose.hardware import cpu_model, cpu_ticks, steal_share
     from cvampose.inference.val_refine import refinement_val_scores
 
     generated = args.run is None

@@ -11,6 +11,7 @@ import pytest
 
 from cvampose import cli
 from cvampose.demo.demo import METRIC_KEYS
+from cvampose.hardware import cpu_model
 
 pytestmark = pytest.mark.slow
 
@@ -65,14 +66,6 @@ QUICK_DEMO_DIGITS = [
 ]
 
 
-def _cpu_model() -> str:
-    try:
-        lines = Path("/proc/cpuinfo").read_text().splitlines()
-    except OSError:
-        return "unknown"
-    return next((line.split(":", 1)[1].strip() for line in lines if line.startswith("model name")), "unknown")
-
-
 def results_digest(path: Path) -> str:
     """SHA-256 of a results CSV's text without its `time` column."""
     rows = list(csv.DictReader(path.open(newline="")))
@@ -92,7 +85,7 @@ def test_quick_demo_gives_the_recorded_digits(quick_demo):
     out, _ = quick_demo
     summary = json.loads((out / "summary.json").read_text())
     threads = summary["threads_used"]["train-cvae"]
-    key = {"cpu": _cpu_model(), "capability": torch.backends.cpu.get_cpu_capability(), "torch": torch.__version__,
+    key = {"cpu": cpu_model(), "capability": torch.backends.cpu.get_cpu_capability(), "torch": torch.__version__,
            "threads": threads}
     got = {p.name: results_digest(p) for p in sorted((out / "run" / "results").glob("*.csv"))}
     record = next((r for r in QUICK_DEMO_DIGITS if all(r[k] == v for k, v in key.items())), None)

@@ -51,3 +51,14 @@ def test_bf16_is_native_only_with_the_cpu_flags(tmp_path):
     info.write_text("processor\t: 0\nflags\t\t: fpu avx512f amx_bf16 amx_tile\n")
     assert native_bf16("cpu", cpu_flags(info))
     assert cpu_flags(tmp_path / "missing") == set()
+
+
+def test_the_cpu_model_is_cpuinfos_model_name(tmp_path):
+    import platform
+
+    from cvampose.hardware import cpu_model
+
+    info = tmp_path / "cpuinfo"
+    info.write_text("processor\t: 0\nvendor_id\t: AuthenticAMD\nmodel name\t: AMD EPYC 7B13\nflags\t: fpu\n")
+    assert cpu_model(info) == "AMD EPYC 7B13"
+    assert cpu_model(tmp_path / "missing") == (platform.processor() or platform.machine())

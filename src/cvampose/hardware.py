@@ -9,6 +9,7 @@ much, so that the benchmarks can tell a slow figure from a stolen one.
 
 from __future__ import annotations
 
+import platform
 from pathlib import Path
 
 BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
@@ -24,6 +25,18 @@ def cpu_flags(cpuinfo: str | Path = "/proc/cpuinfo") -> set[str]:
         if line.startswith("flags"):
             return set(line.split(":", 1)[1].split())
     return set()
+
+
+def cpu_model(cpuinfo: str | Path = "/proc/cpuinfo") -> str:
+    """The CPU's model name as ``lscpu`` prints it (from /proc/cpuinfo; the platform's name where it is missing),
+    what every figure is reported beside."""
+    try:
+        for line in Path(cpuinfo).read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 def native_bf16(device: str = "cpu", flags: set[str] | None = None) -> bool:
