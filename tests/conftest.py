@@ -23,16 +23,17 @@ def pytest_collection_modifyitems(config, items):
     items.sort(key=lambda item: item.module.__name__ not in slow_modules)  # stable: order within a module kept
 
 
-def within(seconds: int):
+def within(seconds: int, why: str = "a number that must be bounded was accepted"):
     """A context manager that fails (TimeoutError, by SIGALRM in this process) where a command would run on
-    instead of refusing a number it must bound: the test fails rather than working for hours."""
+    instead of refusing a number it must bound, or a pool would hang: the test fails rather than working for
+    hours; ``why`` says what running on means."""
     import contextlib
     import signal
 
     @contextlib.contextmanager
     def guard():
         def on_alarm(signum, frame):
-            raise TimeoutError(f"still running after {seconds} s: a number that must be bounded was accepted")
+            raise TimeoutError(f"still running after {seconds} s: {why}")
 
         old = signal.signal(signal.SIGALRM, on_alarm)
         signal.alarm(seconds)

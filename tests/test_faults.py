@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import within as conftest_within
 from cvampose.cli import main
 from cvampose.errors import CvamInputError
 from test_bad_input import _build, copy, fails, predict_argv
@@ -47,19 +48,9 @@ def tree_hash(*roots: Path) -> dict[str, str]:
     return out
 
 
-@contextlib.contextmanager
 def within(seconds: int):
     """Fail (TimeoutError) instead of hanging: a hung pool in this process is interrupted by SIGALRM."""
-    def on_alarm(signum, frame):
-        raise TimeoutError(f"no answer within {seconds} s: a hang")
-
-    old = signal.signal(signal.SIGALRM, on_alarm)
-    signal.alarm(seconds)
-    try:
-        yield
-    finally:
-        signal.alarm(0)
-        signal.signal(signal.SIGALRM, old)
+    return conftest_within(seconds, "a hang")
 
 
 def cli_subprocess(argv: list, timeout: int = 120) -> subprocess.CompletedProcess:
